@@ -1,0 +1,24 @@
+# Datasets the `normals` pipeline knows. Add your own in another file and pass it with --manifest FILE
+# (merged over this one: an entry of the same name replaces this file's).
+#
+# kind pcpnet_dir: a folder of PCPNet files (X.xyz, X.normals, X.pidx) and list files. `train` names the training
+# list files; `test` maps the table columns None / 0.12% / 0.6% / 1.2% / Striped / Gradient to list files.
+# `checksums` (file -> sha256) are verified when the files are read.
+datasets:
+  pcpnet:
+    kind: pcpnet_dir
+    description: the official PCPNet benchmark (Guerrero et al. 2018), from its download
+    root: ${PCPNET_ROOT}
+    hint: set PCPNET_ROOT to the folder of the official PCPNet download (the one holding testset_all.txt)
+    train: [trainingset_whitenoise.txt]
+    test:
+      None: testset_no_noise.txt
+      "0.12%": testset_low_noise.txt
+      "0.6%": testset_med_noise.txt
+      "1.2%": testset_high_noise.txt
+      Striped: testset_vardensity_striped.txt
+      Gradient: testset_vardensity_gradient.txt
+    checksums:
+      armadillo100k.xyz: 48cbcc442538bcd037471c3cf97dd25bfbbd6d02051986997cf1790daca858ea
+      armadillo100k.normals: 84e6349df3c3c736dada8939066bc3809e0e332826403f9778edce6765b0bdd1
+      armadillo100k.pidx: 93822252eaa15678bec0db8ea79a8c8e645656bab32459fed5a61270d3bf3c55

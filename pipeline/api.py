@@ -1,0 +1,167 @@
+"""The notebook API: the same plan, run, status, verify, gc and store access as the CLI.
+
+>>> from stages.app import workspace
+>>> ws = workspace(cache=".normals-cache")
+>>> ws.units("source", "synth-mini")          # [Unit(...), ...]
+>>> store = ws.open("source", "synth-mini", "sphere100k")
+>>> store["points"].shape, store.attrs["diag"]
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections import Counter
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from filelock import Timeout
+
+from pipeline.cache import Cache
+from pipeline.datasets import DatasetView
+from pipeline.errors import SetupError, StoreError
+from pipeline.graph import PlanItem, Selection, Unit, build_plan, stage_units
+from pipeline.manifest import Manifest, load_manifest
+from pipeline.runner import RunReport, run_plan
+from pipeline.stage import Pipeline
+from pipeline.store import StoreReader, read_record, verify_store
+
+DEFAULT_CACHE = ".normals-cache"
+
+
+def default_cache_dir() -> Path:
+    return Path(os.environ.get("NORMALS_CACHE") or DEFAULT_CACHE)
+
+
+@dataclass
+class CorruptStore:
+    stage: str
+    path: Path
+    error: str
+
+
+class Workspace:
+    """A pipeline, its manifests and one cache folder."""
+
+    def __init__(self, pipeline: Pipeline, manifests: Sequence[Path], cache: Path | str | None = None):
+        self.pipeline = pipeline
+        self.manifest_paths = [Path(p) for p in manifests]
+        self.cache = Cache(cache if cache is not None else default_cache_dir())
+        self._manifest: Manifest | None = None
+        self._views: dict[str, DatasetView] = {}
+
+    @property
+    def manifest(self) -> Manifest:
+        if self._manifest is None:
+            self._manifest = load_manifest(self.manifest_paths, self.pipeline.dataset_kinds)
+        return self._manifest
+
+    def view(self, name: str) -> DatasetView:
+        """The resolved dataset ``name``."""
+        if name not in self._views:
+            self._views[name] = self.pipeline.resolve_dataset(self.manifest.entry(name), name)
+        return self._views[name]
+
+    def dataset_names(self, names: Iterable[str] | None = None) -> list[str]:
+        """``names`` as given, every dataset for ``all``, or the manifest default when empty."""
+        names = list(names or [])
+        if "all" in names:
+            return sorted(self.manifest.datasets)
+        if names:
+            return names
+        if self.manifest.default is None:
+            raise SetupError("no --dataset given and the manifest names no default")
+        return [self.manifest.default]
+
+    def plan(self, datasets: Iterable[str] | None = None, only: Iterable[str] = (), force: Iterable[str] = (),
+             params: Mapping[str, Mapping[str, Any]] | None = None) -> list[PlanItem]:
+        views = [self.view(n) for n in self.dataset_names(datasets)]
+        selection = Selection(frozenset(only), frozenset(force), params or {})
+        return build_plan(self.pipeline, views, self.cache, selection)
+
+    def run(self, datasets: Iterable[str] | None = None, only: Iterable[str] = (), force: Iterable[str] = (),
+            params: Mapping[str, Mapping[str, Any]] | None = None, scheduler: str = "threads",
+            workers: int | None = None, keep_going: bool = False, on_done=None,
+            plan: list[PlanItem] | None = None) -> RunReport:
+        plan = plan if plan is not None else self.plan(datasets, only, force, params)
+        views = {item.unit.dataset: self.view(item.unit.dataset) for item in plan}
+        return run_plan(plan, views, self.pipeline, self.cache, scheduler, workers, keep_going, on_done)
+
+    def units(self, stage: str, dataset: str | None = None) -> list[Unit]:
+        """Every unit of ``stage`` in ``dataset`` (default dataset when None)."""
+        view = self.view(self.dataset_names([dataset] if dataset else None)[0])
+        return [Unit(stage, view.name, s) for s in stage_units(self.pipeline.stage(stage), view)]
+
+    def open(self, stage: str, dataset: str | None = None, shape: str | None = None,
+             params: Mapping[str, Mapping[str, Any]] | None = None) -> StoreReader:
+        """The complete store of a unit for the current parameters; StoreError if it is not computed."""
+        dataset = self.dataset_names([dataset] if dataset else None)[0]
+        plan = self.plan([dataset], only=[stage], params=params)
+        unit = Unit(stage, dataset, shape)
+        item = next((i for i in plan if i.unit == unit), None)
+        if item is None:
+            shapes = [i.unit.shape for i in plan if i.unit.stage == stage]
+            raise SetupError(f"stage {stage!r} has no unit for shape {shape!r} in {dataset!r}"
+                             f" (shapes: {', '.join(map(str, shapes[:8]))}{'…' if len(shapes) > 8 else ''})")
+        if item.action != "reuse":
+            raise StoreError(f"{unit} is not computed for the current parameters ({item.reasons[0].detail}); "
+                             f"run `normals run --dataset {dataset} --only {stage}`")
+        return StoreReader(self.cache.store_path(stage, item.key), item.key)
+
+    def status(self, datasets: Iterable[str] | None = None,
+               params: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Counter]:
+        """Per stage: counts of complete / missing / stale units."""
+        out: dict[str, Counter] = {s.name: Counter() for s in self.pipeline.stages}
+        for item in self.plan(datasets, params=params):
+            reason = item.reasons[0]
+            state = ("complete" if item.action == "reuse"
+                     else "missing" if reason.kind == "missing" else "stale")
+            out[item.unit.stage][state] += 1
+        return out
+
+    def verify(self) -> tuple[int, list[CorruptStore]]:
+        """Re-read every complete store against its checksums; damaged ones are set aside (the next run
+        recomputes them). Returns (stores checked, corrupt ones)."""
+        checked, corrupt = 0, []
+        for stage, path in list(self.cache.iter_store_dirs()):
+            if not path.name.endswith(".zarr"):
+                continue
+            key = path.name[: -len(".zarr")]
+            checked += 1
+            try:
+                verify_store(path, key)
+            except StoreError as exc:
+                target = self.cache.quarantine(stage, key)
+                corrupt.append(CorruptStore(stage, target, str(exc)))
+        return checked, corrupt
+
+    def gc(self, params: Mapping[str, Mapping[str, Any]] | None = None, dry_run: bool = False) -> list[Path]:
+        """Remove stores that no current plan of any manifest dataset references, damaged stores set aside, and
+        temporary folders of writers that are gone. Datasets that cannot be resolved keep what their unit records
+        reference."""
+        keep: set[str] = set()
+        for name in sorted(self.manifest.datasets):
+            try:
+                keep.update(item.key for item in self.plan([name], params=params))
+            except SetupError:
+                base = self.cache.root / "units" / name
+                for record in base.rglob("*.json") if base.is_dir() else []:
+                    keep.add(json.loads(record.read_text()).get("key", ""))
+        removed = []
+        for stage, path in list(self.cache.iter_store_dirs()):
+            key, _, suffix = path.name.partition(".zarr")
+            if suffix == "" and key in keep and read_record(path, key) is not None:
+                continue
+            if suffix.startswith(".tmp-"):
+                lock = self.cache.lock(key)
+                try:
+                    lock.acquire(timeout=0)
+                except Timeout:  # a live writer holds it: its temporary folder is in use
+                    continue
+                lock.release()
+            removed.append(path)
+            if not dry_run:
+                shutil.rmtree(path, ignore_errors=True)
+        return removed

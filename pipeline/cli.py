@@ -1,0 +1,249 @@
+"""The command line: ``plan``, ``run``, ``status``, ``verify``, ``gc``, ``inspect`` (plus a domain's own commands).
+
+``main(argv) -> int``: 0 on success; 1 when a unit failed (the others finished) or a store is corrupt; 2 when the
+command cannot start (bad flag, unknown ``-p`` key, bad manifest, missing dataset). A handled error is one stderr line
+``normals: error: ...``; only unexpected errors print a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from pipeline.api import Workspace, default_cache_dir
+from pipeline.errors import SetupError, StoreError
+from pipeline.graph import PlanItem
+from pipeline.stage import Pipeline
+
+EXIT_OK, EXIT_FAILED, EXIT_SETUP = 0, 1, 2
+Command = tuple[str, str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace, Workspace], int]]
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # argparse's own usage errors are set-up errors too
+        raise SetupError(message)
+
+
+def parse_overrides(pairs: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """``["stage.param=value", ...]`` -> {stage: {param: value}}; values are read as YAML scalars."""
+    import yaml
+
+    out: dict[str, dict[str, Any]] = {}
+    for pair in pairs:
+        name, eq, text = pair.partition("=")
+        stage, dot, param = name.partition(".")
+        if not eq or not dot or not stage or not param:
+            raise SetupError(f"-p {pair}: expected STAGE.PARAM=VALUE")
+        try:
+            value = yaml.safe_load(text) if text else ""
+        except yaml.YAMLError:
+            value = text
+        out.setdefault(stage, {})[param] = value
+    return out
+
+
+def _split(values: Sequence[str] | None) -> list[str]:
+    return [v for value in values or [] for v in value.split(",") if v]
+
+
+def _common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--cache", type=Path, default=None, help="cache folder (default $NORMALS_CACHE or .normals-cache)")
+    parser.add_argument("--manifest", type=Path, action="append", default=[],
+                        help="extra manifest merged over the shipped one (repeatable)")
+
+
+def _selection(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dataset", action="append", help="dataset name (repeatable; 'all' for every one)")
+    parser.add_argument("--only", action="append", help="target stage(s): these and what they need")
+    parser.add_argument("--force", action="append", help="recompute these stages' units")
+    parser.add_argument("-p", dest="params", action="append", default=[], metavar="STAGE.PARAM=VALUE",
+                        help="override a stage parameter (repeatable)")
+
+
+def _plan_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    return {"datasets": args.dataset, "only": _split(args.only), "force": _split(args.force),
+            "params": parse_overrides(args.params)}
+
+
+def _print_plan(plan: list[PlanItem]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table("stage", "unit", "action", "reason", box=None, pad_edge=False)
+    for item in plan:
+        style = "yellow" if item.action == "run" else "dim"
+        table.add_row(item.unit.stage, str(item.unit), item.action,
+                      "; ".join(r.detail for r in item.reasons), style=style)
+    console = Console()
+    console.print(table)
+    runs = sum(i.action == "run" for i in plan)
+    console.print(f"{runs} to run, {len(plan) - runs} to reuse")
+
+
+def cmd_plan(args: argparse.Namespace, ws: Workspace) -> int:
+    plan = ws.plan(**_plan_kwargs(args))
+    if args.json:
+        print(json.dumps([item.to_json() for item in plan], indent=1))
+    else:
+        _print_plan(plan)
+    return EXIT_OK
+
+
+def cmd_run(args: argparse.Namespace, ws: Workspace) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    plan = ws.plan(**_plan_kwargs(args))
+    err = Console(stderr=True)
+    to_run: dict[str, int] = {}
+    for item in plan:
+        if item.action == "run":
+            to_run[item.unit.stage] = to_run.get(item.unit.stage, 0) + 1
+    progress = Progress(TextColumn("{task.description:<16}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                        console=err, disable=args.no_progress or not err.is_terminal or not to_run)
+    tasks = {stage: progress.add_task(stage, total=n) for stage, n in to_run.items()}
+    with progress:
+        report = ws.run(scheduler=args.scheduler, workers=args.workers, keep_going=args.keep_going, plan=plan,
+                        on_done=lambda r: progress.advance(tasks[r.unit.stage]) if r.unit.stage in tasks else None)
+    for result in report.results:
+        if result.status == "computed":
+            print(f"computed {result.unit}  ({result.seconds:.2f} s)")
+    for stage, counts in report.counts_by_stage().items():
+        print(f"{stage}: " + ", ".join(f"{counts[s]} {s}" for s in ("computed", "reused", "failed", "skipped",
+                                                                         "not run") if counts[s]))
+    problems = [r for r in report.results if r.status not in ("computed", "reused")]
+    if problems:
+        # plain prints: each failure stays one unwrapped line that a user can grep
+        print(f"{len(report.failures)} failed, {len(problems) - len(report.failures)} not computed:", file=sys.stderr)
+        for r in problems:
+            print(f"  {r.status} {r.unit}: {r.error}", file=sys.stderr)
+            if r.traceback:
+                print(r.traceback, file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
+
+
+def cmd_status(args: argparse.Namespace, ws: Workspace) -> int:
+    status = ws.status(args.dataset, params=parse_overrides(args.params))
+    rows = {stage: {k: c.get(k, 0) for k in ("complete", "missing", "stale")} for stage, c in status.items()}
+    if args.json:
+        print(json.dumps(rows, indent=1))
+    else:
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table("stage", "complete", "missing", "stale", box=None)
+        for stage, row in rows.items():
+            table.add_row(stage, *(str(row[k]) for k in ("complete", "missing", "stale")))
+        Console().print(table)
+    return EXIT_OK
+
+
+def cmd_verify(args: argparse.Namespace, ws: Workspace) -> int:
+    checked, corrupt = ws.verify()
+    for c in corrupt:
+        print(f"corrupt {c.stage} store: {c.error} (set aside as {c.path.name}; the next run recomputes it)")
+    print(f"verified {checked} stores: {checked - len(corrupt)} ok, {len(corrupt)} corrupt")
+    return EXIT_FAILED if corrupt else EXIT_OK
+
+
+def cmd_gc(args: argparse.Namespace, ws: Workspace) -> int:
+    removed = ws.gc(params=parse_overrides(args.params), dry_run=args.dry_run)
+    for path in removed:
+        print(("would remove " if args.dry_run else "removed ") + str(path.relative_to(ws.cache.root)))
+    print(f"{len(removed)} stores {'to remove' if args.dry_run else 'removed'}")
+    return EXIT_OK
+
+
+def cmd_inspect(args: argparse.Namespace, ws: Workspace) -> int:
+    store = ws.open(args.stage, args.dataset, args.shape, params=parse_overrides(args.params))
+    info = {"stage": args.stage, "key": store.key, "path": str(store.path),
+            "arrays": {name: {"shape": rec["shape"], "dtype": rec["dtype"],
+                              "chunks": list(store.zarr_array(name).chunks), "sha256": rec["sha256"]}
+                       for name, rec in store.arrays.items()},
+            "attrs": store.attrs}
+    if args.json:
+        print(json.dumps(info, indent=1))
+    else:
+        print(f"{args.stage} store {store.key}\n  path {store.path}")
+        for name, a in info["arrays"].items():
+            print(f"  {name:<12} {str(tuple(a['shape'])):<16} {a['dtype']:<6} chunks {tuple(a['chunks'])}")
+        for k, v in store.attrs.items():
+            print(f"  @{k} = {v}")
+    return EXIT_OK
+
+
+def build_parser(prog: str, extra: Sequence[Command] = ()) -> argparse.ArgumentParser:
+    parser = _Parser(prog=prog, description="Cached, staged pipeline for point-cloud normal estimation.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("plan", help="show each unit's action (run/reuse) and why")
+    _common(p), _selection(p)
+    p.add_argument("--json", action="store_true", help="a JSON list of {stage, unit, action, reason, ...}")
+    p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser("run", help="compute what the plan says to run")
+    _common(p), _selection(p)
+    p.add_argument("--scheduler", default="threads",
+                   help="sync | threads | processes | a dask.distributed scheduler ADDRESS (default threads)")
+    p.add_argument("--workers", type=int, default=None, help="local worker count (default: one per core)")
+    p.add_argument("--keep-going", action="store_true", help="after a failure, finish every unit that can be")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("status", help="per stage: complete / missing / stale units")
+    _common(p)
+    p.add_argument("--dataset", action="append")
+    p.add_argument("-p", dest="params", action="append", default=[], metavar="STAGE.PARAM=VALUE")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("verify", help="re-read every store against its checksums; set corrupt ones aside")
+    _common(p)
+    p.set_defaults(func=cmd_verify)
+
+    p = sub.add_parser("gc", help="remove stores no current plan references")
+    _common(p)
+    p.add_argument("-p", dest="params", action="append", default=[], metavar="STAGE.PARAM=VALUE")
+    p.add_argument("--dry-run", action="store_true")
+    p.set_defaults(func=cmd_gc)
+
+    p = sub.add_parser("inspect", help="a store's key, arrays, shapes, dtypes and attributes")
+    _common(p)
+    p.add_argument("stage")
+    p.add_argument("--dataset")
+    p.add_argument("--shape")
+    p.add_argument("-p", dest="params", action="append", default=[], metavar="STAGE.PARAM=VALUE")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_inspect)
+
+    for name, help_text, add_args, func in extra:
+        p = sub.add_parser(name, help=help_text)
+        _common(p)
+        add_args(p)
+        p.set_defaults(func=func)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None, *, pipeline: Pipeline, shipped_manifest: Path, prog: str = "normals",
+         extra: Sequence[Command] = ()) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args = build_parser(prog, extra).parse_args(argv)
+        ws = Workspace(pipeline, [shipped_manifest, *args.manifest],
+                       args.cache if args.cache is not None else default_cache_dir())
+        return args.func(args, ws)
+    except SetupError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_SETUP
+    except StoreError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # output piped into `head` and closed early
+        return EXIT_OK

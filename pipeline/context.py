@@ -1,0 +1,48 @@
+"""What a stage's ``compute`` sees: its unit, dataset view, params, and read-only access to upstream stores."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pipeline.cache import GLOBAL_SHAPE, Cache
+from pipeline.datasets import DatasetView
+from pipeline.store import StoreReader
+
+
+@dataclass
+class Context:
+    """The handle a stage computes through; it hides where stores live and how they are keyed."""
+
+    dataset: DatasetView
+    shape: str | None
+    params: Any
+    _cache_root: Path
+    _deps: dict[str, dict[str, tuple[Any, str]]]
+
+    def load(self, alias: str, shape: str | None = None) -> StoreReader:
+        """The upstream store known as ``alias``; ``shape`` picks one when the dependency spans several shapes."""
+        by_shape = self._dep(alias)
+        if shape is None:
+            if len(by_shape) != 1:
+                raise KeyError(f"dependency {alias!r} spans {len(by_shape)} shapes; name one")
+            (unit, key), = by_shape.values()
+        else:
+            if shape not in by_shape:
+                raise KeyError(f"dependency {alias!r} has no shape {shape!r}")
+            unit, key = by_shape[shape]
+        return StoreReader(Cache(self._cache_root).store_path(unit.stage, key), key)
+
+    def load_all(self, alias: str) -> dict[str, StoreReader]:
+        """shape -> store of every shape the dependency ``alias`` spans."""
+        cache = Cache(self._cache_root)
+        return {shape if shape != GLOBAL_SHAPE else None: StoreReader(cache.store_path(unit.stage, key), key)
+                for shape, (unit, key) in self._dep(alias).items()}
+
+    def dep_shapes(self, alias: str) -> list[str]:
+        return list(self._dep(alias))
+
+    def _dep(self, alias: str) -> dict[str, tuple[Any, str]]:
+        if alias not in self._deps:
+            raise KeyError(f"no dependency {alias!r}; declared: {sorted(self._deps)}")
+        return self._deps[alias]

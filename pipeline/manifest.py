@@ -1,0 +1,124 @@
+"""Parses and validates data manifests: which datasets exist, of which source kind, with what settings.
+
+A manifest is YAML: ``{default: NAME, datasets: {NAME: {kind: KIND, ...}}}``. Each dataset entry is validated by
+the pydantic model its pipeline registers for ``kind``. Several files merge in order: a later file's dataset entry
+replaces an earlier one of the same name, and its ``default`` wins. Every error is one line ``file:line: problem``.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ValidationError
+
+from pipeline.errors import SetupError
+
+
+@dataclass(frozen=True)
+class ManifestEntry:
+    """One validated dataset entry and where it was written (for relative paths and error messages)."""
+
+    name: str
+    model: BaseModel
+    file: Path
+    line: int
+
+    @property
+    def where(self) -> str:
+        return f"{self.file.name}:{self.line}"
+
+    @property
+    def base_dir(self) -> Path:
+        return self.file.parent
+
+
+@dataclass(frozen=True)
+class Manifest:
+    default: str | None
+    datasets: Mapping[str, ManifestEntry]
+
+    def entry(self, name: str) -> ManifestEntry:
+        if name not in self.datasets:
+            import difflib
+
+            close = difflib.get_close_matches(name, list(self.datasets), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else f" (known: {', '.join(sorted(self.datasets))})"
+            raise SetupError(f"unknown dataset {name!r}{hint}")
+        return self.datasets[name]
+
+
+def _line(node: yaml.Node, loc: Sequence[Any]) -> int:
+    """1-based line of the YAML node at ``loc`` (a pydantic error location), or of its deepest existing parent."""
+    for part in loc:
+        if isinstance(node, yaml.MappingNode):
+            match = next((v for k, v in node.value if k.value == str(part)), None)
+        elif isinstance(node, yaml.SequenceNode) and isinstance(part, int) and part < len(node.value):
+            match = node.value[part]
+        else:
+            match = None
+        if match is None:
+            break
+        node = match
+    return node.start_mark.line + 1
+
+
+def _read(path: Path) -> tuple[Any, yaml.Node | None]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise SetupError(f"{path}: cannot read manifest ({exc.strerror or exc})") from None
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        line = f":{mark.line + 1}" if mark is not None else ""
+        raise SetupError(f"{path.name}{line}: invalid YAML ({getattr(exc, 'problem', None) or exc})") from None
+    return data, node
+
+
+def load_manifest(paths: Sequence[Path], kinds: Mapping[str, type[BaseModel]]) -> Manifest:
+    """Read, validate and merge manifest files in order."""
+    default: str | None = None
+    datasets: dict[str, ManifestEntry] = {}
+    for path in paths:
+        path = Path(path).resolve()
+        data, root = _read(path)
+        if data is None:
+            continue
+        if not isinstance(data, dict):
+            raise SetupError(f"{path.name}:1: a manifest must be a mapping with 'datasets' (and optionally 'default')")
+        unknown = sorted(set(data) - {"default", "datasets"})
+        if unknown:
+            raise SetupError(f"{path.name}:{_line(root, [unknown[0]])}: unknown top-level key {unknown[0]!r}"
+                             " (allowed: default, datasets)")
+        if "default" in data:
+            if not isinstance(data["default"], str):
+                raise SetupError(f"{path.name}:{_line(root, ['default'])}: 'default' must be a dataset name")
+            default = data["default"]
+        entries = data.get("datasets") or {}
+        if not isinstance(entries, dict):
+            raise SetupError(f"{path.name}:{_line(root, ['datasets'])}: 'datasets' must be a mapping of name -> entry")
+        for name, raw in entries.items():
+            loc = ["datasets", name]
+            line = _line(root, loc)
+            if not isinstance(raw, dict) or "kind" not in raw:
+                raise SetupError(f"{path.name}:{line}: dataset {name!r} needs a 'kind' ({', '.join(sorted(kinds))})")
+            kind = raw["kind"]
+            if kind not in kinds:
+                raise SetupError(f"{path.name}:{_line(root, loc + ['kind'])}: dataset {name!r} has unknown kind "
+                                 f"{kind!r} (known: {', '.join(sorted(kinds))})")
+            try:
+                model = kinds[kind].model_validate(raw)
+            except ValidationError as exc:
+                err = exc.errors()[0]
+                where = ".".join(str(p) for p in err["loc"])
+                raise SetupError(f"{path.name}:{_line(root, loc + list(err['loc']))}: dataset {name!r}: "
+                                 f"{where}: {err['msg']}") from None
+            datasets[name] = ManifestEntry(name, model, path, line)
+    if default is not None and default not in datasets:
+        raise SetupError(f"manifest default {default!r} is not a dataset (known: {', '.join(sorted(datasets))})")
+    return Manifest(default, datasets)

@@ -1,0 +1,191 @@
+"""Executes a plan through dask: ``sync``, ``threads``, ``processes`` or a dask.distributed scheduler address.
+
+Each unit that must run is one task. A task takes the unit's lock, reuses a store another run completed meanwhile,
+or computes, publishes atomically and records the unit's provenance. Without ``keep_going`` the first failure stops
+the run; with it, a failure only skips the units downstream of it.
+"""
+from __future__ import annotations
+
+import time
+import traceback
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipeline.cache import Cache
+from pipeline.context import Context
+from pipeline.datasets import DatasetView
+from pipeline.errors import InputError, SetupError, StoreError
+from pipeline.graph import PlanItem
+from pipeline.stage import Pipeline
+from pipeline.store import publish
+
+STATUSES = ("computed", "reused", "failed", "skipped", "not run")
+
+
+@dataclass
+class UnitResult:
+    unit: Any
+    key: str
+    status: str
+    seconds: float = 0.0
+    error: str | None = None
+    traceback: str | None = None
+
+
+class UnitFailed(Exception):
+    """Raised by a task when a unit fails and the run is not ``--keep-going``; carries the UnitResult."""
+
+    def __init__(self, result: UnitResult):
+        super().__init__(result)
+        self.result = result
+
+
+@dataclass
+class UnitTask:
+    """Everything a worker needs to execute one unit (picklable)."""
+
+    item: PlanItem
+    view: DatasetView
+    pipeline: Pipeline
+    cache_root: Path
+    keep_going: bool
+
+
+@dataclass
+class RunReport:
+    results: list[UnitResult] = field(default_factory=list)
+
+    @property
+    def failures(self) -> list[UnitResult]:
+        return [r for r in self.results if r.status == "failed"]
+
+    @property
+    def ok(self) -> bool:
+        return all(r.status in ("computed", "reused") for r in self.results)
+
+    def counts_by_stage(self) -> dict[str, Counter]:
+        out: dict[str, Counter] = {}
+        for r in self.results:
+            out.setdefault(r.unit.stage, Counter())[r.status] += 1
+        return out
+
+
+def execute_unit(task: UnitTask, dep_results: list[UnitResult]) -> UnitResult:
+    """Run one unit: under its lock, reuse a complete store or compute and publish one."""
+    item, start = task.item, time.perf_counter()
+    blocked = [r for r in dep_results if r.status not in ("computed", "reused")]
+    if blocked:
+        return UnitResult(item.unit, item.key, "skipped", error=f"upstream {blocked[0].unit} {blocked[0].status}")
+    stage = task.pipeline.stage(item.unit.stage)
+    cache = Cache(task.cache_root)
+    error = tb = None
+    status = "failed"
+    try:
+        with cache.lock(item.key):
+            if not item.forced and cache.is_complete(stage.name, item.key):
+                status = "reused"
+            else:
+                ctx = Context(task.view, item.unit.shape, item.params, cache.root, item.deps)
+                result = stage.compute(ctx, item.params)
+                publish(cache.store_path(stage.name, item.key), item.key, stage.name, stage.outputs,
+                        result.arrays, result.attrs, replace=item.forced)
+                status = "computed"
+            cache.write_unit_record(item.unit.dataset, stage.name, item.unit.shape,
+                                    {"key": item.key, "provenance": item.provenance})
+    except (InputError, StoreError) as exc:
+        error = str(exc)
+    except Exception as exc:  # an unexpected failure of one unit must not hide the others' results
+        error = f"unexpected {type(exc).__name__}: {exc}"
+        tb = traceback.format_exc()
+    outcome = UnitResult(item.unit, item.key, status if error is None else "failed",
+                         time.perf_counter() - start, error, tb)
+    if error is not None and not task.keep_going:
+        raise UnitFailed(outcome)
+    return outcome
+
+
+def _task_name(item: PlanItem) -> str:
+    """The dask key of a unit's task (``UnitFailed`` handling rebuilds it from a result the same way)."""
+    return f"unit-{item.key}-{item.unit}"
+
+
+def build_graph(plan: list[PlanItem], views: dict[str, DatasetView], pipeline: Pipeline, cache: Cache,
+                keep_going: bool) -> tuple[dict, list[str]]:
+    """A dask graph with one task per unit to run; its arguments are the results of the upstream tasks."""
+    to_run = {item.unit: item for item in plan if item.action == "run"}
+    graph: dict[str, Any] = {}
+    for item in to_run.values():
+        dep_names = sorted({_task_name(to_run[u]) for by_shape in item.deps.values() for u, _ in by_shape.values()
+                            if u in to_run})
+        task = UnitTask(item, views[item.unit.dataset], pipeline, cache.root, keep_going)
+        graph[_task_name(item)] = (execute_unit, task, dep_names)
+    return graph, [_task_name(item) for item in to_run.values()]
+
+
+def run_plan(plan: list[PlanItem], views: dict[str, DatasetView], pipeline: Pipeline, cache: Cache,
+             scheduler: str = "threads", workers: int | None = None, keep_going: bool = False,
+             on_done=None) -> RunReport:
+    """Execute ``plan``; ``on_done(result)`` is called in this process as each unit finishes (progress bars)."""
+    report = RunReport()
+    for item in plan:
+        if item.action == "reuse":
+            cache.write_unit_record(item.unit.dataset, item.unit.stage, item.unit.shape,
+                                    {"key": item.key, "provenance": item.provenance})
+            report.results.append(UnitResult(item.unit, item.key, "reused"))
+    graph, names = build_graph(plan, views, pipeline, cache, keep_going)
+    done: dict[str, UnitResult] = {}
+
+    def finished(name: str, result: UnitResult) -> None:
+        done[name] = result
+        if on_done is not None:
+            on_done(result)
+
+    if names:
+        try:
+            if scheduler in ("sync", "threads", "processes"):
+                _run_local(graph, names, scheduler, workers, finished)
+            else:
+                _run_distributed(graph, names, scheduler, finished)
+        except UnitFailed as exc:
+            finished(f"unit-{exc.result.key}-{exc.result.unit}", exc.result)
+    by_name = {_task_name(item): item for item in plan if item.action == "run"}
+    for name, item in by_name.items():
+        report.results.append(done.get(name) or UnitResult(item.unit, item.key, "not run",
+                                                           error="stopped after the first failure"))
+    return report
+
+
+def _run_local(graph: dict, names: list[str], scheduler: str, workers: int | None, finished) -> None:
+    import dask
+    import dask.multiprocessing
+    import dask.threaded
+    from dask.callbacks import Callback
+
+    def posttask(key, result, dsk, state, worker_id):
+        if key in graph:
+            finished(key, result)
+
+    get = {"sync": dask.get, "threads": dask.threaded.get, "processes": dask.multiprocessing.get}[scheduler]
+    kwargs = {} if scheduler == "sync" else {"num_workers": workers}
+    with Callback(posttask=posttask):
+        get(graph, names, **kwargs)
+
+
+def _run_distributed(graph: dict, names: list[str], address: str, finished) -> None:
+    from distributed import Client, as_completed
+
+    try:
+        client = Client(address, timeout="10s", set_as_default=False)
+    except OSError as exc:
+        raise SetupError(f"--scheduler {address}: cannot connect to a dask scheduler ({exc})") from None
+    with client:
+        futures = client.get(graph, names, sync=False)
+        name_of = {f.key: n for f, n in zip(futures, names)}
+        try:
+            for future in as_completed(futures):
+                finished(name_of[future.key], future.result())
+        except UnitFailed:
+            client.cancel(futures)
+            raise

@@ -1,0 +1,1 @@
+"""The domain: normal-estimation stages bound to the engine in :mod:`pipeline`."""

@@ -1,0 +1,18 @@
+"""The ``normals`` application: this domain's stages and dataset kinds bound to the engine's CLI and API."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from pipeline.stage import Pipeline
+from stages import source
+from stages.datasets import KINDS, resolve_dataset
+
+SHIPPED_MANIFEST = Path(__file__).resolve().parents[1] / "data_manifest.yaml"
+
+PIPELINE = Pipeline(stages=(source.STAGE,), resolve_dataset=resolve_dataset, dataset_kinds=KINDS)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from pipeline.cli import main as engine_main
+
+    return engine_main(argv, pipeline=PIPELINE, shipped_manifest=SHIPPED_MANIFEST, prog="normals")

@@ -1,0 +1,1 @@
+"""PCPNet-protocol point-cloud generation from meshes and procedural shapes."""
