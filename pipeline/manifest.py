@@ -51,18 +51,21 @@ class Manifest:
 
 
 def _line(node: yaml.Node, loc: Sequence[Any]) -> int:
-    """1-based line of the YAML node at ``loc`` (a pydantic error location), or of its deepest existing parent."""
+    """1-based line of the YAML entry at ``loc`` (a pydantic error location): the line of its key in a mapping,
+    or of its deepest existing parent."""
+    mark = node.start_mark
     for part in loc:
         if isinstance(node, yaml.MappingNode):
-            match = next((v for k, v in node.value if k.value == str(part)), None)
+            pair = next(((k, v) for k, v in node.value if k.value == str(part)), None)
+            if pair is None:
+                break
+            mark, node = pair[0].start_mark, pair[1]
         elif isinstance(node, yaml.SequenceNode) and isinstance(part, int) and part < len(node.value):
-            match = node.value[part]
+            node = node.value[part]
+            mark = node.start_mark
         else:
-            match = None
-        if match is None:
             break
-        node = match
-    return node.start_mark.line + 1
+    return mark.line + 1
 
 
 def _read(path: Path) -> tuple[Any, yaml.Node | None]:

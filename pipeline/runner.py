@@ -180,7 +180,7 @@ def _run_distributed(graph: dict, names: list[str], address: str, finished) -> N
         client = Client(address, timeout="10s", set_as_default=False)
     except OSError as exc:
         raise SetupError(f"--scheduler {address}: cannot connect to a dask scheduler ({exc})") from None
-    with client:
+    with client, client.as_current():
         futures = client.get(graph, names, sync=False)
         name_of = {f.key: n for f, n in zip(futures, names)}
         try:
