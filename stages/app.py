@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from pipeline.api import Workspace
 from pipeline.stage import Pipeline
 from stages import source
 from stages.datasets import KINDS, resolve_dataset
@@ -12,7 +13,18 @@ SHIPPED_MANIFEST = Path(__file__).resolve().parents[1] / "data_manifest.yaml"
 PIPELINE = Pipeline(stages=(source.STAGE,), resolve_dataset=resolve_dataset, dataset_kinds=KINDS)
 
 
+def workspace(cache: Path | str | None = None, manifests: list[Path | str] = ()) -> Workspace:
+    """The notebook entry: this pipeline, the shipped manifest plus ``manifests``, and a cache folder."""
+    return Workspace(PIPELINE, [SHIPPED_MANIFEST, *map(Path, manifests)], cache)
+
+
 def main(argv: list[str] | None = None) -> int:
     from pipeline.cli import main as engine_main
 
     return engine_main(argv, pipeline=PIPELINE, shipped_manifest=SHIPPED_MANIFEST, prog="normals")
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())
