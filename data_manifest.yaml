@@ -1,3 +1,5 @@
+default: synth-mini
+
 # Datasets the `normals` pipeline knows. Add your own in another file and pass it with --manifest FILE
 # (merged over this one: an entry of the same name replaces this file's).
 #
@@ -22,3 +24,21 @@ datasets:
       armadillo100k.xyz: 48cbcc442538bcd037471c3cf97dd25bfbbd6d02051986997cf1790daca858ea
       armadillo100k.normals: 84e6349df3c3c736dada8939066bc3809e0e332826403f9778edce6765b0bdd1
       armadillo100k.pidx: 93822252eaa15678bec0db8ea79a8c8e645656bab32459fed5a61270d3bf3c55
+
+  # The PCPNet protocol on the project's procedural shapes: 100k points; train = 9 shapes x {clean, 3 noise levels};
+  # test = the six table columns with PCPNet's list structure (16 shapes + 3 analytic; density variants for meshes).
+  synth:
+    kind: generated
+    description: PCPNet-protocol benchmark of the procedural shape library
+    points: 100000
+    seed: 0
+
+  # The same structure at 20k points with fewer shapes: the quick default job and what tests use.
+  synth-mini:
+    kind: generated
+    description: small PCPNet-protocol benchmark for the quick main job
+    points: 20000
+    seed: 0
+    train: [machined_part, blob, cross_boxes, torus]
+    test: [ball, d20, star_prism_sharp, pipe_bent, superquadric_boxy]
+    analytic: [sphere_analytic]

@@ -49,17 +49,34 @@ class PcpnetDir(_Entry):
     hint: str = ""
 
 
-class MeshDir(_Entry):
-    """A folder of the user's meshes (OBJ, OFF, PLY, STL) turned into a PCPNet-protocol benchmark."""
+NOISE_COLUMNS = {"None": 0.0, "0.12%": 0.01, "0.6%": 0.05, "1.2%": 0.1}
+DENSITY_COLUMNS = {"Striped": "_ddist_minmax_layers", "Gradient": "_ddist_minmax"}
+
+
+class _GeneratedBase(_Entry):
+    points: int = Field(100_000, ge=100, description="points per cloud (N)")
+    pidx: int = Field(5000, ge=1, description="evaluation points per cloud (P)")
+    seed: int = Field(0, ge=0)
+    train_noise: list[float] = Field(default_factory=lambda: [0.0, 0.01, 0.05, 0.1])
+
+
+class MeshDir(_GeneratedBase):
+    """A folder of the user's meshes (OBJ, OFF, PLY, STL) turned into a PCPNet-protocol benchmark: every mesh is a
+    test shape in all six columns, except those named in ``train``, which get the training noise levels."""
 
     kind: Literal["mesh_dir"]
     root: str
+    train: list[str] = Field(default_factory=list)
 
 
-class Generated(_Entry):
-    """A benchmark made by the generator from its procedural shape library."""
+class Generated(_GeneratedBase):
+    """A benchmark made by the generator from its procedural shape library (``stages/synth/shapes.py``) and the
+    analytic shapes. ``train``/``test`` name library shapes (default: every shape of that role)."""
 
     kind: Literal["generated"]
+    train: list[str] | None = None
+    test: list[str] | None = None
+    analytic: list[str] | None = None
 
 
 KINDS: dict[str, type[BaseModel]] = {"pcpnet_dir": PcpnetDir, "mesh_dir": MeshDir, "generated": Generated}
@@ -108,9 +125,74 @@ def resolve_pcpnet_dir(entry: ManifestEntry) -> DatasetView:
     return DatasetView(entry.name, shapes, {g: tuple(m) for g, m in groups.items()}, meta, entry)
 
 
+MESH_SUFFIXES = (".obj", ".off", ".ply", ".stl")
+
+
+def _generated_view(entry: ManifestEntry, model: _GeneratedBase, train: list[str], test_meshes: list[str],
+                    analytic: list[str], sources: dict[str, str]) -> DatasetView:
+    """Shapes and groups of a generated benchmark: training shapes at the training noise levels; test shapes in the
+    six PCPNet columns (density variants for meshes only)."""
+    tag = f"{model.points // 1000}k" if model.points % 1000 == 0 else str(model.points)
+    groups: dict[str, list[str]] = {"train": []}
+    origin: dict[str, str] = {}
+
+    def add(group: str, base: str, suffix: str) -> None:
+        name = f"{base}{tag}{suffix}"
+        groups.setdefault(group, []).append(name)
+        origin[name] = base
+
+    for base in train:
+        for noise in model.train_noise:
+            add("train", base, f"_noise_white_{noise:.2e}" if noise else "")
+    for column, noise in NOISE_COLUMNS.items():
+        for base in test_meshes + analytic:
+            add(f"test/{column}", base, f"_noise_white_{noise:.2e}" if noise else "")
+    for column, suffix in DENSITY_COLUMNS.items():
+        for base in test_meshes:
+            add(f"test/{column}", base, suffix)
+    shapes = tuple(dict.fromkeys(name for members in groups.values() for name in members))
+    meta = {name: {"kind": entry.model.kind, "source": sources[origin[name]], "points": model.points,  # type: ignore[attr-defined]
+                   "pidx": model.pidx, "seed": model.seed} for name in shapes}
+    return DatasetView(entry.name, shapes, {g: tuple(m) for g, m in groups.items()}, meta, entry)
+
+
+def resolve_generated(entry: ManifestEntry) -> DatasetView:
+    from stages.synth.analytic import ANALYTIC_SHAPES
+    from stages.synth.shapes import SHAPES, shape_names
+
+    model: Generated = entry.model  # type: ignore[assignment]
+    train = model.train if model.train is not None else shape_names("train")
+    test = model.test if model.test is not None else shape_names("test")
+    analytic = model.analytic if model.analytic is not None else sorted(ANALYTIC_SHAPES)
+    for name in train + test:
+        if name not in SHAPES:
+            raise SetupError(f"{entry.where}: dataset {entry.name!r}: no library shape {name!r}"
+                             f" (known: {', '.join(sorted(SHAPES))})")
+    for name in analytic:
+        if name not in ANALYTIC_SHAPES:
+            raise SetupError(f"{entry.where}: dataset {entry.name!r}: no analytic shape {name!r}"
+                             f" (known: {', '.join(sorted(ANALYTIC_SHAPES))})")
+    sources = {name: f"library:{name}" for name in train + test} | {name: f"analytic:{name}" for name in analytic}
+    return _generated_view(entry, model, train, test, analytic, sources)
+
+
+def resolve_mesh_dir(entry: ManifestEntry) -> DatasetView:
+    model: MeshDir = entry.model  # type: ignore[assignment]
+    root = expand_root(entry, model.root)
+    if not root.is_dir():
+        raise SetupError(f"{entry.where}: dataset {entry.name!r}: root {root} is not a folder")
+    meshes = {p.stem: p for p in sorted(root.iterdir()) if p.suffix.lower() in MESH_SUFFIXES}
+    if not meshes:
+        raise SetupError(f"{entry.where}: dataset {entry.name!r}: {root} has no mesh files ({', '.join(MESH_SUFFIXES)})")
+    unknown = [name for name in model.train if name not in meshes]
+    if unknown:
+        raise SetupError(f"{entry.where}: dataset {entry.name!r}: train names {unknown[0]!r}, which {root} lacks")
+    test = [name for name in meshes if name not in model.train]
+    return _generated_view(entry, model, list(model.train), test, [],
+                           {name: f"file:{path}" for name, path in meshes.items()})
+
+
 def resolve_dataset(entry: ManifestEntry, name: str) -> DatasetView:
     """The DatasetView of a manifest entry; errors are one line naming the manifest file and line."""
-    kind = entry.model.kind  # type: ignore[attr-defined]
-    if kind == "pcpnet_dir":
-        return resolve_pcpnet_dir(entry)
-    raise SetupError(f"{entry.where}: dataset {name!r}: kind {kind!r} needs the generator, which is not built yet")
+    resolvers = {"pcpnet_dir": resolve_pcpnet_dir, "generated": resolve_generated, "mesh_dir": resolve_mesh_dir}
+    return resolvers[entry.model.kind](entry)  # type: ignore[attr-defined]

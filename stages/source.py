@@ -1,4 +1,7 @@
-"""Stage ``source``: a shape's PCPNet-format files -> points (N,3) f32, normals (N,3) f32 unit, pidx (P,) i32.
+"""Stage ``source``: a shape's cloud -> points (N,3) f32, normals (N,3) f32 unit, pidx (P,) i32.
+
+The cloud comes from PCPNet-format files (``pcpnet_dir``) or from the PCPNet-protocol generator (``generated``: a
+library or analytic shape; ``mesh_dir``: a user's mesh file), by the dataset's kind.
 
 Attributes: bbox_min/bbox_max (3,), diag (bbox diagonal), n_points, base (shape name without suffixes), noise
 (white-noise level from the name, 0 for clean), density (uniform / gradient / striped), clean_twin.
@@ -35,8 +38,24 @@ OUTPUTS = (
 
 
 def _files(view: DatasetView, shape: str | None, params: SourceParams) -> list[Path]:
-    root = Path(view.meta[shape]["root"])
-    return [root / f"{shape}{suffix}" for suffix in SUFFIXES if (root / f"{shape}{suffix}").is_file()]
+    meta = view.meta[shape]
+    if meta["kind"] == "pcpnet_dir":
+        root = Path(meta["root"])
+        return [root / f"{shape}{suffix}" for suffix in SUFFIXES if (root / f"{shape}{suffix}").is_file()]
+    origin, _, where = meta["source"].partition(":")
+    return [Path(where)] if origin == "file" and Path(where).is_file() else []
+
+
+def _generator_settings(view: DatasetView, shape: str | None, params: SourceParams) -> dict | None:
+    """What decides a generated cloud besides its name: origin, N, P, seed and the generator's code version."""
+    from stages.synth import GENERATOR_VERSION
+
+    meta = view.meta[shape]
+    if meta["kind"] == "pcpnet_dir":
+        return None
+    origin, _, where = meta["source"].partition(":")
+    return {"origin": origin if origin == "file" else meta["source"], "points": meta["points"], "pidx": meta["pidx"],
+            "seed": meta["seed"], "generator": GENERATOR_VERSION}
 
 
 def _read(path: Path, meta: dict) -> bytes:
@@ -61,20 +80,39 @@ def shape_attrs(name: str, points: np.ndarray) -> dict:
             "density": parsed.density, "clean_twin": parsed.clean_twin}
 
 
-def compute(ctx: Context, params: SourceParams) -> Result:
-    meta = ctx.dataset.meta[ctx.shape]
+def _generate(shape: str, meta: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    from stages.synth.generate import generate_cloud, load_mesh
+
+    origin, _, where = meta["source"].partition(":")
+    if origin == "file":
+        try:
+            source = load_mesh(where)
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
+    else:
+        source = where
+    cloud = generate_cloud(source, shape, n=meta["points"], seed=meta["seed"], pidx_count=meta["pidx"])
+    return cloud["points"], cloud["normals"], cloud["pidx"]
+
+
+def _read_pcpnet(shape: str, meta: dict, params: SourceParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     root = Path(meta["root"])
-    xyz_path, normals_path, pidx_path = (root / f"{ctx.shape}{s}" for s in SUFFIXES)
+    xyz_path, normals_path, pidx_path = (root / f"{shape}{s}" for s in SUFFIXES)
     points = parse_float_table(xyz_path, _read(xyz_path, meta))
     normals = parse_float_table(normals_path, _read(normals_path, meta))
     if normals.shape[0] != points.shape[0]:
         raise InputError(f"{normals_path}: {normals.shape[0]} normals for {points.shape[0]} points in {xyz_path.name}")
     normals = check_unit_normals(normals_path, normals, params.normal_tolerance)
     pidx = parse_pidx(pidx_path, _read(pidx_path, meta), points.shape[0])
-    points32 = points.astype(np.float32)
-    return Result({"points": points32, "normals": normals.astype(np.float32), "pidx": pidx},
-                  shape_attrs(ctx.shape, points32))
+    return points.astype(np.float32), normals.astype(np.float32), pidx
 
 
-STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=SourceParams, input_files=_files,
-              description="PCPNet-format files -> points, normals, pidx")
+def compute(ctx: Context, params: SourceParams) -> Result:
+    meta = ctx.dataset.meta[ctx.shape]
+    read = _read_pcpnet if meta["kind"] == "pcpnet_dir" else lambda s, m, p: _generate(s, m)
+    points, normals, pidx = read(ctx.shape, meta, params)
+    return Result({"points": points, "normals": normals, "pidx": pidx}, shape_attrs(ctx.shape, points))
+
+
+STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=SourceParams, input_files=_files, key_extra=_generator_settings,
+              description="PCPNet-format files or the generator -> points, normals, pidx")
