@@ -7,6 +7,7 @@ from pipeline.api import Workspace
 from pipeline.stage import Pipeline
 from stages import source
 from stages.datasets import KINDS, resolve_dataset
+from stages.export import COMMANDS
 
 SHIPPED_MANIFEST = Path(__file__).resolve().parents[1] / "data_manifest.yaml"
 
@@ -21,7 +22,7 @@ def workspace(cache: Path | str | None = None, manifests: list[Path | str] = ())
 def main(argv: list[str] | None = None) -> int:
     from pipeline.cli import main as engine_main
 
-    return engine_main(argv, pipeline=PIPELINE, shipped_manifest=SHIPPED_MANIFEST, prog="normals")
+    return engine_main(argv, pipeline=PIPELINE, shipped_manifest=SHIPPED_MANIFEST, prog="normals", extra=COMMANDS)
 
 
 if __name__ == "__main__":

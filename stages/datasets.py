@@ -152,7 +152,7 @@ def _generated_view(entry: ManifestEntry, model: _GeneratedBase, train: list[str
             add(f"test/{column}", base, suffix)
     shapes = tuple(dict.fromkeys(name for members in groups.values() for name in members))
     meta = {name: {"kind": entry.model.kind, "source": sources[origin[name]], "points": model.points,  # type: ignore[attr-defined]
-                   "pidx": model.pidx, "seed": model.seed} for name in shapes}
+                   "pidx": min(model.pidx, model.points), "seed": model.seed} for name in shapes}
     return DatasetView(entry.name, shapes, {g: tuple(m) for g, m in groups.items()}, meta, entry)
 
 

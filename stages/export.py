@@ -1,0 +1,92 @@
+"""``normals export`` and ``normals add-meshes``: clouds out as PCPNet files, a user's meshes in as a benchmark.
+
+export writes, per shape, ``X.xyz`` and ``X.normals`` (``%.6f``, as PCPNet's files) and ``X.pidx`` (one index per
+line), plus list files named as PCPNet names them (``trainingset.txt``, ``testset_no_noise.txt``, ...).
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from pipeline.api import Workspace
+from pipeline.errors import SetupError
+from stages.datasets import PCPNET_TEST_LISTS
+
+LIST_NAMES = {"train": "trainingset.txt", **{f"test/{c}": name for c, name in PCPNET_TEST_LISTS.items()}}
+
+
+def write_pcpnet_files(out: Path, name: str, points: np.ndarray, normals: np.ndarray, pidx: np.ndarray) -> None:
+    """Write one cloud in PCPNet's text format: points (N,3), normals (N,3), pidx (P,)."""
+    np.savetxt(out / f"{name}.xyz", points, fmt="%.6f")
+    np.savetxt(out / f"{name}.normals", normals, fmt="%.6f")
+    np.savetxt(out / f"{name}.pidx", pidx, fmt="%d")
+
+
+def export(ws: Workspace, dataset: str, out: Path, shapes: list[str] | None = None) -> list[str]:
+    """Compute (or reuse) the source stores of ``dataset`` and write them to ``out`` as PCPNet files."""
+    view = ws.view(dataset)
+    wanted = shapes or list(view.shapes)
+    unknown = [s for s in wanted if s not in view.shapes]
+    if unknown:
+        raise SetupError(f"dataset {dataset!r} has no shape {unknown[0]!r}")
+    report = ws.run(datasets=[dataset], only=["source"], scheduler="threads", keep_going=True)
+    failed = {str(r.unit): r.error for r in report.failures}
+    if failed:
+        raise SetupError(f"cannot export: {len(failed)} source units failed, e.g. {next(iter(failed.items()))}")
+    out.mkdir(parents=True, exist_ok=True)
+    for shape in wanted:
+        store = ws.open("source", dataset, shape)
+        write_pcpnet_files(out, shape, store["points"], store["normals"], store["pidx"])
+    for group, members in view.groups.items():
+        chosen = [m for m in members if m in wanted]
+        if chosen and group in LIST_NAMES:
+            (out / LIST_NAMES[group]).write_text("".join(f"{m}\n" for m in chosen))
+    return wanted
+
+
+def _export_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dataset", required=True)
+    parser.add_argument("--shape", action="append", help="only these shapes (repeatable)")
+    parser.add_argument("--out", type=Path, required=True, help="folder to write the PCPNet files into")
+
+
+def cmd_export(args: argparse.Namespace, ws: Workspace) -> int:
+    written = export(ws, args.dataset, args.out, args.shape)
+    print(f"wrote {len(written)} shapes of {args.dataset!r} to {args.out} (.xyz .normals .pidx and list files)")
+    return 0
+
+
+def _add_meshes_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("dir", type=Path, help="folder of meshes (OBJ, OFF, PLY, STL)")
+    parser.add_argument("--name", required=True, help="name of the new dataset")
+    parser.add_argument("--to", type=Path, default=Path("normals_datasets.yaml"),
+                        help="manifest file to add the dataset to (default ./normals_datasets.yaml)")
+    parser.add_argument("--points", type=int, default=100_000)
+    parser.add_argument("--train", action="append", default=[], help="mesh names to use for training (repeatable)")
+
+
+def cmd_add_meshes(args: argparse.Namespace, ws: Workspace) -> int:
+    if not args.dir.is_dir():
+        raise SetupError(f"{args.dir}: not a folder")
+    manifest = yaml.safe_load(args.to.read_text()) if args.to.is_file() else {}
+    manifest = manifest or {}
+    manifest.setdefault("datasets", {})[args.name] = {"kind": "mesh_dir", "root": str(args.dir.resolve()),
+                                                      "points": args.points, "train": args.train}
+    args.to.write_text(yaml.safe_dump(manifest, sort_keys=False))
+    ws = Workspace(ws.pipeline, [*ws.manifest_paths, args.to], ws.cache.root)
+    view = ws.view(args.name)
+    report = ws.run(datasets=[args.name], only=["source"], keep_going=True)
+    for r in report.failures:
+        print(f"  failed {r.unit}: {r.error}")
+    print(f"dataset {args.name!r} ({len(view.shapes)} clouds) added to {args.to}; "
+          f"use: normals run --manifest {args.to} --dataset {args.name}")
+    return 0 if report.ok else 1
+
+
+COMMANDS = (
+    ("export", "write a dataset's clouds as PCPNet-format files", _export_args, cmd_export),
+    ("add-meshes", "make a PCPNet-protocol benchmark from a folder of meshes", _add_meshes_args, cmd_add_meshes),
+)
