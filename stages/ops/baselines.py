@@ -1,0 +1,178 @@
+"""Classical normal estimators: PCA plane fit and n-jet fit over cached kNN neighbourhoods (method.md §6).
+
+Both take the cloud and a kNN index and return one unit normal per query:
+
+    pca_normals(points (N,3) f32|f64, idx (Q,K) i32, k)            -> (Q,3) f32
+    jet_normals(points (N,3) f32|f64, idx (Q,K) i32, k, degree=2)  -> (Q,3) f32
+
+idx[q, j] = i means point i is the j-th nearest neighbour of query q (j=0 the query itself); rows are sorted by
+distance and hold no padding. Only the first k columns are read, so one kNN at the largest k serves every smaller k.
+
+The normals are unoriented. Their sign is fixed by one rule, the component of largest magnitude is positive, so the
+result does not depend on the sign LAPACK happens to return. Arithmetic is float64 throughout; queries are processed in
+row blocks so temporaries stay near ``_BLOCK_FLOATS`` floats whatever Q and k are.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["pca_normals", "jet_normals", "jet_coefficient_count"]
+
+# About 16 MiB of float64 per (rows, k, width) temporary: large enough that per-block overhead is negligible, small
+# enough that k = 450 over 100k queries never holds the whole gathered neighbourhood tensor.
+_BLOCK_FLOATS = 1 << 21
+_MAX_JET_DEGREE = 4
+
+
+def jet_coefficient_count(degree: int) -> int:
+    """Number of monomials x^a y^b with a + b <= degree: the unknowns of a degree-``degree`` jet fit."""
+    return (degree + 1) * (degree + 2) // 2
+
+
+def pca_normals(points: np.ndarray, idx: np.ndarray, k: int, *, block_rows: int | None = None) -> np.ndarray:
+    """Plane-fit normals: the eigenvector of the smallest eigenvalue of each neighbourhood's covariance.
+
+    Args:
+        points: (N, 3) float32 or float64, finite; the cloud.
+        idx: (Q, K) int32 kNN index into ``points``; idx[q, j] = i means point i is the j-th nearest neighbour of
+            query q (j=0 the query itself), sorted by distance, entries in [0, N).
+        k: neighbourhood size, 3 <= k <= K; the first k columns of ``idx`` are used.
+        block_rows: queries per block; default sized so one (rows, k, 3) float64 block is about 2**21 floats.
+
+    Returns:
+        (Q, 3) float32 unit normals, unoriented, largest-magnitude component positive.
+
+    The covariance is taken about the neighbourhood centroid (as CGAL's and Open3D's PCA estimators do). A degenerate
+    neighbourhood (all points equal or collinear) has no unique normal; the result is then some unit vector orthogonal
+    to the spread, as LAPACK returns it.
+    """
+    points, idx, k, block_rows = _validate(points, idx, k, block_rows, min_k=3, width=3)
+    out = np.empty((idx.shape[0], 3), dtype=np.float32)
+    for start in range(0, idx.shape[0], block_rows):
+        rows = slice(start, start + block_rows)
+        frames = _pca_frames(_offsets(points, idx[rows, :k]))
+        out[rows] = _canonical_sign(frames[:, :, 0])
+    return out
+
+
+def jet_normals(
+    points: np.ndarray, idx: np.ndarray, k: int, degree: int = 2, *, block_rows: int | None = None
+) -> np.ndarray:
+    """n-jet normals (Cazals & Pouget; the method of CGAL's ``jet_estimate_normals``).
+
+    Per query: the PCA frame of the k neighbours (height axis = smallest-eigenvalue direction); origin moved to the
+    query, idx[q, 0] (CGAL also takes the first point of the range as origin); a least-squares fit of the height
+    polynomial h(u, v) = sum_{a+b<=degree} beta_ab u^a v^b; the normal is (-h_u, -h_v, 1) at (0, 0) = (-beta_10,
+    -beta_01, 1) in that frame, rotated back to world coordinates.
+
+    The fit is exact whenever the neighbourhood lies on the graph of a polynomial of degree <= ``degree`` over the PCA
+    plane (e.g. a quadric z = f(x, y) sampled symmetrically about its vertex, whatever the query's position on it).
+
+    Args:
+        points: (N, 3) float32 or float64, finite; the cloud.
+        idx: (Q, K) int32 kNN index into ``points``; idx[q, j] = i means point i is the j-th nearest neighbour of
+            query q (j=0 the query itself), sorted by distance, entries in [0, N).
+        k: neighbourhood size, jet_coefficient_count(degree) <= k <= K (6 for degree 2).
+        degree: 1..4, default 2 (CGAL's default).
+        block_rows: queries per block; default sized so one (rows, k, #coefficients) float64 block is about 2**21
+            floats.
+
+    Returns:
+        (Q, 3) float32 unit normals, unoriented, largest-magnitude component positive.
+
+    Conditioning: local coordinates are divided by the neighbourhood radius (largest distance from the query), so
+    they lie in [-1, 1] and the monomials up to degree 4 stay O(1). The scaling is the same on all three axes, so the
+    gradient, and hence the normal, is unchanged by it. The system is solved by batched normal equations with a ridge
+    of 1e-12 times the mean diagonal: negligible for a well-posed fit, and it keeps a degenerate neighbourhood
+    (repeated or collinear points) solvable instead of failing the whole block.
+    """
+    if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or not 1 <= degree <= _MAX_JET_DEGREE:
+        raise ValueError(f"degree must be an int in [1, {_MAX_JET_DEGREE}]; got {degree!r}")
+    n_coef = jet_coefficient_count(int(degree))
+    points, idx, k, block_rows = _validate(points, idx, k, block_rows, min_k=n_coef, width=n_coef)
+    out = np.empty((idx.shape[0], 3), dtype=np.float32)
+    for start in range(0, idx.shape[0], block_rows):
+        rows = slice(start, start + block_rows)
+        out[rows] = _canonical_sign(_jet_block(_offsets(points, idx[rows, :k]), int(degree)))
+    return out
+
+
+def _jet_block(offsets: np.ndarray, degree: int) -> np.ndarray:
+    """(B, k, 3) float64 offsets from the query -> (B, 3) float64 unit jet normals."""
+    frames = _pca_frames(offsets)  # columns: height axis, then the two in-plane axes
+    # (B, 3, k) rows height, u, v: coordinates about the query in the PCA frame, each row contiguous for the products.
+    local = frames.transpose(0, 2, 1) @ offsets.transpose(0, 2, 1)
+    radius = np.sqrt((local**2).sum(axis=1).max(axis=1))
+    radius[radius == 0] = 1.0  # all points equal: nothing to scale, and no division by zero
+    local /= radius[:, None, None]
+    height, u, v = local[:, 0], local[:, 1], local[:, 2]
+    # Ordered by total degree, so exponents[1] == (1, 0) and exponents[2] == (0, 1): the gradient coefficients.
+    exponents = [(a, total - a) for total in range(degree + 1) for a in range(total, -1, -1)]
+    column = {e: i for i, e in enumerate(exponents)}
+    design = np.empty((offsets.shape[0], len(exponents), offsets.shape[1]))  # (B, m, k)
+    design[:, 0] = 1.0
+    # Each monomial is a lower one times u (or v), which is much cheaper than a float power.
+    for i, (a, b) in enumerate(exponents[1:], start=1):
+        design[:, i] = design[:, column[(a - 1, b)]] * u if a else design[:, column[(a, b - 1)]] * v
+    gram = design @ design.transpose(0, 2, 1)
+    diag = np.arange(len(exponents))
+    gram[:, diag, diag] += 1e-12 * np.trace(gram, axis1=1, axis2=2)[:, None] / len(exponents)
+    beta = np.linalg.solve(gram, design @ height[..., None])[..., 0]
+    local_normal = np.stack([np.ones_like(beta[:, 1]), -beta[:, 1], -beta[:, 2]], axis=1)
+    normal = (frames @ local_normal[..., None])[..., 0]
+    return normal / np.linalg.norm(normal, axis=1, keepdims=True)
+
+
+def _offsets(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """(N, 3) and (B, k) -> (B, k, 3) neighbour positions minus the query's (column 0)."""
+    # np.take is several times faster than fancy indexing with int32 indices.
+    nbrs = np.take(points, idx, axis=0)
+    return nbrs - nbrs[:, :1]
+
+
+def _pca_frames(offsets: np.ndarray) -> np.ndarray:
+    """(B, k, 3) float64 offsets from the query -> (B, 3, 3) eigenvectors of the neighbourhood's centroid covariance
+    as columns, eigenvalues ascending.
+
+    The covariance comes from sums of the offsets (S - m m^T / k). The shift to the query already removed the
+    cloud's position, so the subtraction cancels only at the neighbourhood's own scale, and a second pass to centre
+    the block is saved.
+    """
+    k = offsets.shape[1]
+    offsets_t = offsets.transpose(0, 2, 1)
+    total = offsets_t @ np.ones((k, 1))  # (B, 3, 1); a matmul sums a strided axis far faster than .sum
+    cov = offsets_t @ offsets - total @ total.transpose(0, 2, 1) / k
+    return np.linalg.eigh(cov)[1]
+
+
+def _canonical_sign(normals: np.ndarray) -> np.ndarray:
+    """Flip each row so its largest-magnitude component is positive."""
+    largest = np.take_along_axis(normals, np.abs(normals).argmax(axis=1)[:, None], axis=1)
+    return np.where(largest < 0, -normals, normals)
+
+
+def _validate(
+    points: np.ndarray, idx: np.ndarray, k: int, block_rows: int | None, *, min_k: int, width: int
+) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Check the shared arguments; return float64 points, idx, int k and a concrete block size."""
+    points = np.asarray(points)
+    idx = np.asarray(idx)
+    if points.ndim != 2 or points.shape[1] != 3 or not np.issubdtype(points.dtype, np.floating):
+        raise ValueError(f"points must be a float array (N, 3); got {points.dtype} {points.shape}")
+    if not np.isfinite(points).all():
+        bad = int(np.flatnonzero(~np.isfinite(points).all(axis=1))[0])
+        raise ValueError(f"points must be finite; row {bad} is {points[bad].tolist()}")
+    if idx.ndim != 2 or idx.dtype != np.int32:
+        raise ValueError(f"idx must be int32 (Q, K); got {idx.dtype} {idx.shape}")
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not min_k <= k <= idx.shape[1]:
+        raise ValueError(f"k must be an int in [{min_k}, K={idx.shape[1]}]; got {k!r}")
+    k = int(k)
+    used = idx[:, :k]
+    if used.size and (used.min() < 0 or used.max() >= points.shape[0]):
+        bad = int(used.min()) if used.min() < 0 else int(used.max())
+        raise ValueError(f"idx entries (first k={k} columns) must be in [0, N={points.shape[0]}); got {bad}")
+    if block_rows is None:
+        block_rows = max(1, _BLOCK_FLOATS // (k * width))
+    elif isinstance(block_rows, bool) or not isinstance(block_rows, (int, np.integer)) or block_rows < 1:
+        raise ValueError(f"block_rows must be a positive int or None; got {block_rows!r}")
+    return points.astype(np.float64, copy=False), idx, k, int(block_rows)
