@@ -36,6 +36,7 @@ class Output:
     shape: dimension names (letters, which must agree across a store's arrays: all ``N`` are one size) or fixed ints.
     fill: the value unwritten or padded slots hold; index arrays use -1, which is never a valid index.
     chunk_rows: rows per chunk along the first axis (None: one chunk of up to 2**16 rows).
+    chunks: a chunk size per axis (None entries: the whole axis), overriding ``chunk_rows``.
     """
 
     name: str
@@ -43,6 +44,7 @@ class Output:
     dtype: str
     fill: int | float = 0
     chunk_rows: int | None = None
+    chunks: tuple[int | None, ...] | None = None
 
 
 @dataclass(frozen=True)

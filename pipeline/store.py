@@ -64,6 +64,8 @@ def check_arrays(outputs: tuple[Output, ...], arrays: Mapping[str, np.ndarray], 
 
 
 def _chunks(out: Output, shape: tuple[int, ...]) -> tuple[int, ...]:
+    if out.chunks is not None:
+        return tuple(max(1, min(c or s, s)) for c, s in zip(out.chunks, shape))
     rows = out.chunk_rows or _DEFAULT_CHUNK_ROWS
     if not shape:
         return ()

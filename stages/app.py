@@ -5,13 +5,18 @@ from pathlib import Path
 
 from pipeline.api import Workspace
 from pipeline.stage import Pipeline
-from stages import source
+from stages import confidence, global_sampling, knn, pca_frames, queries, source, twin_match
 from stages.datasets import KINDS, resolve_dataset
 from stages.export import COMMANDS
 
 SHIPPED_MANIFEST = Path(__file__).resolve().parents[1] / "data_manifest.yaml"
 
-PIPELINE = Pipeline(stages=(source.STAGE,), resolve_dataset=resolve_dataset, dataset_kinds=KINDS)
+PIPELINE = Pipeline(
+    stages=(source.STAGE, queries.STAGE, knn.STAGE, global_sampling.STAGE, pca_frames.STAGE, twin_match.STAGE,
+            confidence.STAGE),
+    resolve_dataset=resolve_dataset,
+    dataset_kinds=KINDS,
+)
 
 
 def workspace(cache: Path | str | None = None, manifests: list[Path | str] = ()) -> Workspace:

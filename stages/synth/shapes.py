@@ -2,6 +2,7 @@
 
     SHAPES: dict[str, ShapeSpec]        name -> spec (role "train" / "test", category, description, builder)
     build_mesh(name) -> trimesh.Trimesh  watertight, outward-wound, float64 vertices, roughly unit size
+    shape_names(role=None) -> list[str]  registry names, optionally of one role
 
 Names are bases without the point-count suffix: the cloud of ``torus`` at 100k points is ``torus100k`` (and
 ``torus100k_noise_white_1.00e-02`` etc., see :mod:`stages.naming`); no name repeats a PCPNet shape's, so a generated
@@ -17,8 +18,10 @@ Categories: ``smooth`` (no crease anywhere), ``sharp`` (creases or corners), ``t
 Every mesh is built from manifold3d solids (primitives, extrusions, revolutions, boolean unions and differences) or
 from an explicit closed parametric grid, then, for faceted solids, split so that no edge is longer than 1/60 of the
 bounding-box diagonal: the flat faces are unchanged but carry many small triangles, so the density variants, whose
-weights are per face, vary smoothly over them. Curved surfaces are tessellated finely enough that neighbouring face
-normals differ by about 2 degrees. Builders use no randomness and run in well under a second each.
+weights are per face, vary smoothly over them. Curved surfaces are tessellated with about 2 degrees per facet along a
+circle (180 segments); neighbouring facets of the smooth shapes differ by at most 8.4 degrees (the bumps of
+lumpy_blob), of the sharp ones by 40 degrees or more somewhere. Builders use no randomness; each runs in under 0.1 s
+(all 25 in about a second).
 """
 from __future__ import annotations
 
@@ -99,7 +102,10 @@ def _grid_mesh(rings: np.ndarray, top: np.ndarray, bottom: np.ndarray) -> trimes
     """
     n_rings, k = rings.shape[:2]
     vertices = np.concatenate([top[None], rings.reshape(-1, 3), bottom[None]])
-    ring = lambda i: 1 + i * k + np.arange(k)  # noqa: E731 - vertex ids of ring i
+
+    def ring(i: int) -> np.ndarray:
+        return 1 + i * k + np.arange(k)  # vertex ids of ring i, after the top pole
+
     faces = [np.stack([np.zeros(k, np.int64), ring(0), np.roll(ring(0), -1)], axis=1)]
     for i in range(n_rings - 1):
         a, b = ring(i), ring(i + 1)
@@ -113,7 +119,7 @@ def _grid_mesh(rings: np.ndarray, top: np.ndarray, bottom: np.ndarray) -> trimes
     return mesh
 
 
-def _torus_grid(centre: np.ndarray, frame_u: np.ndarray, frame_v: np.ndarray, radius: float, k: int) -> trimesh.Trimesh:
+def _tube_grid(centre: np.ndarray, frame_u: np.ndarray, frame_v: np.ndarray, radius: float, k: int) -> trimesh.Trimesh:
     """A closed tube: circles of ``radius`` in the planes (frame_u, frame_v) around each point of a closed curve."""
     angle = np.linspace(0.0, 2.0 * np.pi, k, endpoint=False)
     rings = centre[:, None] + radius * (
@@ -181,6 +187,7 @@ def _rounded_prism(
     profile = [(lam, 0.0, top) for lam in np.arange(1, cap_rings) / cap_rings]
     band = np.linspace(np.pi / 2, 0.0, band_rows + 1) if rho > 0 else np.array([0.0])
     profile += [(1.0, rho * np.cos(p), half_height + rho * np.sin(p)) for p in band]
+    # Wall rows about as far apart as outline vertices (the outline has radius ~1), so wall triangles are not slivers.
     wall_rows = max(2, int(np.ceil(2 * half_height / (2 * np.pi / len(outline)))))
     profile += [(1.0, rho, z) for z in np.linspace(half_height, -half_height, wall_rows + 1)[1:-1]]
     profile += [(1.0, rho * np.cos(p), -half_height - rho * np.sin(p)) for p in band[::-1]]
@@ -264,7 +271,7 @@ def _torus_knot() -> trimesh.Trimesh:
     frame_u = core_offset - (core_offset * tangent).sum(1, keepdims=True) * tangent
     frame_u /= np.linalg.norm(frame_u, axis=1, keepdims=True)
     frame_v = np.cross(tangent, frame_u)
-    mesh = _torus_grid(centre, frame_u, frame_v, 0.4, 72)
+    mesh = _tube_grid(centre, frame_u, frame_v, 0.4, 72)
     mesh.vertices = mesh.vertices * 0.4
     return mesh
 
@@ -417,9 +424,11 @@ SHAPES: dict[str, ShapeSpec] = {
     spec.name: spec
     for spec in (
         # train: stand-ins for fandisk, bunny, armadillo, dragon, boxunion_uniform, tortuga, flower, Cup33
-        ShapeSpec("machined_part", "train", "sharp", "block with a round groove, chamfer and fin (fandisk)", _machined_part),
+        ShapeSpec(
+            "machined_part", "train", "sharp", "block with a round groove, chamfer and fin (fandisk)", _machined_part
+        ),
         ShapeSpec("blob", "train", "smooth", "sphere warped by smooth low-frequency terms (bunny, armadillo)", _blob),
-        ShapeSpec("torus_knot", "train", "smooth", "(2,3) torus knot tube, tight concave regions (dragon)", _torus_knot),
+        ShapeSpec("torus_knot", "train", "smooth", "(2,3) torus knot tube, tight concave bends (dragon)", _torus_knot),
         ShapeSpec("cross_boxes", "train", "sharp", "union of three orthogonal bars (boxunion_uniform)", _cross_boxes),
         ShapeSpec("ellipsoid", "train", "smooth", "ellipsoid with semi-axes 1, 0.7, 0.5 (tortuga)", _ellipsoid),
         ShapeSpec("torus", "train", "smooth", "torus, radii 1 and 0.35 (flower's smooth saddles)", _torus),
@@ -441,7 +450,7 @@ SHAPES: dict[str, ShapeSpec] = {
         ),
         ShapeSpec("block_steps", "test", "sharp", "block united with a tilted block (boxunion2)", _block_steps),
         ShapeSpec("pipe_straight", "test", "sharp", "straight tube with flat annular ends (pipe)", _pipe_straight),
-        ShapeSpec("pipe_bent", "test", "sharp", "tube with a 90 degree bend and straight runs (pipe_curve)", _pipe_bent),
+        ShapeSpec("pipe_bent", "test", "sharp", "tube bent 90 degrees between straight runs (pipe_curve)", _pipe_bent),
         ShapeSpec("column_fluted", "test", "sharp", "cylinder with 16 round flutes (column)", _column_fluted),
         ShapeSpec(
             "column_capital", "test", "sharp", "fluted column on a plinth under a flared capital (column_head)",
@@ -453,7 +462,9 @@ SHAPES: dict[str, ShapeSpec] = {
         ),
         ShapeSpec("cup_handle", "test", "sharp", "cup with a round handle (Cup34)", _cup_handle),
         ShapeSpec("lumpy_blob", "test", "smooth", "sphere with five smooth bumps (netsuke, Liberty)", _lumpy_blob),
-        ShapeSpec("twisted_prism", "test", "sharp", "square bar twisted by 90 degrees (galera's ruled hull)", _twisted_prism),
+        ShapeSpec(
+            "twisted_prism", "test", "sharp", "square bar twisted by 90 degrees (galera's ruled hull)", _twisted_prism
+        ),
         ShapeSpec("sheet", "test", "thin", "flat 2 x 1 x 0.03 slab (thin sheets)", _sheet),
     )
 }

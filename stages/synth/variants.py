@@ -146,7 +146,9 @@ def _l1_coordinate(face_centroids: np.ndarray, bbmin: np.ndarray, bbmax: np.ndar
     hi = _as_corner(bbmax, "bbmax")
     extent = float(np.sum(hi - lo))
     if np.any(hi < lo) or not extent > 0:
-        raise ValueError(f"bbmax must be >= bbmin with a positive L1 extent; got bbmin {lo.tolist()}, bbmax {hi.tolist()}")
+        raise ValueError(
+            f"bbmax must be >= bbmin with a positive L1 extent; got bbmin {lo.tolist()}, bbmax {hi.tolist()}"
+        )
     f = (centroids - lo).sum(axis=1) / extent
     if f.min() < -_F_SLACK or f.max() > 1 + _F_SLACK:
         raise ValueError(f"face_centroids must lie inside [bbmin, bbmax]; L1 coordinates span [{f.min()}, {f.max()}]")
@@ -172,15 +174,19 @@ def _as_corner(corner: np.ndarray, name: str) -> np.ndarray:
 
 
 def _nonnegative_float(value: float, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not (np.isfinite(value) and value >= 0):
+    if not _is_real(value) or not (np.isfinite(value) and value >= 0):
         raise ValueError(f"{name} must be a finite float >= 0; got {value!r}")
     return float(value)
 
 
 def _positive_float(value: float, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not (np.isfinite(value) and value > 0):
+    if not _is_real(value) or not (np.isfinite(value) and value > 0):
         raise ValueError(f"{name} must be a finite float > 0; got {value!r}")
     return float(value)
+
+
+def _is_real(value: object) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
 
 
 def _check_rng(rng: np.random.Generator) -> None:

@@ -1,4 +1,4 @@
-"""generate_cloud end to end: outputs, seeding, each variant's law, and the armadillo against PCPNet's released cloud."""
+"""generate_cloud end to end: outputs, seeding, each variant's law, the armadillo against PCPNet's released cloud."""
 from pathlib import Path
 
 import numpy as np
@@ -7,6 +7,7 @@ import trimesh
 from scipy import stats
 from scipy.spatial import cKDTree
 
+from stages.naming import noisy_name
 from stages.synth.generate import generate_cloud, load_mesh
 from stages.synth.variants import NOISE_LEVELS
 from tests.stages.synth.test_mesh_sampling import plane_grid
@@ -30,7 +31,9 @@ def test_outputs_have_declared_shapes_and_dtypes(source):
     assert len(np.unique(cloud["pidx"])) == 5000 and 0 <= cloud["pidx"].min() and cloud["pidx"].max() < 6000
 
 
-@pytest.mark.parametrize("variant", ["t100k", "t100k_noise_white_1.00e-01", "t100k_ddist_minmax", "t100k_ddist_minmax_layers"])
+@pytest.mark.parametrize(
+    "variant", ["t100k", "t100k_noise_white_1.00e-01", "t100k_ddist_minmax", "t100k_ddist_minmax_layers"]
+)
 def test_same_seed_is_byte_identical_other_seed_differs(variant):
     first = generate_cloud("torus", variant, n=3000, seed=4, pidx_count=1000)
     again = generate_cloud("torus", variant, n=3000, seed=4, pidx_count=1000)
@@ -51,7 +54,7 @@ def test_pidx_depends_on_seed_and_size_only():
 def test_noise_offsets_uniform_of_width_s_lmax_and_normal_std(s):
     # The noisy cloud is its clean twin plus noise (same generator state before sampling), so offsets are exact.
     clean = generate_cloud("d20", "d20100k", n=20000, seed=1)
-    noisy = generate_cloud("d20", f"d20100k_noise_white_{s:.2e}", n=20000, seed=1)
+    noisy = generate_cloud("d20", noisy_name("d20100k", s), n=20000, seed=1)
     np.testing.assert_array_equal(clean["normals"], noisy["normals"])
     points = clean["points"].astype(np.float64)
     offsets = noisy["points"].astype(np.float64) - points
@@ -141,14 +144,14 @@ def _direction_histogram(normals: np.ndarray, directions: np.ndarray) -> np.ndar
 def test_armadillo_matches_pcpnet_release(shared_data: Path):
     """Generate from libigl's armadillo.obj and compare with PCPNet's armadillo100k.xyz/.normals.
 
-    The released cloud is in the source mesh's units (about +-60, diagonal 173) and libigl's copy in other units
+    The released cloud is in the source mesh's units (about +-60, diagonal 229) and libigl's copy in other units
     (diagonal 1.51) and turned 180 degrees about y (x -> -x, z -> -z, found by nearest-neighbour distances: other
     flips give 40x larger distances); we undo the turn and compare after PCPNet normalisation (centred box, unit
     diagonal). Measured with seeds 0, 1, 2:
       bounding-box extents   (0.5549, 0.6615, 0.5045) vs released (0.5550, 0.6615, 0.5043): max diff 1.6e-4-2.8e-4
       mean NN spacing ratio  generated / released 0.9954-0.9971
       mean distance generated -> nearest released point / released spacing 1.016-1.020 (same surface)
-      oriented normal histogram, 162 icosphere bins: total variation 0.030-0.033 (two generated seeds: 0.022)
+      oriented normal histogram, 162 icosphere bins: total variation 0.030-0.034 (between two generated seeds: 0.022)
       normal . normal of nearest released point: mean 0.981 (same outward orientation)
     """
     released_dir = shared_data / "pcpnet"
@@ -173,6 +176,7 @@ def test_armadillo_matches_pcpnet_release(shared_data: Path):
     assert distance.mean() / spacing_theirs < 1.05
 
     directions = trimesh.creation.icosphere(subdivisions=2).vertices
-    tv = 0.5 * np.abs(_direction_histogram(ours_normals, directions) - _direction_histogram(released_normals, directions)).sum()
+    ours_hist = _direction_histogram(ours_normals, directions)
+    tv = 0.5 * np.abs(ours_hist - _direction_histogram(released_normals, directions)).sum()
     assert tv < 0.05
     assert (ours_normals * released_normals[nearest]).sum(axis=1).mean() > 0.97

@@ -1,4 +1,4 @@
-"""Variants against their stated laws: uniform noise of width s*Lmax, the gradient's log-slope, 30 striped slabs, pidx."""
+"""Variants against their laws: uniform noise of width s*Lmax, the gradient's log-slope, 30 striped slabs, pidx."""
 import numpy as np
 import pytest
 import trimesh
@@ -141,7 +141,8 @@ def test_pidx_is_distinct_zero_based_in_draw_order():
          r"points must be finite; row 0 is \[0.0, inf, 0.0\]"),
         (lambda: add_white_noise(np.zeros((3, 3)), -0.1, np.random.default_rng()), ValueError,
          r"s must be a finite float >= 0; got -0.1"),
-        (lambda: add_white_noise(np.zeros((3, 3)), 0.1, 5), TypeError, r"rng must be a numpy.random.Generator; got int"),
+        (lambda: add_white_noise(np.zeros((3, 3)), 0.1, 5), TypeError,
+         r"rng must be a numpy.random.Generator; got int"),
         (lambda: gradient_face_weights(np.zeros((2, 3)), np.zeros(3), np.zeros(3)), ValueError,
          r"bbmax must be >= bbmin with a positive L1 extent"),
         (lambda: gradient_face_weights(np.full((2, 3), 2.0), np.zeros(3), np.ones(3)), ValueError,

@@ -1,0 +1,45 @@
+"""Stage ``global_sampling``: D global samples of r' points per query by the paper's eq. 1 (method.md §2.4)
+-> idx (D,Q,R) int32 (-1 fill when N < r'), dmax (Q,) f32, r_set (D,Q,M) int32 (the random set R of each draw).
+
+``dmax`` and ``r_set`` are what defines each query's probabilities, so an inspector can rebuild them with
+``stages.ops.global_sampling.sampling_weights``. Seeds are per (shape, draw, query).
+"""
+from __future__ import annotations
+
+import zlib
+
+from pydantic import Field
+
+from pipeline.context import Context
+from pipeline.stage import Dep, Output, Params, Result, Stage
+from stages.ops.global_sampling import global_sample
+
+NAME = "global_sampling"
+VERSION = 1
+
+
+class GlobalSamplingParams(Params):
+    r: int = Field(1200, ge=1, description="r', points per global sample")
+    draws_train: int = Field(1, ge=1, description="draws per query on training shapes")
+    draws_test: int = Field(1, ge=1, description="draws per query on test shapes")
+    seed: int = Field(0, ge=0)
+
+
+OUTPUTS = (
+    Output("idx", ("D", "Q", "R"), "int32", fill=-1, chunks=(1, 1024, None)),
+    Output("dmax", ("Q",), "float32"),
+    Output("r_set", ("D", "Q", "M"), "int32", fill=-1, chunks=(1, 1024, None)),
+)
+
+
+def compute(ctx: Context, params: GlobalSamplingParams) -> Result:
+    points = ctx.load("source")["points"]
+    queries = ctx.load("queries")
+    draws = params.draws_train if queries.attrs["role"] == "train" else params.draws_test
+    sample = global_sample(points, queries["ids"], params.r, draws=draws,
+                           seed=[params.seed, zlib.crc32(ctx.shape.encode())])
+    return Result({"idx": sample.idx, "dmax": sample.dmax, "r_set": sample.r_set}, {"draws": draws})
+
+
+STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=GlobalSamplingParams, deps=(Dep("source"), Dep("queries")),
+              description="eq. 1 global samples per query, with what defines their probabilities")

@@ -1,0 +1,195 @@
+"""Per-point confidences of a training cloud against its clean twin (method.md §7) and CND normals (§8).
+
+In:  noisy_points (N, 3) float, the training cloud; clean_points (M, 3) float, its noise-free twin (a clean cloud
+     is its own twin); noisy_normals (N, 3) and clean_normals (M, 3) float, their annotated normals (any
+     non-zero length; only directions count).
+Out: ``surface_confidence`` -> ``SurfaceConfidence(d_s, c_s, nearest)``:
+       d_s (N,) float32, Euclidean distance (not squared) from noisy point i to its nearest clean point;
+       c_s (N,) float32 = exp(-d_s / (scale * sigma_s)), scale = the clean cloud's bounding-box diagonal (§9.6);
+       nearest (N,) int32. nearest[i] = j means clean point j is the nearest clean point to noisy point i.
+     ``normal_discrepancy`` -> ``NormalConfidence(d_n, c_n)``:
+       d_n (N,) float32 = (unoriented angle between noisy normal i and clean normal nearest[i]) / (pi / 2), in [0, 1];
+       c_n (N,) float32 = exp(-d_n / sigma_n).
+     ``corrected_normals`` -> (N, 3), clean_normals[nearest]: the CND training target of every noisy point.
+     ``index_correspondence`` -> ``Correspondence``, whether X_noisy[i] is X_clean[i] plus noise (a data check).
+
+The raw distances d_s and d_n are what a cache keeps; ``confidence_from_distance`` maps them for any sigma.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from stages.ops.knn import KnnIndex
+
+# Median of the chi distribution with 3 degrees of freedom, sqrt(chi2(3).median()): the median length of an
+# isotropic 3D Gaussian offset with per-axis std 1.
+CHI3_MEDIAN = 1.5381722544550522
+
+# Index correspondence is declared when the median offset is at most this many times the expected median;
+# re-sampled clouds miss by orders of magnitude (a typical spacing of surface points, not the noise std).
+CORRESPONDENCE_FACTOR = 2.0
+
+
+class SurfaceConfidence(NamedTuple):
+    """d_s (N,) float32 distances, c_s (N,) float32 confidences, nearest (N,) int32 clean ids."""
+
+    d_s: np.ndarray
+    c_s: np.ndarray
+    nearest: np.ndarray
+
+
+class NormalConfidence(NamedTuple):
+    """d_n (N,) float32 normalised angles in [0, 1], c_n (N,) float32 confidences."""
+
+    d_n: np.ndarray
+    c_n: np.ndarray
+
+
+@dataclass(frozen=True)
+class Correspondence:
+    """Whether a noisy cloud keeps its clean twin's point order (method.md §7 data check).
+
+    n_noisy, n_clean: N and M. median_offset: median of ||X_noisy[i] - X_clean[i]|| (nan when N != M).
+    expected_median: CHI3_MEDIAN * noise_std, that median if X_noisy[i] = X_clean[i] + Gaussian noise.
+    corresponds: N == M and median_offset <= CORRESPONDENCE_FACTOR * expected_median + tolerance, where the
+    tolerance, 1e-6 of the clean bounding-box diagonal, absorbs rounding when noise_std = 0.
+    """
+
+    n_noisy: int
+    n_clean: int
+    median_offset: float
+    expected_median: float
+    corresponds: bool
+
+
+def bbox_diagonal(points: np.ndarray) -> float:
+    """Length of the axis-aligned bounding-box diagonal of points (N, 3), N >= 1: the scale s of c_s."""
+    points = _check_cloud("points", points)
+    return float(np.linalg.norm(points.max(axis=0).astype(np.float64) - points.min(axis=0)))
+
+
+def confidence_from_distance(d: np.ndarray, sigma: float, scale: float = 1.0) -> np.ndarray:
+    """(N,) float32 exp(-d / (scale * sigma)): c_s from d_s with scale = s, c_n from d_n with scale = 1.
+
+    d: (N,) float, finite, >= 0. sigma, scale: finite floats > 0.
+    """
+    d = np.asarray(d)
+    if d.ndim != 1 or d.dtype.kind != "f":
+        raise ValueError(f"d must be float (N,); got {d.dtype} {d.shape}")
+    good = np.isfinite(d) & (d >= 0)
+    if not good.all():
+        raise ValueError(f"d must be finite and >= 0; got {np.count_nonzero(~good)} bad values")
+    _check_positive("sigma", sigma)
+    _check_positive("scale", scale)
+    return np.exp(-d.astype(np.float64) / (scale * sigma)).astype(np.float32)
+
+
+def surface_confidence(
+    noisy_points: np.ndarray, clean_points: np.ndarray, scale: float, sigma_s: float = 0.05
+) -> SurfaceConfidence:
+    """d_s, c_s and the nearest clean point of every noisy point (method.md §7).
+
+    noisy_points: (N, 3) float, finite. clean_points: (M, 3) float, finite, M >= 1. scale: finite float > 0,
+    normally ``bbox_diagonal(clean_points)``. sigma_s: finite float > 0.
+    """
+    noisy_points = _check_vectors("noisy_points", noisy_points)
+    clean_points = _check_cloud("clean_points", clean_points)
+    _check_positive("scale", scale)
+    _check_positive("sigma_s", sigma_s)
+    # k = 1 through the shared kNN op, which picks the backend measured fastest at small k.
+    found = KnnIndex(clean_points).query(np.asarray(noisy_points, dtype=np.float64), 1)
+    d_s = found.dist[:, 0]
+    return SurfaceConfidence(d_s, confidence_from_distance(d_s, sigma_s, scale), found.idx[:, 0])
+
+
+def normal_discrepancy(
+    noisy_normals: np.ndarray, clean_normals: np.ndarray, nearest: np.ndarray, sigma_n: float = 0.06
+) -> NormalConfidence:
+    """d_n and c_n of every noisy point against the clean normal at its nearest clean point (method.md §7).
+
+    noisy_normals: (N, 3) float, finite, non-zero rows. clean_normals: (M, 3) float, finite, non-zero rows.
+    nearest: (N,) integer ids in [0, M), from ``surface_confidence``. sigma_n: finite float > 0.
+    """
+    noisy_normals = _check_normals("noisy_normals", noisy_normals)
+    clean_normals = _check_normals("clean_normals", clean_normals)
+    nearest = _check_nearest(nearest, len(clean_normals), n=len(noisy_normals))
+    _check_positive("sigma_n", sigma_n)
+    a, b = noisy_normals.astype(np.float64), clean_normals[nearest].astype(np.float64)
+    # atan2(|a x b|, |a . b|) is the unoriented angle in [0, pi/2] at full precision near 0 and 90 degrees, and
+    # needs no unit lengths; arccos(|cos|) loses half the digits near 0.
+    angle = np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.abs((a * b).sum(axis=1)))
+    d_n = (angle / (np.pi / 2)).astype(np.float32)
+    return NormalConfidence(d_n, confidence_from_distance(d_n, sigma_n))
+
+
+def corrected_normals(clean_normals: np.ndarray, nearest: np.ndarray) -> np.ndarray:
+    """(N, 3) clean_normals[nearest], in clean_normals' dtype: the CND-corrected normal of every noisy point (§8).
+
+    clean_normals: (M, 3) float, finite. nearest: (N,) integer ids in [0, M).
+    """
+    clean_normals = _check_vectors("clean_normals", clean_normals)
+    return clean_normals[_check_nearest(nearest, len(clean_normals))]
+
+
+def index_correspondence(noisy_points: np.ndarray, clean_points: np.ndarray, noise_std: float) -> Correspondence:
+    """Measure ||X_noisy[i] - X_clean[i]|| against the noise the noisy cloud should carry; see ``Correspondence``.
+
+    noisy_points: (N, 3) float, finite. clean_points: (M, 3) float, finite, M >= 1. noise_std: finite float
+    >= 0, the per-axis standard deviation of the noise, in the clouds' units.
+    """
+    noisy_points = _check_vectors("noisy_points", noisy_points)
+    clean_points = _check_cloud("clean_points", clean_points)
+    if not (isinstance(noise_std, (int, float, np.floating)) and np.isfinite(noise_std) and noise_std >= 0):
+        raise ValueError(f"noise_std must be a finite float >= 0; got {noise_std!r}")
+    expected = CHI3_MEDIAN * float(noise_std)
+    if len(noisy_points) != len(clean_points):
+        return Correspondence(len(noisy_points), len(clean_points), float("nan"), expected, False)
+    offsets = np.linalg.norm(noisy_points.astype(np.float64) - clean_points, axis=1)
+    median = float(np.median(offsets))
+    corresponds = median <= CORRESPONDENCE_FACTOR * expected + 1e-6 * bbox_diagonal(clean_points)
+    return Correspondence(len(noisy_points), len(clean_points), median, expected, corresponds)
+
+
+def _check_vectors(name: str, array: np.ndarray) -> np.ndarray:
+    array = np.asarray(array)
+    if array.ndim != 2 or array.shape[1] != 3 or array.dtype.kind != "f":
+        raise ValueError(f"{name} must be float32 or float64 (N, 3); got {array.dtype} {array.shape}")
+    if not np.isfinite(array).all():
+        raise ValueError(f"{name} must be finite; got {np.count_nonzero(~np.isfinite(array))} non-finite values")
+    return array
+
+
+def _check_cloud(name: str, points: np.ndarray) -> np.ndarray:
+    points = _check_vectors(name, points)
+    if not len(points):
+        raise ValueError(f"{name} must hold at least one point; got (0, 3)")
+    return points
+
+
+def _check_normals(name: str, normals: np.ndarray) -> np.ndarray:
+    normals = _check_vectors(name, normals)
+    zero = ~normals.any(axis=1)
+    if zero.any():
+        raise ValueError(f"{name} must have non-zero rows; got {np.count_nonzero(zero)} zero rows")
+    return normals
+
+
+def _check_nearest(nearest: np.ndarray, m: int, n: int | None = None) -> np.ndarray:
+    """nearest must be (N,) integer ids into M clean points; n, when given, is the N it must match."""
+    nearest = np.asarray(nearest)
+    if nearest.ndim != 1 or nearest.dtype.kind not in "iu" or (n is not None and len(nearest) != n):
+        expected = "(N,)" if n is None else f"(N,) with N = {n}"
+        raise ValueError(f"nearest must be integer ids {expected}; got {nearest.dtype} {nearest.shape}")
+    if len(nearest) and (nearest.min() < 0 or nearest.max() >= m):
+        raise ValueError(f"nearest must be ids in [0, M); got values in [{nearest.min()}, {nearest.max()}] (M = {m})")
+    return nearest
+
+
+def _check_positive(name: str, value: float) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not (
+        np.isfinite(value) and value > 0
+    ):
+        raise ValueError(f"{name} must be a finite float > 0; got {value!r}")

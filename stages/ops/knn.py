@@ -1,0 +1,152 @@
+"""k nearest neighbours of query points in one cloud, sorted by distance, the query itself first.
+
+In:  points (N, 3) float32/float64, the cloud;
+     queries (Q,) integer point ids, or (Q, 3) float positions;
+     k, the neighbours per query, 1 <= k <= N (the query counts as its own first neighbour).
+Out: ``Neighbours(idx, dist)``:
+     idx (Q, k) int32. idx[q, j] = i means point i is the j-th nearest point to query q (j = 0 nearest);
+       for id queries idx[q, 0] is the query's own id, even when a duplicate point also sits at distance 0.
+     dist (Q, k) float32, Euclidean distances (not squared), non-decreasing along each row;
+       dist[:, -1] is the k-th neighbour distance, the patch radius of method.md §2.3.
+
+Every slot holds a real neighbour because k <= N is required: there is no fill value.
+The trees are built once per cloud by ``KnnIndex`` and reused by every query through it; queries run in row
+blocks so that the backend's float64/int64 temporaries stay near block * k * 16 bytes.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from pykdtree.kdtree import KDTree
+from scipy.spatial import cKDTree
+
+# Row block of queries per backend call: at k = 700 the backend's temporaries are 4096 * 700 * 16 B = 46 MB.
+DEFAULT_BLOCK = 4096
+
+# Measured by benchmarks/knn_backends.py (reports/benchmarks/knn_backends.json): 100k points on a sphere, 5000 and
+# 20000 id queries, 2 shared cores, four runs. pykdtree / cKDTree(workers=-1) time: 0.6-0.9 at k = 16, 0.8-1.25
+# at k = 32, 1.05-1.65 at k = 64, 1.15-1.85 at k = 112, 4.8-7.6 at k = 700 (pykdtree keeps a sorted insertion
+# list per query, which grows with k). So pykdtree only where it always won; from k = 32 up they tie or cKDTree wins.
+PYKDTREE_MAX_K = 16
+
+
+class Neighbours(NamedTuple):
+    """idx (Q, k) int32 neighbour ids sorted by distance; dist (Q, k) float32 Euclidean distances."""
+
+    idx: np.ndarray
+    dist: np.ndarray
+
+
+def knn_backend(k: int) -> str:
+    """The backend ``KnnIndex.query`` uses for this k: ``"pykdtree"`` for k <= PYKDTREE_MAX_K, else ``"scipy"``."""
+    return "pykdtree" if k <= PYKDTREE_MAX_K else "scipy"
+
+
+class KnnIndex:
+    """One cloud's kd-trees, each built on first use and reused by later queries.
+
+    points: array of shape (N, 3), float32 or float64, finite. Stored as a float64 copy so that both
+    backends rank neighbours by the same float64 distances.
+    """
+
+    def __init__(self, points: np.ndarray):
+        self.points = np.ascontiguousarray(_check_points(points), dtype=np.float64)
+        self._trees: dict[str, KDTree | cKDTree] = {}
+
+    @property
+    def n(self) -> int:
+        """N, the number of points in the cloud."""
+        return len(self.points)
+
+    def query(self, queries: np.ndarray, k: int, *, block: int = DEFAULT_BLOCK) -> Neighbours:
+        """The k nearest neighbours of each query; see the module docstring for shapes and order.
+
+        queries: (Q,) integer point ids in [0, N), or (Q, 3) float finite positions.
+        k: int in [1, N].
+        block: int >= 1, query rows per backend call (bounds memory, never changes the result).
+        """
+        _check_int("k", k, 1, self.n, f" (N = {self.n})")
+        _check_int("block", block, 1, None, "")
+        ids, positions = self._check_queries(queries)
+        tree = self._tree(knn_backend(k))
+        idx = np.empty((len(positions), k), dtype=np.int32)
+        dist = np.empty((len(positions), k), dtype=np.float32)
+        for start in range(0, len(positions), block):
+            rows = slice(start, start + block)
+            block_dist, block_idx = tree.query(positions[rows], k=k, **_query_kwargs(tree))
+            idx[rows] = np.asarray(block_idx).reshape(-1, k)
+            dist[rows] = np.asarray(block_dist).reshape(-1, k)
+            if ids is not None:
+                _put_query_first(idx[rows], ids[rows])
+        return Neighbours(idx, dist)
+
+    def _tree(self, backend: str) -> KDTree | cKDTree:
+        if backend not in self._trees:
+            self._trees[backend] = KDTree(self.points) if backend == "pykdtree" else cKDTree(self.points)
+        return self._trees[backend]
+
+    def _check_queries(self, queries: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+        queries = np.asarray(queries)
+        if queries.ndim == 1 and queries.dtype.kind in "iu":
+            if len(queries) and (queries.min() < 0 or queries.max() >= self.n):
+                raise ValueError(
+                    f"queries must be point ids in [0, N); got values in [{queries.min()}, {queries.max()}] "
+                    f"(N = {self.n})"
+                )
+            return queries, self.points[queries]
+        if queries.ndim == 2 and queries.shape[1] == 3 and queries.dtype.kind == "f":
+            if not np.isfinite(queries).all():
+                raise ValueError(f"queries must be finite; got {np.count_nonzero(~np.isfinite(queries))} non-finite values")
+            return None, np.ascontiguousarray(queries, dtype=np.float64)
+        raise ValueError(
+            f"queries must be integer ids (Q,) or float positions (Q, 3); got {queries.dtype} {queries.shape}"
+        )
+
+
+def knn(points: np.ndarray, queries: np.ndarray, k: int, *, block: int = DEFAULT_BLOCK) -> Neighbours:
+    """The k nearest neighbours of each query in points: ``KnnIndex(points).query(queries, k, block=block)``.
+
+    Build a ``KnnIndex`` yourself to query one cloud several times without rebuilding its tree.
+    """
+    return KnnIndex(points).query(queries, k, block=block)
+
+
+def _query_kwargs(tree: KDTree | cKDTree) -> dict:
+    # cKDTree is single-threaded unless told; pykdtree always uses every OpenMP thread.
+    return {"workers": -1} if isinstance(tree, cKDTree) else {}
+
+
+def _put_query_first(idx: np.ndarray, ids: np.ndarray) -> None:
+    """Make idx[:, 0] the query id in place; rows stay sorted because the query's own distance is 0.
+
+    A tree returns duplicates at distance 0 in any order. Where the query is in the row at slot j > 0, slots 0..j
+    all hold distance 0, so swapping slots 0 and j keeps the order. Where more than k - 1 duplicates pushed the
+    query out of the row, every slot holds distance 0: shift the row right by one, dropping the last slot.
+    """
+    hit = idx == ids[:, None]
+    found = hit.any(axis=1)
+    rows = np.flatnonzero(found & ~hit[:, 0])
+    slots = hit[rows].argmax(axis=1)
+    idx[rows, slots] = idx[rows, 0]
+    idx[rows, 0] = ids[rows]
+    missing = np.flatnonzero(~found)
+    idx[missing, 1:] = idx[missing, :-1]
+    idx[missing, 0] = ids[missing]
+
+
+def _check_points(points: np.ndarray) -> np.ndarray:
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3 or points.dtype.kind != "f":
+        raise ValueError(f"points must be float32 or float64 (N, 3); got {points.dtype} {points.shape}")
+    if not np.isfinite(points).all():
+        raise ValueError(f"points must be finite; got {np.count_nonzero(~np.isfinite(points))} non-finite values")
+    return points
+
+
+def _check_int(name: str, value: int, low: int, high: int | None, note: str) -> None:
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < low or (
+        high is not None and value > high
+    ):
+        allowed = f"in [{low}, {high}]" if high is not None else f">= {low}"
+        raise ValueError(f"{name} must be an int {allowed}; got {value!r}{note}")

@@ -1,0 +1,100 @@
+"""PCA frames of local patches and the patches expressed in them (method.md §2.5).
+
+In:  points (N, 3) float32/float64, the cloud;
+     idx (Q, k) int32 from ``knn`` with point-id queries. idx[q, j] = i means point i is the j-th nearest
+       neighbour of query q; idx[q, 0] is the query itself, the patch centre;
+     radius (Q,) float, the k-th neighbour distance (``knn(...).dist[:, -1]``), > 0;
+     frames (Q, 3, 3) float, for ``normalise_patch``.
+Out: ``pca_frames`` -> frames (Q, 3, 3) float32. frames[q] = U, whose columns are the principal directions of
+       patch q in decreasing variance: column 2, the least-variance direction, is roughly the surface normal.
+       Row-vector convention: a patch point p maps to p' = p @ U, back to the world by p' @ U.T.
+     ``normalise_patch`` -> (Q, k, 3) float32, each patch centred at its query, divided by its radius (so it lies
+       in the unit ball) and rotated by its frame; row j is neighbour idx[q, j], row 0 the origin.
+
+U is computed as the eigenvectors of the 3x3 covariance of the centred, normalised patch, in float64. That is
+the left-singular basis of SHS's SVD of the 3 x k centred patch, up to the sign of each column; LAPACK leaves
+those signs to the implementation, so ours are fixed instead: each column's entry of largest magnitude is
+positive. det(U) may be -1 (a reflection), as in SHS; it is harmless for unoriented normals and U.T still inverts U.
+§2.5's re-centring on the query cancels the mean subtraction, so a normalised patch is just
+((p - p_query) / radius) @ U; the mean only matters for the covariance.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+# Patches per block: the float64 gather of a block is block * k * 24 bytes, 34 MB at k = 700.
+DEFAULT_BLOCK = 2048
+
+
+def pca_frames(points: np.ndarray, idx: np.ndarray, radius: np.ndarray, *, block: int = DEFAULT_BLOCK) -> np.ndarray:
+    """(Q, 3, 3) float32 frames U of the normalised patches, columns in decreasing variance (column 2 ~ normal).
+
+    points: (N, 3) float, finite. idx: (Q, k) int32 ids in [0, N), idx[:, 0] the queries. radius: (Q,) float,
+    finite, > 0. block: int >= 1, patches per block (bounds memory, never changes the result).
+    """
+    points, idx, radius = _check_patches(points, idx, radius, block)
+    frames = np.empty((len(idx), 3, 3), dtype=np.float32)
+    for start in range(0, len(idx), block):
+        rows = slice(start, start + block)
+        patch = _normalised(points, idx[rows], radius[rows])
+        centred = patch - patch.mean(axis=1, keepdims=True)
+        _, vectors = np.linalg.eigh(centred.transpose(0, 2, 1) @ centred)
+        # eigh sorts eigenvalues up; the frame lists directions by decreasing variance.
+        vectors = vectors[:, :, ::-1]
+        largest = np.take_along_axis(vectors, np.abs(vectors).argmax(axis=1)[:, None, :], axis=1)
+        frames[rows] = vectors * np.where(largest < 0, -1.0, 1.0)
+    return frames
+
+
+def normalise_patch(
+    points: np.ndarray, idx: np.ndarray, radius: np.ndarray, frames: np.ndarray, *, block: int = DEFAULT_BLOCK
+) -> np.ndarray:
+    """(Q, k, 3) float32 patches centred at their queries, scaled by 1 / radius and rotated by their frames.
+
+    points, idx, radius, block: as ``pca_frames``. frames: (Q, 3, 3) float, finite, usually ``pca_frames``'s.
+    """
+    points, idx, radius = _check_patches(points, idx, radius, block)
+    frames = np.asarray(frames)
+    if frames.shape != (len(idx), 3, 3) or frames.dtype.kind != "f":
+        raise ValueError(f"frames must be float (Q, 3, 3) with Q = {len(idx)}; got {frames.dtype} {frames.shape}")
+    if not np.isfinite(frames).all():
+        raise ValueError(f"frames must be finite; got {np.count_nonzero(~np.isfinite(frames))} non-finite values")
+    out = np.empty((*idx.shape, 3), dtype=np.float32)
+    for start in range(0, len(idx), block):
+        rows = slice(start, start + block)
+        out[rows] = _normalised(points, idx[rows], radius[rows]) @ frames[rows].astype(np.float64)
+    return out
+
+
+def _normalised(points: np.ndarray, idx: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """(B, k, 3) float64 patches minus their query, over their radius."""
+    patch = points[idx].astype(np.float64)
+    patch -= patch[:, :1]
+    patch /= radius[:, None, None].astype(np.float64)
+    return patch
+
+
+def _check_patches(
+    points: np.ndarray, idx: np.ndarray, radius: np.ndarray, block: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3 or points.dtype.kind != "f":
+        raise ValueError(f"points must be float32 or float64 (N, 3); got {points.dtype} {points.shape}")
+    if not np.isfinite(points).all():
+        raise ValueError(f"points must be finite; got {np.count_nonzero(~np.isfinite(points))} non-finite values")
+    idx = np.asarray(idx)
+    if idx.ndim != 2 or idx.shape[1] < 1 or idx.dtype != np.int32:
+        raise ValueError(f"idx must be int32 (Q, k) with k >= 1; got {idx.dtype} {idx.shape}")
+    if idx.size and (idx.min() < 0 or idx.max() >= len(points)):
+        raise ValueError(
+            f"idx must be ids in [0, N); got values in [{idx.min()}, {idx.max()}] (N = {len(points)})"
+        )
+    radius = np.asarray(radius)
+    if radius.shape != (len(idx),) or radius.dtype.kind != "f":
+        raise ValueError(f"radius must be float (Q,) with Q = {len(idx)}; got {radius.dtype} {radius.shape}")
+    good = np.isfinite(radius) & (radius > 0)
+    if not good.all():
+        raise ValueError(f"radius must be finite and > 0; got {np.count_nonzero(~good)} bad values")
+    if not isinstance(block, (int, np.integer)) or isinstance(block, bool) or block < 1:
+        raise ValueError(f"block must be an int >= 1; got {block!r}")
+    return points, idx, radius

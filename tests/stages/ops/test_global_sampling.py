@@ -1,0 +1,218 @@
+"""Global sampling (method.md §2.4): its law against exact enumeration and a slow sequential oracle, its structure
+(query included, distinct ids, -1 fill), reproducibility, and the weights rebuilt for inspection."""
+import itertools
+from collections import Counter
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from stages.ops.global_sampling import (
+    global_sample,
+    query_rng,
+    random_set_size,
+    sampling_weights,
+)
+
+LINE = np.array([[x, 0.0, 0.0] for x in (0.0, 0.1, 0.3, 0.5, 0.8, 1.0)])
+
+
+def _eq1_weights(points: np.ndarray, query: int) -> np.ndarray:
+    d = np.linalg.norm(points - points[query], axis=1)
+    return np.clip(1.0 - 1.5 * d / d.max(), 0.05, 1.0)
+
+
+def _exact_law(points: np.ndarray, query: int, r: int) -> dict[tuple, float]:
+    """P(final ordered row) by enumerating every R and every ordered sequential draw, then forcing the query."""
+    n = len(points)
+    law: Counter = Counter()
+    subsets = list(itertools.combinations(range(n), random_set_size(r)))
+    for subset in subsets:
+        g = _eq1_weights(points, query)
+        g[list(subset)] = 1.0
+        for seq in itertools.permutations(range(n), r):
+            p, left = 1.0, g.sum()
+            for j in seq:
+                p *= g[j] / left
+                left -= g[j]
+            row = list(seq)
+            if query not in row:
+                row[0] = query
+            law[tuple(row)] += p / len(subsets)
+    return law
+
+
+def _sequential_oracle(points: np.ndarray, query: int, r: int, rng: np.random.Generator) -> list[int]:
+    """Slow reference: R uniform, then one weighted rng.choice at a time over the ids not yet drawn."""
+    n = len(points)
+    g = _eq1_weights(points, query)
+    g[rng.choice(n, random_set_size(r), replace=False)] = 1.0
+    drawn = []
+    for _ in range(r):
+        j = rng.choice(n, p=g / g.sum())
+        drawn.append(j)
+        g[j] = 0.0
+    if query not in drawn:
+        drawn[0] = query
+    return drawn
+
+
+def test_ordered_rows_follow_the_exact_law():
+    query, r, draws = 1, 3, 12000
+    law = _exact_law(LINE, query, r)
+    rows = global_sample(LINE, np.array([query]), r, draws=draws, seed=11).idx[:, 0]
+    observed = Counter(map(tuple, rows.tolist()))
+    assert set(observed) <= set(law)
+    cells = sorted(law, key=law.get, reverse=True)
+    expected = np.array([law[c] for c in cells]) * draws
+    counts = np.array([observed[c] for c in cells], dtype=float)
+    assert expected.min() >= 5  # every chi-square cell is well populated
+    assert stats.chisquare(counts, expected).pvalue > 1e-3
+
+
+def test_inclusion_frequencies_match_the_sequential_oracle():
+    rng = np.random.default_rng(5)
+    points = rng.random((30, 3))
+    query, r, trials = 7, 6, 4000
+    ours = global_sample(points, np.array([query]), r, draws=trials, seed=3).idx[:, 0]
+    oracle = np.array([_sequential_oracle(points, query, r, rng) for _ in range(trials)])
+    a = np.bincount(ours.ravel(), minlength=30).astype(float)
+    b = np.bincount(oracle.ravel(), minlength=30).astype(float)
+    assert a[query] == b[query] == trials
+    others = np.arange(30) != query
+    pooled = (a + b)[others] / (2 * trials)
+    z2 = (a - b)[others] ** 2 / (2 * trials * pooled * (1 - pooled))
+    # Each row holds r - 1 other ids, one linear constraint on the 29 differences.
+    assert stats.chi2.sf(z2.sum(), df=others.sum() - 1) > 1e-3
+
+
+def _structure_cases():
+    for n, r in itertools.product((5, 50, 400), (1, 2, 7, 50, 64)):
+        yield n, r
+
+
+@pytest.mark.parametrize(("n", "r"), list(_structure_cases()))
+def test_rows_hold_the_query_distinct_ids_and_fill_only_past_n(n, r):
+    rng = np.random.default_rng(n + r)
+    points = rng.random((n, 3)).astype(np.float32)
+    queries = rng.permutation(n)[:9]
+    out = global_sample(points, queries, r, draws=2, seed=n, block=4)
+    m = random_set_size(r)
+    assert out.idx.dtype == out.r_set.dtype == np.int32 and out.dmax.dtype == np.float32
+    assert out.idx.shape == (2, len(queries), r) and out.r_set.shape == (2, len(queries), m)
+    want_dmax = np.linalg.norm(points[None].astype(np.float64) - points[queries, None], axis=-1).max(axis=1)
+    np.testing.assert_allclose(out.dmax, want_dmax, rtol=1e-6)
+    for d, q in itertools.product(range(2), range(len(queries))):
+        row, r_set = out.idx[d, q], out.r_set[d, q]
+        real = row[row >= 0]
+        assert queries[q] in real
+        assert len(set(real)) == len(real) == min(n, r)
+        assert (real < n).all()
+        # -1 fills exactly the slots past N, so a padded slot never reads as a point.
+        np.testing.assert_array_equal(row < 0, np.arange(r) >= n)
+        if n < r:
+            assert sorted(real) == list(range(n))
+            assert (r_set == -1).all()
+        else:
+            assert len(set(r_set)) == m and ((r_set >= 0) & (r_set < n)).all()
+            if queries[q] not in row[1:]:
+                assert row[0] == queries[q]
+
+
+def test_rows_do_not_depend_on_block_draw_count_or_other_queries():
+    points = np.random.default_rng(0).random((300, 3))
+    queries = np.array([4, 99, 17, 250, 3, 0, 299])
+    whole = global_sample(points, queries, 40, draws=3, seed=(8, 2), block=16)
+    for block in (1, 3, 5):
+        part = global_sample(points, queries, 40, draws=3, seed=(8, 2), block=block)
+        np.testing.assert_array_equal(part.idx, whole.idx)
+        np.testing.assert_array_equal(part.r_set, whole.r_set)
+    single = global_sample(points, queries[2:4], 40, draws=1, seed=(8, 2))
+    np.testing.assert_array_equal(single.idx[0], whole.idx[0, 2:4])
+    assert not np.array_equal(global_sample(points, queries, 40, seed=(8, 3)).idx[0], whole.idx[0])
+    assert not np.array_equal(whole.idx[0], whole.idx[1])
+
+
+def test_weights_rebuild_the_draw_bit_for_bit():
+    points = np.random.default_rng(1).random((500, 3)).astype(np.float32)
+    queries, r, seed = np.array([10, 321]), 60, 4
+    out = global_sample(points, queries, r, draws=2, seed=seed)
+    m = random_set_size(r)
+    for d, q in itertools.product(range(2), range(2)):
+        g = sampling_weights(points, int(queries[q]), out.dmax[q], out.r_set[d, q])
+        closed = _eq1_weights(points.astype(np.float64), queries[q])
+        off_r = np.setdiff1d(np.arange(500), out.r_set[d, q])
+        np.testing.assert_allclose(g[off_r], closed[off_r], rtol=1e-6)
+        assert (g[out.r_set[d, q]] == 1).all() and g[queries[q]] == 1
+        # Replay the documented recipe with the public generator: R, then Exp(1) keys over g.
+        rng = query_rng(seed, d, queries[q])
+        np.testing.assert_array_equal(rng.choice(500, m, replace=False), out.r_set[d, q])
+        keys = rng.standard_exponential(500) / g
+        want = np.argsort(keys)[:r]
+        if queries[q] not in want:
+            want[0] = queries[q]
+        np.testing.assert_array_equal(out.idx[d, q], want)
+
+
+def test_far_points_get_the_floor_and_coincident_clouds_weigh_one():
+    g = sampling_weights(LINE, 0, 1.0, np.array([-1, -1]))
+    np.testing.assert_allclose(g, [1.0, 0.85, 0.55, 0.25, 0.05, 0.05])
+    assert random_set_size(1200) == 800
+    same = np.zeros((20, 3))
+    out = global_sample(same, np.array([3]), 8)
+    assert out.dmax[0] == 0 and len(set(out.idx[0, 0])) == 8 and 3 in out.idx[0, 0]
+    np.testing.assert_array_equal(sampling_weights(same, 3, 0.0, out.r_set[0, 0]), np.ones(20))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"points": np.zeros((5, 2))}, r"points must be float32 or float64 \(N, 3\); got float64 \(5, 2\)"),
+        ({"points": np.full((5, 3), np.nan)}, r"points must be finite; got 15 non-finite values"),
+        ({"queries": np.array([0.0])}, r"queries must be integer ids \(Q,\); got float64 \(1,\)"),
+        ({"queries": np.zeros((1, 1), dtype=int)}, r"queries must be integer ids \(Q,\); got int64 \(1, 1\)"),
+        ({"queries": np.array([0, 5])}, r"queries must be ids in \[0, N\); got values in \[0, 5\] \(N = 5\)"),
+        ({"queries": np.array([-1])}, r"queries must be ids in \[0, N\); got values in \[-1, -1\] \(N = 5\)"),
+        ({"r": 0}, r"r must be an int >= 1; got 0"),
+        ({"r": 3.0}, r"r must be an int >= 1; got 3.0"),
+        ({"draws": 0}, r"draws must be an int >= 1; got 0"),
+        ({"block": 0}, r"block must be an int >= 1; got 0"),
+        ({"seed": -1}, r"seed must be an int >= 0 or a non-empty sequence of them; got -1"),
+        ({"seed": (1, -2)}, r"seed must be an int >= 0 or a non-empty sequence of them; got \(1, -2\)"),
+        ({"seed": ()}, r"seed must be an int >= 0 or a non-empty sequence of them; got \(\)"),
+        ({"seed": 1.5}, r"seed must be an int >= 0 or a non-empty sequence of them; got 1.5"),
+    ],
+)
+def test_bad_sampling_arguments_are_refused(kwargs, match):
+    args = {"points": np.random.default_rng(0).random((5, 3)), "queries": np.array([1]), "r": 3} | kwargs
+    with pytest.raises(ValueError, match=match):
+        global_sample(**args)
+
+
+@pytest.mark.parametrize(
+    ("seed", "draw", "query", "match"),
+    [
+        (-3, 0, 0, r"seed must be an int >= 0 or a non-empty sequence of them; got -3"),
+        (1, -1, 0, r"draw must be an int >= 0; got -1"),
+        (1, 0, 2.0, r"query must be an int >= 0; got 2.0"),
+    ],
+)
+def test_bad_generator_arguments_are_refused(seed, draw, query, match):
+    with pytest.raises(ValueError, match=match):
+        query_rng(seed, draw, query)
+
+
+@pytest.mark.parametrize(
+    ("query", "dmax", "r_set", "match"),
+    [
+        (5, 1.0, np.array([0]), r"query must be a point id in \[0, N\); got 5 \(N = 5\)"),
+        (1.0, 1.0, np.array([0]), r"query must be a point id in \[0, N\); got 1.0 \(N = 5\)"),
+        (1, -1.0, np.array([0]), r"dmax must be a finite float >= 0; got -1.0"),
+        (1, np.nan, np.array([0]), r"dmax must be a finite float >= 0; got nan"),
+        (1, 1.0, np.array([-2]), r"r_set must be ids in \[-1, N\); got values in \[-2, -2\] \(N = 5\)"),
+        (1, 1.0, np.array([[0]]), r"r_set must be integer ids \(Q,\); got int64 \(1, 1\)"),
+    ],
+)
+def test_bad_weight_arguments_are_refused(query, dmax, r_set, match):
+    with pytest.raises(ValueError, match=match):
+        sampling_weights(LINE[:5], query, dmax, r_set)

@@ -1,0 +1,151 @@
+"""PCA frames (method.md §2.5): planes map their normal to +-z, known axes come back in variance order, frames
+rotate with the input, and they match a slow per-patch SVD up to column signs."""
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from stages.ops.knn import knn
+from stages.ops.pca import normalise_patch, pca_frames
+
+
+def _patches(points: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    got = knn(points, queries, k)
+    return got.idx, got.dist[:, -1]
+
+
+def _anisotropic_cloud(stds, rotation: np.ndarray, n: int = 2000, seed: int = 0) -> np.ndarray:
+    """Gaussian points with the given std along the rows of rotation (row-vector convention: p = local @ R)."""
+    local = np.random.default_rng(seed).normal(size=(n, 3)) * np.asarray(stds)
+    return local @ rotation
+
+
+def _svd_frames(points: np.ndarray, idx: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """Slow reference, as SHS does it: per patch, SVD of the 3 x k centred normalised patch."""
+    frames = []
+    for row, r in zip(idx, radius):
+        patch = (points[row].astype(np.float64) - points[row[0]]) / r
+        frames.append(np.linalg.svd((patch - patch.mean(axis=0)).T)[0])
+    return np.array(frames)
+
+
+def test_noisy_plane_patch_maps_its_normal_to_z():
+    rng = np.random.default_rng(1)
+    normal = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    basis = Rotation.align_vectors([normal], [[0.0, 0.0, 1.0]])[0].as_matrix().T
+    local = np.column_stack([rng.uniform(-1, 1, 3000), rng.uniform(-1, 1, 3000), rng.normal(0, 0.005, 3000)])
+    points = (local @ basis).astype(np.float32)
+    np.testing.assert_allclose(basis[2], normal, atol=1e-12)
+    idx, radius = _patches(points, np.arange(0, 3000, 150), 200)
+    frames = pca_frames(points, idx, radius)
+    assert frames.dtype == np.float32 and frames.shape == (20, 3, 3)
+    assert (np.abs(frames[:, :, 2] @ normal) > 0.999).all()
+    # The patch's z coordinate is its offset along the true normal over the radius, up to sign, give or take
+    # |offset| / radius <= 1 times the angle between column 2 and the normal.
+    patch = normalise_patch(points, idx, radius, frames)
+    along_normal = (points[idx] - points[idx[:, :1]]).astype(np.float64) @ normal / radius[:, None]
+    angle = np.arcsin(np.linalg.norm(np.cross(frames[:, :, 2].astype(np.float64), normal), axis=1))
+    assert (np.abs(np.abs(patch[:, :, 2]) - np.abs(along_normal)) <= angle[:, None] + 1e-5).all()
+
+
+def test_known_axes_come_back_in_decreasing_variance():
+    rotation = Rotation.from_euler("xyz", [20, -35, 70], degrees=True).as_matrix()
+    points = _anisotropic_cloud([3.0, 1.0, 0.2], rotation)
+    idx = np.arange(2000, dtype=np.int32)[None]  # one patch holding the whole cloud
+    frames = pca_frames(points, idx, np.array([1.0]))[0].astype(np.float64)
+    np.testing.assert_allclose(np.abs(frames.T @ rotation.T), np.eye(3), atol=0.02)
+    np.testing.assert_allclose(frames.T @ frames, np.eye(3), atol=1e-6)
+    variances = normalise_patch(points, idx, np.array([1.0]), frames[None])[0].var(axis=0)
+    assert variances[0] > variances[1] > variances[2]
+
+
+def test_frames_match_a_per_patch_svd_up_to_column_signs():
+    points = _anisotropic_cloud([1.0, 0.6, 0.1], np.eye(3), n=1500, seed=2).astype(np.float32)
+    idx, radius = _patches(points, np.arange(0, 1500, 37), 120)
+    got = pca_frames(points, idx, radius, block=7).astype(np.float64)
+    want = _svd_frames(points, idx, radius)
+    np.testing.assert_allclose(np.abs(np.einsum("qij,qij->qj", got, want)), 1.0, atol=1e-4)
+    # Our sign rule: each column's entry of largest magnitude is positive.
+    largest = np.take_along_axis(got, np.abs(got).argmax(axis=1)[:, None, :], axis=1)
+    assert (largest > 0).all()
+
+
+def test_rotating_the_input_rotates_the_frames():
+    rotation = Rotation.from_euler("zyx", [110, 25, -60], degrees=True).as_matrix()
+    points = _anisotropic_cloud([1.0, 0.5, 0.05], np.eye(3), n=1200, seed=3)
+    turned = points @ rotation
+    queries = np.arange(0, 1200, 53)
+    idx, radius = _patches(points, queries, 90)
+    frames = pca_frames(points, idx, radius).astype(np.float64)
+    turned_frames = pca_frames(turned, idx, radius).astype(np.float64)
+    # p' = p R gives covariance R^T C R, whose eigenvectors are R^T u: U' = R^T U up to column signs.
+    signs = np.sign(np.einsum("qij,qij->qj", turned_frames, rotation.T @ frames))
+    np.testing.assert_allclose(turned_frames, rotation.T @ frames * signs[:, None, :], atol=1e-4)
+    # So the normalised patch is the same up to the sign of each coordinate.
+    patch = normalise_patch(points, idx, radius, frames)
+    turned_patch = normalise_patch(turned, idx, radius, turned_frames)
+    np.testing.assert_allclose(turned_patch, patch * signs[:, None, :], atol=1e-5)
+
+
+def test_normalised_patch_puts_the_query_at_the_origin_inside_the_unit_ball():
+    points = _anisotropic_cloud([1.0, 1.0, 0.3], np.eye(3), n=800, seed=4).astype(np.float32)
+    idx, radius = _patches(points, np.arange(0, 800, 31), 64)
+    patch = normalise_patch(points, idx, radius, pca_frames(points, idx, radius), block=5)
+    assert patch.shape == (26, 64, 3) and patch.dtype == np.float32
+    np.testing.assert_array_equal(patch[:, 0], 0.0)
+    norms = np.linalg.norm(patch, axis=-1)
+    np.testing.assert_allclose(norms.max(axis=1), 1.0, rtol=1e-5)
+    np.testing.assert_allclose(norms[:, -1], 1.0, rtol=1e-5)
+
+
+def test_block_never_changes_the_frames():
+    points = _anisotropic_cloud([1.0, 0.7, 0.2], np.eye(3), n=600, seed=5)
+    idx, radius = _patches(points, np.arange(0, 600, 19), 50)
+    whole = pca_frames(points, idx, radius)
+    for block in (1, 4, 9):
+        np.testing.assert_array_equal(pca_frames(points, idx, radius, block=block), whole)
+
+
+GOOD = {"points": np.random.default_rng(0).random((6, 3)), "idx": np.array([[0, 1, 2], [3, 4, 5]], dtype=np.int32),
+        "radius": np.array([1.0, 2.0])}
+
+
+@pytest.mark.parametrize(
+    ("bad", "match"),
+    [
+        ({"points": np.zeros((6, 2))}, r"points must be float32 or float64 \(N, 3\); got float64 \(6, 2\)"),
+        ({"points": np.full((6, 3), np.inf)}, r"points must be finite; got 18 non-finite values"),
+        ({"idx": GOOD["idx"].astype(np.int64)}, r"idx must be int32 \(Q, k\) with k >= 1; got int64 \(2, 3\)"),
+        ({"idx": np.zeros(3, dtype=np.int32)}, r"idx must be int32 \(Q, k\) with k >= 1; got int32 \(3,\)"),
+        ({"idx": np.zeros((2, 0), dtype=np.int32)}, r"idx must be int32 \(Q, k\) with k >= 1; got int32 \(2, 0\)"),
+        ({"idx": np.array([[0, -1, 2], [3, 4, 5]], dtype=np.int32)},
+         r"idx must be ids in \[0, N\); got values in \[-1, 5\] \(N = 6\)"),
+        ({"idx": np.array([[0, 1, 2], [3, 4, 6]], dtype=np.int32)},
+         r"idx must be ids in \[0, N\); got values in \[0, 6\] \(N = 6\)"),
+        ({"radius": np.array([1.0])}, r"radius must be float \(Q,\) with Q = 2; got float64 \(1,\)"),
+        ({"radius": np.array([1, 2])}, r"radius must be float \(Q,\) with Q = 2; got int64 \(2,\)"),
+        ({"radius": np.array([0.0, np.nan])}, r"radius must be finite and > 0; got 2 bad values"),
+        ({"radius": np.array([np.inf, 1.0])}, r"radius must be finite and > 0; got 1 bad values"),
+        ({"block": 0}, r"block must be an int >= 1; got 0"),
+    ],
+)
+@pytest.mark.parametrize("op", ["pca_frames", "normalise_patch"])
+def test_bad_patches_are_refused(op, bad, match):
+    args = GOOD | bad
+    with pytest.raises(ValueError, match=match):
+        if op == "pca_frames":
+            pca_frames(**args)
+        else:
+            normalise_patch(**args, frames=np.tile(np.eye(3), (2, 1, 1)))
+
+
+@pytest.mark.parametrize(
+    ("frames", "match"),
+    [
+        (np.eye(3)[None], r"frames must be float \(Q, 3, 3\) with Q = 2; got float64 \(1, 3, 3\)"),
+        (np.zeros((2, 3, 3), dtype=np.int32), r"frames must be float \(Q, 3, 3\) with Q = 2; got int32 \(2, 3, 3\)"),
+        (np.full((2, 3, 3), np.nan), r"frames must be finite; got 18 non-finite values"),
+    ],
+)
+def test_bad_frames_are_refused(frames, match):
+    with pytest.raises(ValueError, match=match):
+        normalise_patch(**GOOD, frames=frames)
