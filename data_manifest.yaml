@@ -38,7 +38,10 @@ datasets:
     kind: generated
     description: small PCPNet-protocol benchmark for the quick main job
     points: 20000
+    pidx: 1000
     seed: 0
+    params:
+      queries: {pool: 2000}
     train: [machined_part, blob, cross_boxes, torus]
     test: [ball, d20, star_prism_sharp, pipe_bent, superquadric_boxy]
     analytic: [sphere_analytic]

@@ -129,6 +129,14 @@ def build_params(pipeline: Pipeline, overrides: Mapping[str, Mapping[str, Any]])
     return params
 
 
+def _merge_params(base: Mapping[str, Mapping[str, Any]], over: Mapping[str, Mapping[str, Any]]) -> dict:
+    """A dataset's parameter defaults with the command line's overrides on top, per stage and field."""
+    merged = {stage: dict(values) for stage, values in base.items()}
+    for stage, values in over.items():
+        merged.setdefault(stage, {}).update(values)
+    return merged
+
+
 def stage_units(stage: Stage, view: DatasetView) -> list[str | None]:
     """The shapes of ``view`` that ``stage`` makes a unit for ([None] for a global stage)."""
     if stage.scope == "global":
@@ -179,10 +187,10 @@ def build_plan(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache, s
     for name in selection.only | selection.force:
         if name not in pipeline.stage_names:
             raise SetupError(f"unknown stage {name!r}{_did_you_mean(name, pipeline.stage_names)}")
-    params = build_params(pipeline, selection.overrides)
     digests = FileDigests(cache)
     items: dict[Unit, PlanItem] = {}
     for view in views:
+        params = build_params(pipeline, _merge_params(getattr(view.entry, "params", None) or {}, selection.overrides))
         units_of = {s.name: set(stage_units(s, view)) for s in stages}
         for stage in stages:
             stage_params = params[stage.name]

@@ -1,13 +1,14 @@
 """Parses and validates data manifests: which datasets exist, of which source kind, with what settings.
 
-A manifest is YAML: ``{default: NAME, datasets: {NAME: {kind: KIND, ...}}}``. Each dataset entry is validated by
-the pydantic model its pipeline registers for ``kind``. Several files merge in order: a later file's dataset entry
+A manifest is YAML: ``{default: NAME, datasets: {NAME: {kind: KIND, params: {STAGE: {PARAM: VALUE}}, ...}}}``.
+Each dataset entry is validated by the pydantic model its pipeline registers for ``kind``; its optional ``params``
+are that dataset's stage-parameter defaults (command-line ``-p`` still wins). Several files merge in order: a later file's dataset entry
 replaces an earlier one of the same name, and its ``default`` wins. Every error is one line ``file:line: problem``.
 """
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,7 @@ class ManifestEntry:
     model: BaseModel
     file: Path
     line: int
+    params: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
     @property
     def where(self) -> str:
@@ -114,6 +116,11 @@ def load_manifest(paths: Sequence[Path], kinds: Mapping[str, type[BaseModel]]) -
             if kind not in kinds:
                 raise SetupError(f"{path.name}:{_line(root, loc + ['kind'])}: dataset {name!r} has unknown kind "
                                  f"{kind!r} (known: {', '.join(sorted(kinds))})")
+            params = raw.get("params") or {}
+            if not isinstance(params, dict) or not all(isinstance(v, dict) for v in params.values()):
+                raise SetupError(f"{path.name}:{_line(root, loc + ['params'])}: dataset {name!r}: params must map "
+                                 "stage -> {param: value}")
+            raw = {k: v for k, v in raw.items() if k != "params"}
             try:
                 model = kinds[kind].model_validate(raw)
             except ValidationError as exc:
@@ -121,7 +128,7 @@ def load_manifest(paths: Sequence[Path], kinds: Mapping[str, type[BaseModel]]) -
                 where = ".".join(str(p) for p in err["loc"])
                 raise SetupError(f"{path.name}:{_line(root, loc + list(err['loc']))}: dataset {name!r}: "
                                  f"{where}: {err['msg']}") from None
-            datasets[name] = ManifestEntry(name, model, path, line)
+            datasets[name] = ManifestEntry(name, model, path, line, params)
     if default is not None and default not in datasets:
         raise SetupError(f"manifest default {default!r} is not a dataset (known: {', '.join(sorted(datasets))})")
     return Manifest(default, datasets)

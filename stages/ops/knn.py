@@ -96,8 +96,9 @@ class KnnIndex:
                 )
             return queries, self.points[queries]
         if queries.ndim == 2 and queries.shape[1] == 3 and queries.dtype.kind == "f":
-            if not np.isfinite(queries).all():
-                raise ValueError(f"queries must be finite; got {np.count_nonzero(~np.isfinite(queries))} non-finite values")
+            bad = np.count_nonzero(~np.isfinite(queries))
+            if bad:
+                raise ValueError(f"queries must be finite; got {bad} non-finite values")
             return None, np.ascontiguousarray(queries, dtype=np.float64)
         raise ValueError(
             f"queries must be integer ids (Q,) or float positions (Q, 3); got {queries.dtype} {queries.shape}"

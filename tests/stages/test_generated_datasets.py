@@ -34,7 +34,7 @@ def test_same_seed_gives_byte_identical_stores_and_another_seed_differs(tmp_path
     caches = {}
     for label, seed in (("a", 0), ("b", 0), ("c", 1)):
         ws = Workspace(PIPELINE, [SHIPPED_MANIFEST, _tiny(tmp_path, seed)], tmp_path / label)
-        assert ws.run(datasets=["tiny"], scheduler="sync").ok
+        assert ws.run(datasets=["tiny"], only=["source"], scheduler="sync").ok
         caches[label] = {p.name: file_bytes(p) for p in complete_store_dirs(ws.cache.root, "source")}
     assert caches["a"] == caches["b"] and len(caches["a"]) == 2 * 1 + 4 * 2 + 2 * 1
     assert not set(caches["a"]) & set(caches["c"])  # other keys ...
@@ -45,7 +45,7 @@ def test_same_seed_gives_byte_identical_stores_and_another_seed_differs(tmp_path
 
 def test_generated_store_matches_its_name(tmp_path):
     ws = Workspace(PIPELINE, [SHIPPED_MANIFEST, _tiny(tmp_path)], tmp_path / "c")
-    ws.run(datasets=["tiny"], scheduler="sync")
+    ws.run(datasets=["tiny"], only=["source"], scheduler="sync")
     clean = ws.open("source", "tiny", "sphere_analytic600")
     assert np.allclose(np.linalg.norm(clean["points"], axis=1), 1, atol=1e-6)
     assert np.allclose(clean["normals"], clean["points"], atol=1e-6)  # exactly radial on the analytic sphere
@@ -65,7 +65,7 @@ def test_export_then_ingest_as_pcpnet_dir_round_trips(tmp_path, capsys):
     back = tmp_path / "back.yaml"
     back.write_text(f"datasets:\n  back:\n    kind: pcpnet_dir\n    root: {out}\n    train: [trainingset.txt]\n")
     ws = Workspace(PIPELINE, [SHIPPED_MANIFEST, manifest, back], cache)
-    assert ws.run(datasets=["back"], scheduler="sync").ok
+    assert ws.run(datasets=["back"], only=["source"], scheduler="sync").ok
     for shape in ws.view("back").shapes:
         ours, theirs = ws.open("source", "back", shape), ws.open("source", "tiny", shape)
         assert np.abs(ours["points"] - theirs["points"]).max() <= 5e-7 + 1e-6 * np.abs(theirs["points"]).max()
@@ -84,7 +84,8 @@ def test_add_meshes_builds_a_benchmark_from_mesh_files(tmp_path, shared_data, ca
     code = main(["add-meshes", str(meshes), "--name", "mine", "--points", "2000", "--to", str(target),
                  "--cache", str(tmp_path / "c"), "--train", "stanford-bunny"])
     assert code == 0, capsys.readouterr()
-    assert main(["plan", "--json", "--manifest", str(target), "--dataset", "mine", "--cache", str(tmp_path / "c")]) == 0
+    assert main(["plan", "--json", "--manifest", str(target), "--dataset", "mine", "--cache", str(tmp_path / "c"),
+                 "--only", "source"]) == 0
     plan = json.loads(capsys.readouterr().out.split("\n", 1)[1])
     shapes = sorted(p["shape"] for p in plan)
     assert {p["action"] for p in plan} == {"reuse"} and len(shapes) == 4 + 6
@@ -98,7 +99,7 @@ def test_unreadable_mesh_fails_its_units_with_the_file_name(tmp_path, capsys):
     target = tmp_path / "mine.yaml"
     target.write_text(f"datasets:\n  mine:\n    kind: mesh_dir\n    root: {meshes}\n    points: 500\n")
     code = main(["run", "--manifest", str(target), "--dataset", "mine", "--cache", str(tmp_path / "c"),
-                 "--keep-going", "--scheduler", "sync"])
+                 "--keep-going", "--scheduler", "sync", "--only", "source"])
     err = capsys.readouterr().err
     assert code == 1 and "broken.obj" in err
     assert not complete_store_dirs(tmp_path / "c", "source")

@@ -38,7 +38,7 @@ def test_real_armadillo_round_trips_exactly(tmp_path, pcpnet_dir):
     for suffix in (".xyz", ".normals", ".pidx"):
         shutil.copy(pcpnet_dir / f"armadillo100k{suffix}", root)
     ws = Workspace(PIPELINE, [SHIPPED_MANIFEST, _manifest(tmp_path, root, ["armadillo100k"])], tmp_path / "cache")
-    assert ws.run(scheduler="sync").ok
+    assert ws.run(scheduler="sync", only=["source"]).ok
     store = ws.open("source", "d", "armadillo100k")
     # independent parse of the text: float() per token, as exact as text-to-double gets
     text_points = np.array([[float(t) for t in line.split()] for line in (root / "armadillo100k.xyz").open()])
@@ -118,7 +118,8 @@ def test_bad_input_corpus_gives_precise_errors_and_commits_nothing(tmp_path, cap
     _corrupt(root, "renorm100k", ".normals", _set(0, "0 0 1.0004"))
     manifest = _manifest(tmp_path, root, shapes, "    checksums: {checksum100k.xyz: '" + "0" * 64 + "'}\n")
     cache = tmp_path / "cache"
-    code = main(["run", "--manifest", str(manifest), "--cache", str(cache), "--keep-going", "--scheduler", "sync"])
+    code = main(["run", "--manifest", str(manifest), "--cache", str(cache), "--keep-going", "--scheduler", "sync",
+                 "--only", "source"])
     out, err = capsys.readouterr()
     assert code == 1
     lines = {line.split(": ", 1)[0].split("/")[-1]: line for line in err.splitlines() if line.startswith("  failed ")}
@@ -131,7 +132,7 @@ def test_bad_input_corpus_gives_precise_errors_and_commits_nothing(tmp_path, cap
     for name, regex in expected.items():
         assert re.search(regex, lines[name]), (name, lines[name])
     ws = Workspace(PIPELINE, [SHIPPED_MANIFEST, manifest], cache)
-    status = {str(i.unit).split("/")[-1]: i.action for i in ws.plan()}
+    status = {str(i.unit).split("/")[-1]: i.action for i in ws.plan(only=["source"])}
     assert status["good100k"] == "reuse" and status["renorm100k"] == "reuse"
     assert all(status[name] == "run" for name in expected)
     complete = [p for p in (cache / "stores" / "source").iterdir() if (p / "_complete.json").is_file()]
@@ -147,7 +148,8 @@ def test_every_error_is_one_line(tmp_path, capsys):
     _cloud(root, "a100k")
     _corrupt(root, "a100k", ".xyz", _set(2, "1 2 3 4 5"))
     manifest = _manifest(tmp_path, root, ["a100k"])
-    assert main(["run", "--manifest", str(manifest), "--cache", str(tmp_path / "c"), "--scheduler", "sync"]) == 1
+    assert main(["run", "--manifest", str(manifest), "--cache", str(tmp_path / "c"), "--scheduler", "sync",
+                 "--only", "source"]) == 1
     err = capsys.readouterr().err
     failed = [line for line in err.splitlines() if "a100k.xyz" in line]
     assert len(failed) == 1 and failed[0].endswith("a100k.xyz:3: expected 3 columns, found 5")
@@ -157,35 +159,47 @@ def test_every_error_is_one_line(tmp_path, capsys):
 def test_cli_plan_json_status_inspect_verify_gc(tmp_path, capsys):
     root = tmp_path / "data"
     root.mkdir()
-    for i, name in enumerate(["a100k", "b100k_noise_white_1.00e-02"]):
+    shapes = ["a100k", "b100k", "b100k_noise_white_1.00e-02"]
+    for i, name in enumerate(shapes):
         _cloud(root, name, seed=i)
-    m = ["--manifest", str(_manifest(tmp_path, root, ["a100k", "b100k_noise_white_1.00e-02"])),
-         "--cache", str(tmp_path / "c")]
-    assert main(["plan", "--json", *m]) == 0
+    m = ["--manifest", str(_manifest(tmp_path, root, shapes)), "--cache", str(tmp_path / "c")]
+    src = ["--only", "source"]
+    assert main(["plan", "--json", *src, *m]) == 0
     plan = json.loads(capsys.readouterr().out)
-    assert [(p["stage"], p["action"], p["reason"]) for p in plan] == [("source", "run", "missing")] * 2
+    assert [(p["stage"], p["action"], p["reason"]) for p in plan] == [("source", "run", "missing")] * 3
     assert {"stage", "unit", "action", "reason"} <= set(plan[0])
-    assert main(["run", "--scheduler", "sync", *m]) == 0
-    assert "source: 2 computed" in capsys.readouterr().out
-    assert main(["plan", "--json", *m]) == 0
+    assert main(["run", "--scheduler", "sync", *src, *m]) == 0
+    assert "source: 3 computed" in capsys.readouterr().out
+    assert main(["plan", "--json", *src, *m]) == 0
     assert {p["action"] for p in json.loads(capsys.readouterr().out)} == {"reuse"}
     assert main(["status", "--json", *m]) == 0
-    assert json.loads(capsys.readouterr().out)["source"] == {"complete": 2, "missing": 0, "stale": 0}
+    status = json.loads(capsys.readouterr().out)
+    assert status["source"] == {"complete": 3, "missing": 0, "stale": 0}
+    assert status["knn"] == {"complete": 0, "missing": 3, "stale": 0}
     assert main(["status", "--json", "-p", "source.normal_tolerance=0.01", *m]) == 0
-    assert json.loads(capsys.readouterr().out)["source"] == {"complete": 0, "missing": 0, "stale": 2}
+    assert json.loads(capsys.readouterr().out)["source"] == {"complete": 0, "missing": 0, "stale": 3}
     assert main(["inspect", "source", "--shape", "b100k_noise_white_1.00e-02", "--json", *m]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["arrays"]["points"]["shape"] == [20, 3] and info["arrays"]["pidx"]["dtype"] == "<i4"
     assert info["attrs"]["noise"] == 0.01 and info["attrs"]["clean_twin"] == "b100k"
     assert main(["verify", *m]) == 0
-    assert "verified 2 stores: 2 ok, 0 corrupt" in capsys.readouterr().out
-    assert main(["run", "--scheduler", "sync", "-p", "source.normal_tolerance=0.01", *m]) == 0
+    assert "verified 3 stores: 3 ok, 0 corrupt" in capsys.readouterr().out
+    assert main(["run", "--scheduler", "sync", "-p", "source.normal_tolerance=0.01", *src, *m]) == 0
     capsys.readouterr()
     assert main(["gc", *m]) == 0
-    assert "2 stores removed" in capsys.readouterr().out
-    assert main(["plan", "--json", *m]) == 0
+    assert "3 stores removed" in capsys.readouterr().out
+    assert main(["plan", "--json", *src, *m]) == 0
     assert {p["reason"] for p in json.loads(capsys.readouterr().out)} == {"cached"}
     assert main(["inspect", "source", "--shape", "nope", *m]) == 2
     assert "has no unit for shape 'nope'" in capsys.readouterr().err
     assert main(["plan", "--bogus", *m]) == 2
     assert "unrecognized arguments: --bogus" in capsys.readouterr().err
+
+
+def test_a_noisy_training_shape_without_its_clean_twin_cannot_be_planned(tmp_path, capsys):
+    root = tmp_path / "data"
+    root.mkdir()
+    _cloud(root, "b100k_noise_white_1.00e-02")
+    m = ["--manifest", str(_manifest(tmp_path, root, ["b100k_noise_white_1.00e-02"])), "--cache", str(tmp_path / "c")]
+    assert main(["plan", *m]) == 2
+    assert "needs source:d/b100k, which dataset 'd' does not have" in capsys.readouterr().err
