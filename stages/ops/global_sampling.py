@@ -27,6 +27,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from stages.ops._checks import check_points
+
 # Queries per vectorised block of distances and weights: two (block, N) float64 arrays, 13 MB each at block = 16
 # and N = 100k. The draw itself runs row by row on 100k-element arrays, so wider blocks gain nothing.
 DEFAULT_BLOCK = 16
@@ -76,7 +78,7 @@ def global_sample(
     seed: a non-negative int or a sequence of them (the shape's entropy). block: int >= 1, queries per
     vectorised block (bounds memory to a few block * N floats, never changes the result).
     """
-    points = _check_points(points)
+    points = check_points(points)
     n = len(points)
     queries = _check_ids("queries", queries, n)
     for name, value in (("r", r), ("draws", draws), ("block", block)):
@@ -110,7 +112,7 @@ def sampling_weights(points: np.ndarray, query: int, dmax: float, r_set: np.ndar
     dmax. r_set: (m,) integer, its R for one draw (-1 entries are ignored). g / g.sum() is the law of the first
     drawn id; later ids follow g renormalised over the ids not yet drawn.
     """
-    points = _check_points(points)
+    points = check_points(points)
     if not isinstance(query, (int, np.integer)) or isinstance(query, bool) or not 0 <= query < len(points):
         raise ValueError(f"query must be a point id in [0, N); got {query!r} (N = {len(points)})")
     r_set = _check_ids("r_set", r_set, len(points), allow_fill=True)
@@ -176,15 +178,6 @@ def _smallest(keys: np.ndarray, r: int, stride: int) -> np.ndarray:
     candidates = np.flatnonzero(keys <= bound)
     chosen = candidates[np.argpartition(keys[candidates], r - 1)[:r]]
     return chosen[np.argsort(keys[chosen])]
-
-
-def _check_points(points: np.ndarray) -> np.ndarray:
-    points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3 or points.dtype.kind != "f":
-        raise ValueError(f"points must be float32 or float64 (N, 3); got {points.dtype} {points.shape}")
-    if not np.isfinite(points).all():
-        raise ValueError(f"points must be finite; got {np.count_nonzero(~np.isfinite(points))} non-finite values")
-    return points
 
 
 def _check_ids(name: str, ids: np.ndarray, n: int, *, allow_fill: bool = False) -> np.ndarray:

@@ -21,6 +21,8 @@ import numpy as np
 from pykdtree.kdtree import KDTree
 from scipy.spatial import cKDTree
 
+from stages.ops._checks import check_points
+
 # Row block of queries per backend call: at k = 700 the backend's temporaries are 4096 * 700 * 16 B = 46 MB.
 DEFAULT_BLOCK = 4096
 
@@ -51,7 +53,7 @@ class KnnIndex:
     """
 
     def __init__(self, points: np.ndarray):
-        self.points = np.ascontiguousarray(_check_points(points), dtype=np.float64)
+        self.points = np.ascontiguousarray(check_points(points), dtype=np.float64)
         self._trees: dict[str, KDTree | cKDTree] = {}
 
     @property
@@ -134,15 +136,6 @@ def _put_query_first(idx: np.ndarray, ids: np.ndarray) -> None:
     missing = np.flatnonzero(~found)
     idx[missing, 1:] = idx[missing, :-1]
     idx[missing, 0] = ids[missing]
-
-
-def _check_points(points: np.ndarray) -> np.ndarray:
-    points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3 or points.dtype.kind != "f":
-        raise ValueError(f"points must be float32 or float64 (N, 3); got {points.dtype} {points.shape}")
-    if not np.isfinite(points).all():
-        raise ValueError(f"points must be finite; got {np.count_nonzero(~np.isfinite(points))} non-finite values")
-    return points
 
 
 def _check_int(name: str, value: int, low: int, high: int | None, note: str) -> None:
