@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from stages.ops._checks import check_float_rows
+
 __all__ = ["pca_normals", "jet_normals", "jet_coefficient_count"]
 
 # About 16 MiB of float64 per (rows, k, width) temporary: large enough that per-block overhead is negligible, small
@@ -155,13 +157,8 @@ def _validate(
     points: np.ndarray, idx: np.ndarray, k: int, block_rows: int | None, *, min_k: int, width: int
 ) -> tuple[np.ndarray, np.ndarray, int, int]:
     """Check the shared arguments; return float64 points, idx, int k and a concrete block size."""
-    points = np.asarray(points)
+    points = check_float_rows(points, "points")
     idx = np.asarray(idx)
-    if points.ndim != 2 or points.shape[1] != 3 or not np.issubdtype(points.dtype, np.floating):
-        raise ValueError(f"points must be a float array (N, 3); got {points.dtype} {points.shape}")
-    if not np.isfinite(points).all():
-        bad = int(np.flatnonzero(~np.isfinite(points).all(axis=1))[0])
-        raise ValueError(f"points must be finite; row {bad} is {points[bad].tolist()}")
     if idx.ndim != 2 or idx.dtype != np.int32:
         raise ValueError(f"idx must be int32 (Q, K); got {idx.dtype} {idx.shape}")
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not min_k <= k <= idx.shape[1]:
@@ -175,4 +172,4 @@ def _validate(
         block_rows = max(1, _BLOCK_FLOATS // (k * width))
     elif isinstance(block_rows, bool) or not isinstance(block_rows, (int, np.integer)) or block_rows < 1:
         raise ValueError(f"block_rows must be a positive int or None; got {block_rows!r}")
-    return points.astype(np.float64, copy=False), idx, k, int(block_rows)
+    return points, idx, k, int(block_rows)

@@ -22,6 +22,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from stages.ops._checks import check_points
 from stages.ops.knn import KnnIndex
 
 # Median of the chi distribution with 3 degrees of freedom, sqrt(chi2(3).median()): the median length of an
@@ -95,7 +96,7 @@ def surface_confidence(
     noisy_points: (N, 3) float, finite. clean_points: (M, 3) float, finite, M >= 1. scale: finite float > 0,
     normally ``bbox_diagonal(clean_points)``. sigma_s: finite float > 0.
     """
-    noisy_points = _check_vectors("noisy_points", noisy_points)
+    noisy_points = check_points(noisy_points, "noisy_points")
     clean_points = _check_cloud("clean_points", clean_points)
     _check_positive("scale", scale)
     _check_positive("sigma_s", sigma_s)
@@ -130,7 +131,7 @@ def corrected_normals(clean_normals: np.ndarray, nearest: np.ndarray) -> np.ndar
 
     clean_normals: (M, 3) float, finite. nearest: (N,) integer ids in [0, M).
     """
-    clean_normals = _check_vectors("clean_normals", clean_normals)
+    clean_normals = check_points(clean_normals, "clean_normals")
     return clean_normals[_check_nearest(nearest, len(clean_normals))]
 
 
@@ -140,7 +141,7 @@ def index_correspondence(noisy_points: np.ndarray, clean_points: np.ndarray, noi
     noisy_points: (N, 3) float, finite. clean_points: (M, 3) float, finite, M >= 1. noise_std: finite float
     >= 0, the per-axis standard deviation of the noise, in the clouds' units.
     """
-    noisy_points = _check_vectors("noisy_points", noisy_points)
+    noisy_points = check_points(noisy_points, "noisy_points")
     clean_points = _check_cloud("clean_points", clean_points)
     if not (isinstance(noise_std, (int, float, np.floating)) and np.isfinite(noise_std) and noise_std >= 0):
         raise ValueError(f"noise_std must be a finite float >= 0; got {noise_std!r}")
@@ -153,24 +154,15 @@ def index_correspondence(noisy_points: np.ndarray, clean_points: np.ndarray, noi
     return Correspondence(len(noisy_points), len(clean_points), median, expected, corresponds)
 
 
-def _check_vectors(name: str, array: np.ndarray) -> np.ndarray:
-    array = np.asarray(array)
-    if array.ndim != 2 or array.shape[1] != 3 or array.dtype.kind != "f":
-        raise ValueError(f"{name} must be float32 or float64 (N, 3); got {array.dtype} {array.shape}")
-    if not np.isfinite(array).all():
-        raise ValueError(f"{name} must be finite; got {np.count_nonzero(~np.isfinite(array))} non-finite values")
-    return array
-
-
 def _check_cloud(name: str, points: np.ndarray) -> np.ndarray:
-    points = _check_vectors(name, points)
+    points = check_points(points, name)
     if not len(points):
         raise ValueError(f"{name} must hold at least one point; got (0, 3)")
     return points
 
 
 def _check_normals(name: str, normals: np.ndarray) -> np.ndarray:
-    normals = _check_vectors(name, normals)
+    normals = check_points(normals, name)
     zero = ~normals.any(axis=1)
     if zero.any():
         raise ValueError(f"{name} must have non-zero rows; got {np.count_nonzero(zero)} zero rows")

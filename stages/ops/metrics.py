@@ -24,6 +24,8 @@ from typing import NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
+from stages.ops._checks import check_float_rows
+
 __all__ = [
     "PGP_THRESHOLDS",
     "OrientedAngles",
@@ -144,9 +146,9 @@ def cnd_reference(noisy_points: np.ndarray, clean_points: np.ndarray, clean_norm
         noisy_points[j] (Euclidean, exact kd-tree search; among equidistant points the kd-tree's choice). A clean
         shape evaluated against itself gets its own normals back, so CND equals RMSE there.
     """
-    noisy_points = _check_vectors("noisy_points", noisy_points)
-    clean_points = _check_vectors("clean_points", clean_points)
-    clean_normals = _check_vectors("clean_normals", clean_normals)
+    noisy_points = check_float_rows(noisy_points, "noisy_points", "n")
+    clean_points = check_float_rows(clean_points, "clean_points", "n")
+    clean_normals = check_float_rows(clean_normals, "clean_normals", "n")
     if clean_points.shape[0] == 0:
         raise ValueError("clean_points must hold at least one point (M, 3); got (0, 3)")
     if clean_normals.shape != clean_points.shape:
@@ -221,7 +223,7 @@ def _cosines(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
 
 
 def _unit_rows(name: str, vectors: np.ndarray) -> np.ndarray:
-    vectors = _check_vectors(name, vectors)
+    vectors = check_float_rows(vectors, name, "n")
     lengths = np.linalg.norm(vectors, axis=1)
     zero = np.flatnonzero(lengths == 0)
     if zero.size:
@@ -232,15 +234,6 @@ def _unit_rows(name: str, vectors: np.ndarray) -> np.ndarray:
     return vectors / lengths[:, None]
 
 
-def _check_vectors(name: str, vectors: np.ndarray) -> np.ndarray:
-    """Require a finite float (n, 3) array; return it as float64."""
-    vectors = np.asarray(vectors)
-    if vectors.ndim != 2 or vectors.shape[1] != 3 or not np.issubdtype(vectors.dtype, np.floating):
-        raise ValueError(f"{name} must be a float array (n, 3); got {vectors.dtype} {vectors.shape}")
-    if not np.isfinite(vectors).all():
-        bad = int(np.flatnonzero(~np.isfinite(vectors).all(axis=1))[0])
-        raise ValueError(f"{name} must be finite; row {bad} is {vectors[bad].tolist()}")
-    return vectors.astype(np.float64, copy=False)
 
 
 def _check_angles(angles: np.ndarray) -> np.ndarray:
