@@ -20,6 +20,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from stages.synth._checks import as_point_rows
+
 __all__ = ["MeshSample", "sample_mesh"]
 
 # A triangle whose doubled area is below this fraction of the largest one has a normal that is rounding noise
@@ -61,7 +63,7 @@ def sample_mesh(
         ValueError: on a malformed argument, or when every face has zero area times weight.
         TypeError: when ``rng`` is not a numpy Generator.
     """
-    vertices = _as_vertices(vertices)
+    vertices = as_point_rows(vertices, "vertices", "V")
     faces = _as_faces(faces, len(vertices))
     if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
         raise ValueError(f"n must be a positive int; got {n!r}")
@@ -99,17 +101,6 @@ def _areas_and_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndar
     normals = np.zeros_like(cross)
     np.divide(cross, doubled[:, None], out=normals, where=~degenerate[:, None])
     return 0.5 * doubled, normals
-
-
-def _as_vertices(vertices: np.ndarray) -> np.ndarray:
-    arr = np.asarray(vertices)
-    if arr.ndim != 2 or arr.shape[1] != 3 or not np.issubdtype(arr.dtype, np.number) or len(arr) == 0:
-        raise ValueError(f"vertices must be a non-empty numeric array (V, 3); got {arr.dtype} {arr.shape}")
-    arr = arr.astype(np.float64, copy=False)
-    if not np.isfinite(arr).all():
-        bad = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
-        raise ValueError(f"vertices must be finite; row {bad} is {arr[bad].tolist()}")
-    return arr
 
 
 def _as_faces(faces: np.ndarray, n_vertices: int) -> np.ndarray:

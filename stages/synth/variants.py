@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from stages.synth._checks import as_point_rows
+
 __all__ = ["NOISE_LEVELS", "add_white_noise", "gradient_face_weights", "striped_face_weights", "pidx"]
 
 NOISE_LEVELS = (0.01, 0.05, 0.1)
@@ -46,7 +48,7 @@ def add_white_noise(points: np.ndarray, s: float, rng: np.random.Generator) -> n
     Returns:
         (N, 3) float64: points + (u - 1/2) * s * Lmax, u uniform in [0, 1) per coordinate.
     """
-    points = _as_points(points, "points")
+    points = as_point_rows(points, "points")
     s = _nonnegative_float(s, "s")
     _check_rng(rng)
     lmax = float(np.max(points.max(axis=0) - points.min(axis=0)))
@@ -141,7 +143,7 @@ def _layer_densities(layers: int, lo: float, hi: float) -> np.ndarray:
 
 def _l1_coordinate(face_centroids: np.ndarray, bbmin: np.ndarray, bbmax: np.ndarray) -> np.ndarray:
     """(F,) f = sum(c - bbmin) / sum(bbmax - bbmin), checked to lie in [0, 1] and clipped to it."""
-    centroids = _as_points(face_centroids, "face_centroids")
+    centroids = as_point_rows(face_centroids, "face_centroids")
     lo = _as_corner(bbmin, "bbmin")
     hi = _as_corner(bbmax, "bbmax")
     extent = float(np.sum(hi - lo))
@@ -153,17 +155,6 @@ def _l1_coordinate(face_centroids: np.ndarray, bbmin: np.ndarray, bbmax: np.ndar
     if f.min() < -_F_SLACK or f.max() > 1 + _F_SLACK:
         raise ValueError(f"face_centroids must lie inside [bbmin, bbmax]; L1 coordinates span [{f.min()}, {f.max()}]")
     return np.clip(f, 0.0, 1.0)
-
-
-def _as_points(points: np.ndarray, name: str) -> np.ndarray:
-    arr = np.asarray(points)
-    if arr.ndim != 2 or arr.shape[1] != 3 or not np.issubdtype(arr.dtype, np.number) or len(arr) == 0:
-        raise ValueError(f"{name} must be a non-empty numeric array (N, 3); got {arr.dtype} {arr.shape}")
-    arr = arr.astype(np.float64, copy=False)
-    if not np.isfinite(arr).all():
-        bad = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
-        raise ValueError(f"{name} must be finite; row {bad} is {arr[bad].tolist()}")
-    return arr
 
 
 def _as_corner(corner: np.ndarray, name: str) -> np.ndarray:
