@@ -8,8 +8,6 @@ process. Writes reports/benchmarks/ingest.json.
 """
 from __future__ import annotations
 
-import io
-import json
 import sys
 import tempfile
 import time
@@ -21,6 +19,7 @@ import pandas as pd
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from benchmarks._report import write_result  # noqa: E402
 from stages.pcpnet_io import parse_float_table  # noqa: E402
 
 SHARED = REPO.parent / "shared" / "data" / "pcpnet" / "armadillo100k.xyz"
@@ -56,10 +55,7 @@ def main() -> None:
                            "pandas.read_csv(sep=' ')": round(mb / pandas_t, 1)},
               "speedup_vs_loadtxt": round(loadtxt_t / ours_t, 2), "ratio_vs_bare_pandas": round(ours_t / pandas_t, 2),
               "identical_values": True}
-    print(json.dumps(result, indent=1))
-    out = REPO / "reports" / "benchmarks" / "ingest.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1) + "\n")
+    write_result("ingest", result)
 
 
 if __name__ == "__main__":

@@ -6,18 +6,17 @@ Each time is the best of ``REPEATS[k]`` runs in this process; ratios, not absolu
 """
 from __future__ import annotations
 
-import json
 import os
 import platform
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import scipy
 from pykdtree.kdtree import KDTree
 from scipy.spatial import cKDTree
 
+from benchmarks._report import write_result
 from stages.ops.knn import PYKDTREE_MAX_K, KnnIndex, knn_backend
 from tests.stages.ops.test_knn import sphere_cloud
 
@@ -26,7 +25,6 @@ KS = (16, 32, 64, 112, 700)
 QS = (5000, 20000)
 # Small-k queries take milliseconds and jitter most on a shared machine, so they get more repeats.
 REPEATS = {16: 7, 32: 7, 64: 7, 112: 5, 700: 3}
-OUT = Path("reports/benchmarks/knn_backends.json")
 
 
 def _best(fns, repeats: int) -> list[float]:
@@ -84,9 +82,7 @@ def main() -> None:
         "build": build,
         "rows": rows,
     }
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"wrote {OUT}")
+    print(f"wrote {write_result('knn_backends', report)}")
 
 
 if __name__ == "__main__":

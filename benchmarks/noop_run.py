@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import json
 import subprocess
 import sys
 import tempfile
@@ -22,6 +21,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from benchmarks._report import write_result  # noqa: E402
 from stages.app import main  # noqa: E402
 
 
@@ -69,10 +69,7 @@ def main_bench() -> None:
               "points_per_shape": args.points, "first_run_s": round(first, 3), "noop_run_s": round(noop, 3),
               "noop_cli_process_s": round(noop_cli, 3), "noop_over_first": round(noop / first, 4),
               "target": "no-op under 2 s"}
-    print(json.dumps(result, indent=1))
-    out = REPO / "reports" / "benchmarks" / "noop_run.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1) + "\n")
+    write_result("noop_run", result)
 
 
 if __name__ == "__main__":

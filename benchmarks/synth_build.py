@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import json
 import os
 import sys
 import tempfile
@@ -20,6 +19,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from benchmarks._report import write_result  # noqa: E402
 from stages.app import main  # noqa: E402
 from stages.synth.generate import generate_cloud  # noqa: E402
 from stages.synth.shapes import build_mesh  # noqa: E402
@@ -55,9 +55,7 @@ def main_bench() -> None:
               "mesh_build_s": round(build_s, 3), "shape": args.shape, "per_100k_cloud_s": per_variant,
               "synth_clouds": clouds, "synth_build_s": round(total, 1), "synth_store_MB": round(size / 1e6, 1),
               "target": "whole synth build under 120 s on 2 cores"}
-    print(json.dumps(result, indent=1))
-    out = REPO / "reports" / "benchmarks" / "synth_build.json"
-    out.write_text(json.dumps(result, indent=1) + "\n")
+    write_result("synth_build", result)
 
 
 if __name__ == "__main__":
