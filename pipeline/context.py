@@ -39,9 +39,6 @@ class Context:
         return {shape if shape != GLOBAL_SHAPE else None: StoreReader(cache.store_path(unit.stage, key), key)
                 for shape, (unit, key) in self._dep(alias).items()}
 
-    def dep_shapes(self, alias: str) -> list[str]:
-        return list(self._dep(alias))
-
     def _dep(self, alias: str) -> dict[str, tuple[Any, str]]:
         if alias not in self._deps:
             raise KeyError(f"no dependency {alias!r}; declared: {sorted(self._deps)}")

@@ -191,11 +191,11 @@ def build_plan(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache, s
     items: dict[Unit, PlanItem] = {}
     for view in views:
         params = build_params(pipeline, _merge_params(getattr(view.entry, "params", None) or {}, selection.overrides))
-        units_of = {s.name: set(stage_units(s, view)) for s in stages}
+        units_of = {s.name: stage_units(s, view) for s in stages}
         for stage in stages:
             stage_params = params[stage.name]
             params_json = normalise(stage_params)
-            for shape in stage_units(stage, view):
+            for shape in units_of[stage.name]:
                 unit = Unit(stage.name, view.name, shape)
                 deps: dict[str, dict[str, tuple[Unit, str]]] = {}
                 for dep in stage.deps:

@@ -21,11 +21,10 @@ from pipeline.graph import PlanItem
 from pipeline.stage import Pipeline
 from pipeline.store import publish
 
-STATUSES = ("computed", "reused", "failed", "skipped", "not run")
-
-
 @dataclass
 class UnitResult:
+    """How one unit ended: status is computed, reused, failed, skipped (upstream failed) or not run."""
+
     unit: Any
     key: str
     status: str

@@ -71,8 +71,7 @@ def _add_meshes_args(parser: argparse.ArgumentParser) -> None:
 def cmd_add_meshes(args: argparse.Namespace, ws: Workspace) -> int:
     if not args.dir.is_dir():
         raise SetupError(f"{args.dir}: not a folder")
-    manifest = yaml.safe_load(args.to.read_text()) if args.to.is_file() else {}
-    manifest = manifest or {}
+    manifest = (yaml.safe_load(args.to.read_text()) if args.to.is_file() else None) or {}
     manifest.setdefault("datasets", {})[args.name] = {"kind": "mesh_dir", "root": str(args.dir.resolve()),
                                                       "points": args.points, "train": args.train}
     args.to.write_text(yaml.safe_dump(manifest, sort_keys=False))

@@ -37,12 +37,18 @@ OUTPUTS = (
 )
 
 
+def _origin(meta: dict) -> tuple[str, str]:
+    """A generated cloud's origin and where: ``library``/``analytic`` and a shape name, or ``file`` and a path."""
+    origin, _, where = meta["source"].partition(":")
+    return origin, where
+
+
 def _files(view: DatasetView, shape: str | None, params: SourceParams) -> list[Path]:
     meta = view.meta[shape]
     if meta["kind"] == "pcpnet_dir":
         root = Path(meta["root"])
         return [root / f"{shape}{suffix}" for suffix in SUFFIXES if (root / f"{shape}{suffix}").is_file()]
-    origin, _, where = meta["source"].partition(":")
+    origin, where = _origin(meta)
     return [Path(where)] if origin == "file" and Path(where).is_file() else []
 
 
@@ -53,7 +59,7 @@ def _generator_settings(view: DatasetView, shape: str | None, params: SourcePara
     meta = view.meta[shape]
     if meta["kind"] == "pcpnet_dir":
         return None
-    origin, _, where = meta["source"].partition(":")
+    origin, _ = _origin(meta)
     return {"origin": origin if origin == "file" else meta["source"], "points": meta["points"], "pidx": meta["pidx"],
             "seed": meta["seed"], "generator": GENERATOR_VERSION}
 
@@ -83,7 +89,7 @@ def shape_attrs(name: str, points: np.ndarray) -> dict:
 def _generate(shape: str, meta: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     from stages.synth.generate import generate_cloud, load_mesh
 
-    origin, _, where = meta["source"].partition(":")
+    origin, where = _origin(meta)
     if origin == "file":
         try:
             source = load_mesh(where)
