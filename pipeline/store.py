@@ -23,6 +23,9 @@ from pipeline.stage import Output
 
 RECORD = "_complete.json"
 _DEFAULT_CHUNK_ROWS = 1 << 16
+# blosc lz4 with byte shuffle: on the kNN index of a 100k cloud it wrote 4x faster than zstd-3, read faster and
+# stored less (34.8 vs 37.2 MB of 56 MB raw); see benchmarks/store_layout.py.
+COMPRESSOR = {"cname": "lz4", "clevel": 5, "shuffle": "shuffle"}
 
 
 def write_json_atomic(path: Path, value: Any) -> None:
@@ -98,7 +101,7 @@ def publish(final: Path, key: str, stage: str, outputs: tuple[Output, ...], arra
     writer won; its bytes are the same by construction). With ``replace`` an existing store is swapped out.
     """
     import zarr
-    from zarr.codecs import ZstdCodec
+    from zarr.codecs import BloscCodec
 
     check_arrays(outputs, arrays, stage)
     attrs_json = json.loads(canonical_json(dict(attrs)))
@@ -110,7 +113,7 @@ def publish(final: Path, key: str, stage: str, outputs: tuple[Output, ...], arra
         for out in outputs:
             data = np.ascontiguousarray(arrays[out.name])
             zarr_array = group.create_array(out.name, shape=data.shape, dtype=data.dtype, chunks=_chunks(out, data.shape),
-                                            compressors=[ZstdCodec(level=3)], fill_value=out.fill)
+                                            compressors=[BloscCodec(**COMPRESSOR)], fill_value=out.fill)
             if data.size:
                 zarr_array[...] = data
         record = {"key": key, "stage": stage, "attrs": attrs_json,

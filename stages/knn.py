@@ -22,7 +22,8 @@ class KnnParams(Params):
     block: int = Field(4096, ge=1, description="query rows per tree call (bounds memory, not the result)")
 
 
-# 1024 rows x 700 ids x 4 B = 2.8 MB per chunk: big enough for zstd, small enough to read row blocks.
+# 1024 rows x 700 ids x 4 B = 2.8 MB per chunk: the fastest write and read of 256 / 1024 / 4096 rows in
+# benchmarks/store_layout.py, and a 145-row batch still reads in a few ms.
 OUTPUTS = (Output("idx", ("Q", "K"), "int32", fill=-1, chunk_rows=1024), Output("kth", ("Q",), "float32"))
 
 
