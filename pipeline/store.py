@@ -120,7 +120,7 @@ def publish(final: Path, key: str, stage: str, outputs: tuple[Output, ...], arra
                   "arrays": {name: {"sha256": array_digest(np.ascontiguousarray(arrays[name])),
                                     "dtype": np.dtype(arrays[name].dtype).str, "shape": list(arrays[name].shape)}
                              for name in sorted(arrays)}}
-        _verify_arrays(tmp, record)
+        _check_read_back(tmp, arrays)
         _fsync_tree(tmp)
         write_json_atomic(tmp / RECORD, record)
         if replace and final.exists():
@@ -150,12 +150,32 @@ def read_record(path: Path, key: str) -> dict | None:
     return record if record.get("key") == key else None
 
 
-def _verify_arrays(path: Path, record: dict, names: list[str] | None = None) -> None:
+def _same_bytes(a: np.ndarray, b: np.ndarray) -> bool:
+    """True if two arrays of one dtype and shape hold the same bytes (a memcmp; NaNs compare by their bits)."""
+    if a.size == 0:
+        return True
+    return memoryview(np.ascontiguousarray(a).reshape(-1)).cast("B") == memoryview(
+        np.ascontiguousarray(b).reshape(-1)).cast("B")
+
+
+def _check_read_back(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
+    """Re-read a just-written store and require the same dtype, shape and bytes as the arrays it was given (a byte
+    comparison: cheaper than hashing the read-back, and equal bytes mean equal recorded checksums)."""
+    import zarr
+
+    group = zarr.open_group(store=str(path), mode="r")
+    for name, expected in arrays.items():
+        data = group[name][...]
+        if data.dtype != expected.dtype or data.shape != expected.shape or not _same_bytes(data, expected):
+            raise StoreError(f"{path}: array {name!r} reads back different from what was written")
+
+
+def _verify_arrays(path: Path, record: dict) -> None:
     import zarr
 
     try:
         group = zarr.open_group(store=str(path), mode="r")
-        for name in names or sorted(record["arrays"]):
+        for name in sorted(record["arrays"]):
             expected = record["arrays"][name]
             data = group[name][...]
             if data.dtype.str != expected["dtype"] or list(data.shape) != expected["shape"]:

@@ -14,7 +14,7 @@ from tests.pipeline.helpers import REPO, complete_store_dirs, file_bytes, store_
 # (module, attribute path, n-th matching call, substring the call's arguments must contain).
 KILL_POINTS = {
     "between-arrays": ("zarr", "Group.create_array", 2, ""),  # first array written, second not yet
-    "before-verify": ("pipeline.store", "_verify_arrays", 1, ""),
+    "before-verify": ("pipeline.store", "_check_read_back", 1, ""),
     "before-fsync": ("pipeline.store", "_fsync_tree", 1, ""),
     "record-half-written": ("pipeline.store", "os.replace", 1, "_complete.json"),
     "before-rename": ("pipeline.store", "os.rename", 1, ".zarr.tmp-"),
