@@ -151,11 +151,9 @@ def read_record(path: Path, key: str) -> dict | None:
 
 
 def _same_bytes(a: np.ndarray, b: np.ndarray) -> bool:
-    """True if two arrays of one dtype and shape hold the same bytes (a memcmp; NaNs compare by their bits)."""
-    if a.size == 0:
-        return True
-    return memoryview(np.ascontiguousarray(a).reshape(-1)).cast("B") == memoryview(
-        np.ascontiguousarray(b).reshape(-1)).cast("B")
+    """True if two arrays of one dtype and shape hold the same bytes (NaNs compare by their bits)."""
+    return np.array_equal(np.ascontiguousarray(a).reshape(-1).view(np.uint8),
+                          np.ascontiguousarray(b).reshape(-1).view(np.uint8))
 
 
 def _check_read_back(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
