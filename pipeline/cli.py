@@ -159,6 +159,12 @@ def cmd_gc(args: argparse.Namespace, ws: Workspace) -> int:
 
 
 def cmd_inspect(args: argparse.Namespace, ws: Workspace) -> int:
+    if args.stage not in ws.pipeline.stage_names:
+        raise SetupError(f"unknown stage {args.stage!r} (stages: {', '.join(ws.pipeline.stage_names)})")
+    inspector = ws.pipeline.stage(args.stage).inspector
+    if inspector is not None and not args.store:
+        print(inspector(ws, dataset=args.dataset, shape=args.shape, params=parse_overrides(args.params), out=args.out))
+        return EXIT_OK
     store = ws.open(args.stage, args.dataset, args.shape, params=parse_overrides(args.params))
     info = {"stage": args.stage, "key": store.key, "path": str(store.path),
             "arrays": {name: {"shape": rec["shape"], "dtype": rec["dtype"],
@@ -218,6 +224,8 @@ def build_parser(prog: str, extra: Sequence[Command] = ()) -> argparse.ArgumentP
     p.add_argument("--shape")
     p.add_argument("-p", dest="params", action="append", default=[], metavar="STAGE.PARAM=VALUE")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--store", action="store_true", help="list the store even where the stage has its own report")
+    p.add_argument("--out", type=Path, default=None, help="folder for a stage report's tables and figures")
     p.set_defaults(func=cmd_inspect)
 
     for name, help_text, add_args, func in extra:

@@ -81,6 +81,9 @@ class Stage:
     applies: which shapes of a dataset get a unit (per-shape stages; default all).
     input_files: files whose content decides the result (their checksums enter the key), e.g. a source's text files.
     key_extra: other JSON that decides the result, e.g. a shape's manifest entry.
+    inspector: what ``inspect STAGE`` shows instead of the store listing: called as
+        ``inspector(workspace, dataset=..., shape=... or None, params=..., out=folder or None)``, returns the text to
+        print (it may write files, e.g. tables and figures, and say where).
     """
 
     name: str
@@ -93,6 +96,7 @@ class Stage:
     applies: Callable[["DatasetView", str], bool] | None = None
     input_files: Callable[["DatasetView", str | None, Any], Sequence[Path]] | None = None
     key_extra: Callable[["DatasetView", str | None, Any], Any] | None = None
+    inspector: Callable[..., str] | None = None
     description: str = ""
 
     def output(self, name: str) -> Output:

@@ -9,6 +9,7 @@ from pydantic import Field
 
 from pipeline.context import Context
 from pipeline.stage import Dep, Output, Params, Result, Stage
+from stages.confidence_report import inspect_confidence
 from stages.ops.confidence import confidence_from_distance
 from stages.twin_match import is_training_shape
 
@@ -33,4 +34,5 @@ def compute(ctx: Context, params: ConfidenceParams) -> Result:
 
 
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=ConfidenceParams, deps=(Dep("source"), Dep("twin_match")),
-              applies=is_training_shape, description="c_S and c_N of every point of a training shape")
+              applies=is_training_shape, inspector=inspect_confidence,
+              description="c_S and c_N of every point of a training shape")

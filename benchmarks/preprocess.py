@@ -1,0 +1,141 @@
+"""Benchmark: the preprocessing stages on 100k-point clouds at k = 700.
+
+One test cloud (torus100k: its 5000 .pidx queries) and one training cloud (its noisy twin at s = 0.05: a pool of
+20000 queries) are written as PCPNet files. Each stage runs in a fresh process (upstream stores cached), which
+reports each unit's time and the process's peak RSS above its baseline after loading. Then, in this process, the
+knn stage is rerun (forced) beside a bare ``scipy.spatial.cKDTree(points).query(queries, k=700, workers=-1)`` of
+the same queries, and the time ratio printed; stored bytes per stage are summed from the cache folder.
+
+    python benchmarks/preprocess.py
+
+Writes reports/benchmarks/preprocess.json and reports/benchmarks/preprocess.md.
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from benchmarks._report import write_result  # noqa: E402
+from stages.app import PIPELINE, workspace  # noqa: E402
+from stages.export import write_pcpnet_files  # noqa: E402
+from stages.synth.generate import generate_cloud  # noqa: E402
+
+TEST, TRAIN = "torus100k", "torus100k_noise_white_5.00e-02"
+STAGES = ["source", "queries", "knn", "global_sampling", "pca_frames", "twin_match", "confidence"]
+
+CHILD = """
+import json, resource, sys, time
+from stages.app import workspace
+ws = workspace(cache=sys.argv[1], manifests=[sys.argv[2]])
+plan = ws.plan(["bench"], only=[sys.argv[3]])
+base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+report = ws.run(plan=plan, scheduler="sync")
+assert report.ok, [r.error for r in report.results]
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+print(json.dumps({"units": {r.unit.shape: r.seconds for r in report.results if r.status == "computed"},
+                  "peak_rss_mb": (peak - base) / 1024}))
+"""
+
+
+def write_dataset(root: Path) -> Path:
+    for name in (TEST, TRAIN):
+        cloud = generate_cloud("torus", name, n=100_000, seed=0)
+        write_pcpnet_files(root, name, cloud["points"], cloud["normals"], cloud["pidx"])
+    (root / "train.txt").write_text(TRAIN + "\n")
+    (root / "test.txt").write_text(TEST + "\n")
+    manifest = root / "bench.yaml"
+    manifest.write_text(f"datasets:\n  bench:\n    kind: pcpnet_dir\n    root: {root}\n    train: [train.txt]\n"
+                        "    test: {None: test.txt}\n")
+    return manifest
+
+
+def stored_mb(cache: Path, stage: str) -> float:
+    folder = cache / "stores" / stage
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()) / 1e6
+
+
+def knn_ratio(cache: Path, manifest: Path) -> dict:
+    from scipy.spatial import cKDTree
+
+    from stages.ops.knn import KnnIndex
+
+    ws = workspace(cache=cache, manifests=[manifest])
+    out = {}
+    for shape in (TEST, TRAIN):
+        points = ws.open("source", "bench", shape)["points"]
+        ids = ws.open("queries", "bench", shape)["ids"]
+        best_stage = best_bare = best_op = np.inf
+        for _ in range(3):
+            plan = [i for i in ws.plan(["bench"], only=["knn"], force=["knn"])
+                    if i.unit.stage == "knn" and i.unit.shape == shape]
+            with contextlib.redirect_stdout(io.StringIO()):
+                report = ws.run(plan=plan, scheduler="sync")
+            best_stage = min(best_stage, report.results[0].seconds)
+            start = time.perf_counter()
+            cKDTree(points).query(points[ids], k=700, workers=-1)
+            best_bare = min(best_bare, time.perf_counter() - start)
+            start = time.perf_counter()
+            KnnIndex(points).query(ids, 700)
+            best_op = min(best_op, time.perf_counter() - start)
+        out[shape] = {"queries": int(len(ids)), "stage_s": round(best_stage, 3), "op_s": round(best_op, 3),
+                      "bare_ckdtree_s": round(best_bare, 3), "ratio": round(best_stage / best_bare, 3),
+                      "op_ratio": round(best_op / best_bare, 3)}
+    return out
+
+
+def markdown(result: dict) -> str:
+    lines = ["# Preprocessing on 100k-point clouds (k = 700)", "", f"Command: `{result['command']}` "
+             f"({result['cores']} cores). Test cloud: {TEST} (5000 .pidx queries); training cloud: {TRAIN} "
+             "(pool of 20000). Peak RSS is the stage process's growth above its baseline.", "",
+             "| stage | test cloud s | training cloud s | peak RSS MB | stored MB |", "|---|---|---|---|---|"]
+    for stage, row in result["stages"].items():
+        lines.append(f"| {stage} | {row['units'].get(TEST, '–')} | {row['units'].get(TRAIN, '–')} | "
+                     f"{row['peak_rss_mb']:.0f} | {row['stored_mb']:.1f} |")
+    lines += ["", "kNN stage vs a bare `cKDTree(points).query(queries, k=700, workers=-1)` in one process "
+              "(best of 3). The stage includes reading its inputs and publishing its store (write, read-back check, "
+              "fsync); the op is `stages.ops.knn.KnnIndex(points).query(ids, 700)` alone:", "",
+              "| cloud | queries | stage s | op s | bare cKDTree s | stage / bare | op / bare |",
+              "|---|---|---|---|---|---|---|"]
+    for shape, row in result["knn_vs_ckdtree"].items():
+        lines.append(f"| {shape} | {row['queries']} | {row['stage_s']} | {row['op_s']} | {row['bare_ckdtree_s']} | "
+                     f"{row['ratio']} | {row['op_ratio']} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        manifest = write_dataset(root)
+        cache = root / "cache"
+        stages = {}
+        for stage in STAGES:
+            proc = subprocess.run([sys.executable, "-c", CHILD, str(cache), str(manifest), stage], env=env,
+                                  capture_output=True, text=True, check=True)
+            row = json.loads(proc.stdout.strip().splitlines()[-1])
+            row["units"] = {k: round(v, 3) for k, v in row["units"].items()}
+            row["stored_mb"] = round(stored_mb(cache, stage), 1)
+            stages[stage] = row
+            print(stage, row)
+        ratio = knn_ratio(cache, manifest)
+    result = {"command": "python benchmarks/preprocess.py", "cores": os.cpu_count(), "k": 700, "stages": stages,
+              "knn_vs_ckdtree": ratio, "target": "knn stage / bare cKDTree <= 1.2"}
+    write_result("preprocess", result)
+    (REPO / "reports" / "benchmarks" / "preprocess.md").write_text(markdown(result))
+
+
+if __name__ == "__main__":
+    assert [s.name for s in PIPELINE.stages] == STAGES
+    main()
