@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.api import Workspace, default_cache_dir
-from pipeline.errors import SetupError, StoreError
+from pipeline.errors import InputError, SetupError, StoreError
 from pipeline.graph import PlanItem
 from pipeline.stage import Pipeline
 
@@ -247,7 +247,7 @@ def main(argv: Sequence[str] | None = None, *, pipeline: Pipeline, shipped_manif
     except SetupError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_SETUP
-    except StoreError as exc:
+    except (StoreError, InputError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_FAILED
     except KeyboardInterrupt:

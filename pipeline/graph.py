@@ -218,11 +218,13 @@ def build_plan(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache, s
                     deps[dep.name] = entry
                 inputs: dict[str, str] = {}
                 if stage.input_files is not None:
-                    for path in stage.input_files(view, shape, stage_params):
-                        if path.name in inputs:
-                            raise SetupError(f"{unit}: two input files are named {path.name!r}")
+                    files = stage.input_files(view, shape, stage_params)
+                    labelled = files.items() if isinstance(files, Mapping) else ((p.name, p) for p in files)
+                    for label, path in labelled:
+                        if label in inputs:
+                            raise SetupError(f"{unit}: two input files are named {label!r}")
                         try:
-                            inputs[path.name] = digests.digest(path)
+                            inputs[label] = digests.digest(path)
                         except OSError as exc:
                             raise SetupError(f"{path}: cannot read ({exc.strerror or exc})") from None
                 provenance = {

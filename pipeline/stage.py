@@ -79,7 +79,9 @@ class Stage:
 
     scope: ``shape`` (one unit per shape the stage applies to) or ``global`` (one unit per dataset).
     applies: which shapes of a dataset get a unit (per-shape stages; default all).
-    input_files: files whose content decides the result (their checksums enter the key), e.g. a source's text files.
+    input_files: files whose content decides the result (their checksums enter the key), e.g. a source's text files:
+        a sequence of paths, keyed by file name, or a mapping label -> path where names can repeat. Labels, not
+        paths, enter the key, so moving a dataset folder keeps its cache.
     key_extra: other JSON that decides the result, e.g. a shape's manifest entry.
     inspector: what ``inspect STAGE`` shows instead of the store listing: called as
         ``inspector(workspace, dataset=..., shape=... or None, params=..., out=folder or None)``, returns the text to
@@ -94,7 +96,7 @@ class Stage:
     deps: tuple[Dep, ...] = ()
     scope: Literal["shape", "global"] = "shape"
     applies: Callable[["DatasetView", str], bool] | None = None
-    input_files: Callable[["DatasetView", str | None, Any], Sequence[Path]] | None = None
+    input_files: Callable[["DatasetView", str | None, Any], Sequence[Path] | Mapping[str, Path]] | None = None
     key_extra: Callable[["DatasetView", str | None, Any], Any] | None = None
     inspector: Callable[..., str] | None = None
     description: str = ""

@@ -5,15 +5,15 @@ from pathlib import Path
 
 from pipeline.api import Workspace
 from pipeline.stage import Pipeline
-from stages import confidence, global_sampling, knn, pca_frames, queries, source, twin_match
+from stages import (baseline, confidence, estimate, evaluate, export, global_sampling, imported, knn, pca_frames,
+                    queries, report, source, twin_match)
 from stages.datasets import KINDS, resolve_dataset
-from stages.export import COMMANDS
 
 SHIPPED_MANIFEST = Path(__file__).resolve().parents[1] / "data_manifest.yaml"
 
 PIPELINE = Pipeline(
     stages=(source.STAGE, queries.STAGE, knn.STAGE, global_sampling.STAGE, pca_frames.STAGE, twin_match.STAGE,
-            confidence.STAGE),
+            confidence.STAGE, baseline.STAGE, imported.STAGE, evaluate.STAGE),
     resolve_dataset=resolve_dataset,
     dataset_kinds=KINDS,
 )
@@ -27,7 +27,8 @@ def workspace(cache: Path | str | None = None, manifests: list[Path | str] = ())
 def main(argv: list[str] | None = None) -> int:
     from pipeline.cli import main as engine_main
 
-    return engine_main(argv, pipeline=PIPELINE, shipped_manifest=SHIPPED_MANIFEST, prog="normals", extra=COMMANDS)
+    return engine_main(argv, pipeline=PIPELINE, shipped_manifest=SHIPPED_MANIFEST, prog="normals",
+                       extra=(*export.COMMANDS, *report.COMMANDS, *estimate.COMMANDS))
 
 
 if __name__ == "__main__":

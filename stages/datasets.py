@@ -36,6 +36,8 @@ class _Entry(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     description: str = ""
+    imported: dict[str, str] = Field(default_factory=dict,
+                                     description="method name -> folder of that method's <shape>.normals files")
 
 
 class PcpnetDir(_Entry):

@@ -1,4 +1,5 @@
-"""``normals export`` and ``normals add-meshes``: clouds out as PCPNet files, a user's meshes in as a benchmark.
+"""``normals export``, ``add-meshes`` and ``import-normals``: clouds out as PCPNet files, a user's meshes in as a
+benchmark, other tools' predicted normals in as table rows.
 
 export writes, per shape, ``X.xyz`` and ``X.normals`` (``%.6f``, as PCPNet's files) and ``X.pidx`` (one index per
 line), plus list files named as PCPNet names them (``trainingset.txt``, ``testset_no_noise.txt``, ...).
@@ -85,7 +86,53 @@ def cmd_add_meshes(args: argparse.Namespace, ws: Workspace) -> int:
     return 0 if report.ok else 1
 
 
+def _import_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("dir", type=Path, help="folder of <shape>.normals files (N rows, or P rows for the .pidx)")
+    parser.add_argument("--dataset", required=True)
+    parser.add_argument("--method", required=True, help="the name its rows get in the tables")
+    parser.add_argument("--to", type=Path, default=Path("normals_datasets.yaml"),
+                        help="manifest file to record the import in (default ./normals_datasets.yaml)")
+
+
+def _portable_entry(ws: Workspace, name: str) -> dict:
+    """The dataset's manifest entry as plain data, with a relative root made absolute so it can move files."""
+    entry = ws.manifest.entry(name)
+    data = entry.model.model_dump(mode="json")
+    root = data.get("root")
+    if root and "$" not in root and not Path(root).is_absolute():
+        data["root"] = str((entry.base_dir / root).resolve())
+    if entry.params:
+        data["params"] = {stage: dict(values) for stage, values in entry.params.items()}
+    return data
+
+
+def cmd_import_normals(args: argparse.Namespace, ws: Workspace) -> int:
+    view = ws.view(args.dataset)
+    folder = args.dir.resolve()
+    if not folder.is_dir():
+        raise SetupError(f"{args.dir}: not a folder")
+    tests = [s for s in view.shapes if view.in_group(s, "test")]
+    found = [s for s in tests if (folder / f"{s}.normals").is_file()]
+    if not found:
+        raise SetupError(f"{folder}: no <shape>.normals file for any test shape of {args.dataset!r} "
+                         f"(e.g. {tests[0]}.normals)")
+    manifest = (yaml.safe_load(args.to.read_text()) if args.to.is_file() else None) or {}
+    entry = manifest.setdefault("datasets", {}).get(args.dataset) or _portable_entry(ws, args.dataset)
+    entry.setdefault("imported", {})[args.method] = str(folder)
+    manifest["datasets"][args.dataset] = entry
+    args.to.write_text(yaml.safe_dump(manifest, sort_keys=False))
+    ws = Workspace(ws.pipeline, [*ws.manifest_paths, args.to], ws.cache.root)
+    report = ws.run(datasets=[args.dataset], only=["imported"], keep_going=True)
+    for r in report.failures:
+        print(f"  failed {r.unit}: {r.error}")
+    print(f"method {args.method!r}: normals of {len(found)} of {len(tests)} test shapes imported, recorded in "
+          f"{args.to}; tables: normals report --manifest {args.to} --dataset {args.dataset}")
+    return 0 if report.ok else 1
+
+
 COMMANDS = (
     ("export", "write a dataset's clouds as PCPNet-format files", _export_args, cmd_export),
     ("add-meshes", "make a PCPNet-protocol benchmark from a folder of meshes", _add_meshes_args, cmd_add_meshes),
+    ("import-normals", "read another tool's predicted .normals so its rows join the tables", _import_args,
+     cmd_import_normals),
 )

@@ -131,3 +131,25 @@ def test_local_schedulers_give_the_same_keys_and_bytes(tmp_path, scheduler):
         a = {p.name: file_bytes(p) for p in complete_store_dirs(ref.cache.root, stage)}
         b = {p.name: file_bytes(p) for p in complete_store_dirs(ws.cache.root, stage)}
         assert a == b and a
+
+
+def test_input_files_keyed_by_label_change_the_key_and_name_the_file(tmp_path):
+    from pipeline.datasets import DatasetView
+    from pipeline.graph import Selection, build_plan
+    from pipeline.stage import Output, Pipeline, Stage
+
+    (tmp_path / "a").mkdir(), (tmp_path / "b").mkdir()
+    for folder in ("a", "b"):
+        (tmp_path / folder / "x.txt").write_text("one")
+    files = {"first/x.txt": tmp_path / "a" / "x.txt", "second/x.txt": tmp_path / "b" / "x.txt"}
+    stage = Stage("read", 1, lambda ctx, p: None, (Output("v", ("N",), "int32"),), input_files=lambda v, s, p: files)
+    pipeline = Pipeline((stage,), resolve_dataset=None, dataset_kinds={})
+    view = DatasetView("d", ("s",))
+    cache = toy_workspace(tmp_path).cache
+    first = build_plan(pipeline, [view], cache, Selection())[0]
+    assert sorted(first.provenance["inputs"]) == ["first/x.txt", "second/x.txt"]
+    cache.write_unit_record("d", "read", "s", {"key": first.key, "provenance": first.provenance})
+    (tmp_path / "b" / "x.txt").write_text("two")
+    second = build_plan(pipeline, [view], cache, Selection())[0]
+    assert second.key != first.key
+    assert second.reasons[0].kind == "input" and second.reasons[0].detail == "input changed: second/x.txt"

@@ -6,7 +6,8 @@ import pytest
 from pipeline.api import Workspace
 from stages.app import PIPELINE, SHIPPED_MANIFEST
 
-PARAMS = {"knn": {"k": 32}, "global_sampling": {"r": 128}, "queries": {"pool": 300}}
+PARAMS = {"knn": {"k": 32}, "global_sampling": {"r": 128}, "queries": {"pool": 300},
+          "baseline": {"pca_k": [8, 32], "jet_k": 32}}
 
 
 @pytest.fixture(scope="module")
@@ -27,6 +28,9 @@ def test_each_stage_writes_exactly_its_declared_arrays_deterministically(tiny, t
     assert again.run(datasets=["tiny"], params=PARAMS, only=[stage], scheduler="sync").ok
     declared = PIPELINE.stage(stage)
     units = [i for i in ws.plan(["tiny"], params=PARAMS) if i.unit.stage == stage]
+    if stage == "imported":
+        assert units == []
+        pytest.skip("imported has units only where a dataset names imported methods (test_evaluation_stages.py)")
     assert units
     for item in units:
         store = ws.open(stage, "tiny", item.unit.shape, params=PARAMS)

@@ -1,0 +1,50 @@
+"""Stage ``baseline``: classical normals of a test shape's evaluation points from its cached kNN (method.md §6)
+-> normals (M,P,3) f32, one row per method: PCA at each ``pca_k`` and n-jet at ``jet_k``; attrs ``methods`` names
+them in that order. One kNN at the largest k serves the smaller ones by prefix.
+"""
+from __future__ import annotations
+
+import numpy as np
+from pydantic import Field
+
+from pipeline.context import Context
+from pipeline.datasets import DatasetView
+from pipeline.errors import InputError
+from pipeline.stage import Dep, Output, Params, Result, Stage
+from stages.ops.baselines import jet_normals, pca_normals
+
+NAME = "baseline"
+VERSION = 1
+
+
+class BaselineParams(Params):
+    pca_k: tuple[int, ...] = Field((18, 112, 450), min_length=1, description="PCA neighbourhoods (small/medium/large)")
+    jet_k: int = Field(112, ge=6)
+    jet_degree: int = Field(2, ge=1, le=4)
+
+
+OUTPUTS = (Output("normals", ("M", "P", 3), "float32", chunks=(1, None, None)),)
+
+
+def is_test_shape(view: DatasetView, shape: str) -> bool:
+    return view.in_group(shape, "test")
+
+
+def method_names(params: BaselineParams) -> list[str]:
+    return [f"PCA (k={k})" for k in params.pca_k] + [f"Jet (k={params.jet_k})"]
+
+
+def compute(ctx: Context, params: BaselineParams) -> Result:
+    points = ctx.load("source")["points"]
+    idx = ctx.load("knn")["idx"]
+    largest = max(*params.pca_k, params.jet_k)
+    if largest > idx.shape[1]:
+        raise InputError(f"{ctx.shape}: baseline k = {largest} needs knn.k >= {largest}; the cached kNN has "
+                         f"k = {idx.shape[1]}")
+    normals = [pca_normals(points, idx, k) for k in params.pca_k]
+    normals.append(jet_normals(points, idx, params.jet_k, degree=params.jet_degree))
+    return Result({"normals": np.stack(normals).astype(np.float32)}, {"methods": method_names(params)})
+
+
+STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=BaselineParams, deps=(Dep("source"), Dep("knn")),
+              applies=is_test_shape, description="PCA and n-jet normals of the evaluation points")

@@ -1,0 +1,72 @@
+"""``normals estimate CLOUD``: normals for a user's own cloud by PCA or n-jet over its k nearest neighbours.
+
+Queries are processed in blocks (kNN, then the normals of that block), so memory stays bounded and a progress bar
+can show large clouds.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import InputError
+from stages.cloud_io import read_cloud, write_normals
+from stages.ops.baselines import jet_coefficient_count, jet_normals, pca_normals
+from stages.ops.knn import KnnIndex
+
+BLOCK = 20_000
+
+
+def estimate_normals(points: np.ndarray, method: str = "pca", k: int = 112, degree: int = 2,
+                     on_block=None) -> np.ndarray:
+    """(N,3) float32 unit normals of points (N,3) by ``pca`` or ``jet`` over each point's k nearest neighbours
+    (itself included). ``on_block(done)`` is called after each block of queries."""
+    if method not in ("pca", "jet"):
+        raise ValueError(f"method must be 'pca' or 'jet'; got {method!r}")
+    lowest = 3 if method == "pca" else jet_coefficient_count(degree)
+    if not lowest <= k <= len(points):
+        raise ValueError(f"k must be in [{lowest}, N={len(points)}] for {method}; got {k}")
+    index = KnnIndex(points)
+    normals = np.empty((len(points), 3), dtype=np.float32)
+    for start in range(0, len(points), BLOCK):
+        ids = np.arange(start, min(start + BLOCK, len(points)), dtype=np.int32)
+        idx = index.query(ids, k).idx
+        normals[ids] = (pca_normals(index.points, idx, k) if method == "pca"
+                        else jet_normals(index.points, idx, k, degree=degree))
+        if on_block is not None:
+            on_block(len(ids))
+    return normals
+
+
+def _args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("cloud", type=Path, help=".xyz, .ply, .pcd or any file trimesh reads")
+    parser.add_argument("--method", choices=("pca", "jet"), default="pca")
+    parser.add_argument("--k", type=int, default=112, help="neighbours per point, itself included (default 112)")
+    parser.add_argument("--degree", type=int, default=2, help="jet degree (default 2)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="output .ply (points + normals), .xyz (+ .normals) or .normals; default CLOUD.normals.ply")
+
+
+def cmd_estimate(args: argparse.Namespace, ws: Any) -> int:
+    from rich.console import Console
+    from rich.progress import Progress
+
+    points = read_cloud(args.cloud)
+    out = args.out or args.cloud.with_name(args.cloud.stem + ".normals.ply")
+    err = Console(stderr=True)
+    with Progress(console=err, disable=not err.is_terminal or len(points) <= BLOCK) as progress:
+        task = progress.add_task(f"{args.method} k={args.k}", total=len(points))
+        try:
+            normals = estimate_normals(points, args.method, args.k, args.degree,
+                                       on_block=lambda n: progress.advance(task, n))
+        except ValueError as exc:
+            raise InputError(f"{args.cloud}: {exc}") from None
+    files = write_normals(out, points, normals)
+    print(f"{len(points)} normals ({args.method}, k={args.k}) -> {', '.join(map(str, files))}", file=sys.stdout)
+    return 0
+
+
+COMMANDS = (("estimate", "normals for your own point cloud (PCA or n-jet)", _args, cmd_estimate),)

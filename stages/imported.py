@@ -1,0 +1,60 @@
+"""Stage ``imported``: normals predicted by other tools, read from their ``.normals`` files (the PCPNet-family
+output convention: one ``<shape>.normals`` per shape, N rows for every point or P rows for the .pidx points)
+-> normals (M,P,3) f32 at the evaluation points; attrs ``methods`` in the order of the dataset's ``imported`` map.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.context import Context
+from pipeline.datasets import DatasetView
+from pipeline.errors import InputError
+from pipeline.stage import Dep, NoParams, Output, Result, Stage
+from stages.baseline import is_test_shape
+from stages.pcpnet_io import parse_float_table
+
+NAME = "imported"
+VERSION = 1
+OUTPUTS = (Output("normals", ("M", "P", 3), "float32", chunks=(1, None, None)),)
+
+
+def imported_methods(view: DatasetView) -> dict[str, Path]:
+    """method name -> folder of its .normals files, from the dataset's manifest entry."""
+    return {name: Path(folder) for name, folder in (view.entry.model.imported or {}).items()}
+
+
+def has_imports(view: DatasetView, shape: str) -> bool:
+    return bool(imported_methods(view)) and is_test_shape(view, shape)
+
+
+def _files(view: DatasetView, shape: str | None, params: NoParams) -> dict[str, Path]:
+    # every method's file has the same name, so the method labels them
+    return {f"{method}/{shape}.normals": folder / f"{shape}.normals"
+            for method, folder in imported_methods(view).items() if (folder / f"{shape}.normals").is_file()}
+
+
+def compute(ctx: Context, params: NoParams) -> Result:
+    source = ctx.load("source")
+    pidx, n = source["pidx"], source.attrs["n_points"]
+    rows = []
+    for method, folder in imported_methods(ctx.dataset).items():
+        path = folder / f"{ctx.shape}.normals"
+        if not path.is_file():
+            raise InputError(f"{path}: missing; method {method!r} has no normals for shape {ctx.shape!r}")
+        normals = parse_float_table(path, path.read_bytes())
+        if len(normals) == n:
+            normals = normals[pidx]
+        elif len(normals) != len(pidx):
+            raise InputError(f"{path}: {len(normals)} rows; expected {n} (every point) or {len(pidx)} (the .pidx "
+                             "points)")
+        zero = np.flatnonzero(np.linalg.norm(normals, axis=1) == 0)
+        if zero.size:
+            raise InputError(f"{path}:{zero[0] + 1}: zero-length normal")
+        rows.append(normals.astype(np.float32))
+    return Result({"normals": np.stack(rows)}, {"methods": list(imported_methods(ctx.dataset))})
+
+
+STAGE = Stage(NAME, VERSION, compute, OUTPUTS, deps=(Dep("source"),), applies=has_imports, input_files=_files,
+              description="normals predicted by other tools, at the evaluation points")

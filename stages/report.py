@@ -1,0 +1,188 @@
+"""``normals report``: the paper's tables from the ``evaluate`` stores of a dataset, under ``reports/<dataset>/``.
+
+- table1_unoriented / table2_oriented / table3_cnd (.md and .csv): one row per method, the columns None, 0.12%,
+  0.6%, 1.2%, Striped, Gradient (the mean over a column's shapes of the per-shape RMSE) and Average (the mean of
+  the six), method.md §1.3. The paper's quoted rows follow ours, marked ``(PCPNet, quoted)``.
+- per_shape.csv: method, shape, column, rmse, oriented_rmse, cnd_rmse (read it with pandas'
+  ``keep_default_na=False``: the column named ``None`` is a name, not a missing value).
+- pgp.png: the PGP curve per column (mean over the column's shapes), one line per method, like the paper's Fig. 4.
+- errors_<shape>.png: the points coloured by angle error for a few shapes.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from pipeline.errors import SetupError
+from stages.datasets import COLUMNS
+from stages.ops.metrics import category_mean, table_average
+
+# method.md §6 (seed Tables 1 and 2, PCPNet); Table 3 quotes only what §9.7 gives.
+QUOTED = {
+    "table1_unoriented": {
+        "Jet (PCPNet, quoted)": [12.35, 12.84, 18.33, 27.68, 13.39, 13.13, 16.29],
+        "PCA (PCPNet, quoted)": [12.29, 12.87, 18.38, 27.52, 13.66, 12.81, 16.25],
+        "SHS-Net (PCPNet, quoted)": [3.95, 8.55, 16.13, 21.53, 4.91, 4.67, 9.96],
+        "Ours(S) (PCPNet, quoted)": [3.43, 8.38, 16.27, 21.59, 4.18, 4.10, 9.66],
+        "Ours(N) (PCPNet, quoted)": [3.42, 8.32, 16.22, 21.71, 4.10, 4.14, 9.65],
+    },
+    "table2_oriented": {
+        "NeuralGF (PCPNet, quoted)": [10.60, 18.30, 24.76, 33.45, 12.27, 12.85, 18.70],
+        "Ours(N) (PCPNet, quoted)": [6.76, 11.53, 24.64, 33.54, 7.91, 8.57, 15.49],
+    },
+    "table3_cnd": {
+        "Ours(N) (PCPNet, quoted)": [3.51, None, None, None, 4.32, 4.05, None],
+    },
+}
+TABLES = {"table1_unoriented": "rmse", "table2_oriented": "oriented_rmse", "table3_cnd": "cnd_rmse"}
+TITLES = {"table1_unoriented": "Table 1: unoriented normal RMSE (degrees)",
+          "table2_oriented": "Table 2: oriented normal RMSE after the global flip (degrees)",
+          "table3_cnd": "Table 3: RMSE against the CND-corrected reference (degrees)"}
+
+
+def per_shape_frame(evaluations: dict[str, Any]) -> pd.DataFrame:
+    """One row per (method, shape, column): rmse, oriented_rmse, cnd_rmse. evaluations: shape -> evaluate store."""
+    rows = []
+    for shape, store in evaluations.items():
+        for method in store.attrs["methods"]:
+            for column in store.attrs["columns"]:
+                rows.append({"method": method, "shape": shape, "column": column,
+                             **{metric: store.attrs[metric][method] for metric in TABLES.values()}})
+    return pd.DataFrame(rows, columns=["method", "shape", "column", *TABLES.values()])
+
+
+def paper_table(per_shape: pd.DataFrame, metric: str) -> pd.DataFrame:
+    """Methods x (the six columns, Average): the mean per-shape ``metric`` of each column, and their mean."""
+    out = {}
+    for method, rows in per_shape.groupby("method", sort=False):
+        values = {}
+        for column in COLUMNS:
+            chosen = rows[rows["column"] == column]
+            if len(chosen):
+                values[column] = category_mean(dict(zip(chosen["shape"], chosen[metric])))
+        row = {c: values.get(c, np.nan) for c in COLUMNS}
+        row["Average"] = table_average(values, expected=COLUMNS) if len(values) == len(COLUMNS) else np.nan
+        out[method] = row
+    return pd.DataFrame.from_dict(out, orient="index", columns=[*COLUMNS, "Average"])
+
+
+def with_quoted(table: pd.DataFrame, name: str) -> pd.DataFrame:
+    quoted = pd.DataFrame.from_dict(QUOTED[name], orient="index", columns=[*COLUMNS, "Average"], dtype=float)
+    return pd.concat([table, quoted])
+
+
+def _markdown(table: pd.DataFrame, title: str, note: str) -> str:
+    header = "| method | " + " | ".join(table.columns) + " |"
+    lines = [f"# {title}", "", note, "", header, "|---" * (len(table.columns) + 1) + "|"]
+    for method, row in table.iterrows():
+        cells = ["–" if pd.isna(v) else f"{v:.2f}" for v in row]
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_pgp(evaluations: dict[str, Any], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(COLUMNS), figsize=(3.2 * len(COLUMNS), 3.2), sharey=True)
+    for axis, column in zip(axes, COLUMNS):
+        curves: dict[str, list[np.ndarray]] = {}
+        thresholds = None
+        for store in evaluations.values():
+            if column in store.attrs["columns"]:
+                thresholds = store.attrs["thresholds"]
+                for method, curve in zip(store.attrs["methods"], store["pgp"]):
+                    curves.setdefault(method, []).append(curve)
+        for method, values in curves.items():
+            axis.plot(thresholds, np.mean(values, axis=0), label=method)
+        axis.set_title(column)
+        axis.set_xlabel("angle threshold (degrees)")
+        axis.grid(alpha=0.3)
+    axes[0].set_ylabel("PGP (fraction of good points)")
+    axes[-1].legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_error_map(points: np.ndarray, errors: np.ndarray, path: Path, title: str) -> None:
+    """points (P,3) coloured by errors (P,) degrees, 0..45 clipped, seen from two sides."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(9, 4.2))
+    for i, azim in enumerate((30, 210)):
+        axis = fig.add_subplot(1, 2, i + 1, projection="3d")
+        art = axis.scatter(*points.T, c=np.clip(errors, 0, 45), cmap="inferno", vmin=0, vmax=45, s=2)
+        axis.view_init(elev=20, azim=azim)
+        axis.set_axis_off()
+        axis.set_box_aspect(np.ptp(points, axis=0) + 1e-9)
+    fig.colorbar(art, ax=fig.axes, shrink=0.7, label="unoriented error (degrees)")
+    fig.suptitle(title)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(ws: Any, dataset: str | None, out: Path | None, params: dict, maps: int = 3) -> list[Path]:
+    """Evaluate (or reuse) every test shape of ``dataset`` and write the tables and figures; returns the files."""
+    name = ws.dataset_names([dataset] if dataset else None)[0]
+    report = ws.run(datasets=[name], only=["evaluate"], params=params, keep_going=True)
+    if report.failures:
+        first = report.failures[0]
+        raise SetupError(f"cannot report: {len(report.failures)} units failed, e.g. {first.unit}: {first.error}")
+    evaluations = {u.shape: ws.open("evaluate", name, u.shape, params=params) for u in ws.units("evaluate", name)}
+    folder = out or Path("reports") / name
+    folder.mkdir(parents=True, exist_ok=True)
+    per_shape = per_shape_frame(evaluations)
+    written = [folder / "per_shape.csv"]
+    per_shape.to_csv(written[0], index=False, float_format="%.4f")
+    note = (f"Dataset `{name}` ({len(evaluations)} test clouds), made by `normals report --dataset {name}`. "
+            "Each column is the mean of the per-shape RMSE over its list; Average is the mean of the six columns. "
+            "Rows marked quoted are the paper's numbers on the real PCPNet benchmark, not measured here.")
+    for table_name, metric in TABLES.items():
+        table = with_quoted(paper_table(per_shape, metric), table_name)
+        table.to_csv(folder / f"{table_name}.csv", float_format="%.4f")
+        (folder / f"{table_name}.md").write_text(_markdown(table, TITLES[table_name], note))
+        written += [folder / f"{table_name}.csv", folder / f"{table_name}.md"]
+    plot_pgp(evaluations, folder / "pgp.png", f"{name}: PGP by column")
+    written.append(folder / "pgp.png")
+    for shape in list(evaluations)[:maps]:
+        store = evaluations[shape]
+        source = ws.open("source", name, shape)
+        method = store.attrs["methods"][min(1, len(store.attrs["methods"]) - 1)]
+        errors = store["unoriented"][store.attrs["methods"].index(method)]
+        path = folder / f"errors_{shape}.png"
+        plot_error_map(source["points"][source["pidx"]], errors, path,
+                       f"{shape}: {method}, RMSE {store.attrs['rmse'][method]:.2f}°")
+        written.append(path)
+    return written
+
+
+def _report_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dataset")
+    parser.add_argument("--out", type=Path, default=None, help="folder (default reports/<dataset>)")
+    parser.add_argument("-p", dest="params", action="append", default=[], metavar="STAGE.PARAM=VALUE")
+    parser.add_argument("--maps", type=int, default=3, help="error heat maps for this many shapes")
+
+
+def cmd_report(args: argparse.Namespace, ws: Any) -> int:
+    from pipeline.cli import parse_overrides
+
+    files = write_report(ws, args.dataset, args.out, parse_overrides(args.params), args.maps)
+    table = next(f for f in files if f.name == "table1_unoriented.md")
+    print(table.read_text())
+    print(f"wrote {len(files)} files to {files[0].parent}")
+    return 0
+
+
+COMMANDS = (("report", "the paper's tables, PGP curves and error maps from the evaluate stage", _report_args,
+             cmd_report),)

@@ -1,0 +1,178 @@
+"""Baselines, evaluation and the paper tables on a tiny generated dataset, checked against independent numpy; and
+`normals estimate` / `import-normals` on users' files."""
+import numpy as np
+import pandas as pd
+import pytest
+
+from pipeline.api import Workspace
+from stages.app import PIPELINE, SHIPPED_MANIFEST, main
+from stages.cloud_io import read_cloud, write_normals
+from stages.estimate import estimate_normals
+
+PARAMS = {"knn": {"k": 120}, "global_sampling": {"r": 64}, "queries": {"pool": 100},
+          "baseline": {"pca_k": [18, 112]}}
+P = ["-p", "knn.k=120", "-p", "global_sampling.r=64", "-p", "queries.pool=100", "-p", "baseline.pca_k=[18,112]"]
+
+
+def _unoriented(pred, gt):
+    pred = pred / np.linalg.norm(pred, axis=1, keepdims=True)
+    gt = gt / np.linalg.norm(gt, axis=1, keepdims=True)
+    return np.degrees(np.arccos(np.clip(np.abs((pred * gt).sum(1)), 0, 1)))
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    manifest = root / "tiny.yaml"
+    manifest.write_text("datasets:\n  tiny:\n    kind: generated\n    points: 2000\n    pidx: 80\n    train: [torus]\n"
+                        "    test: [d20]\n    analytic: [sphere_analytic]\n    train_noise: [0.0]\n")
+    ws = Workspace(PIPELINE, [SHIPPED_MANIFEST, manifest], root / "cache")
+    assert ws.run(datasets=["tiny"], params=PARAMS, only=["evaluate"], scheduler="sync").ok
+    return ws, manifest, root
+
+
+def test_evaluate_matches_an_independent_computation(tiny):
+    ws = tiny[0]
+    for shape in ("d202k_noise_white_1.00e-01", "sphere_analytic2k", "d202k_ddist_minmax"):
+        ev = ws.open("evaluate", "tiny", shape, params=PARAMS)
+        source = ws.open("source", "tiny", shape)
+        baseline = ws.open("baseline", "tiny", shape, params=PARAMS)
+        gt = source["normals"][source["pidx"]].astype(np.float64)
+        assert ev.attrs["methods"] == ["PCA (k=18)", "PCA (k=112)", "Jet (k=112)"]
+        for m, method in enumerate(ev.attrs["methods"]):
+            angles = _unoriented(baseline["normals"][m].astype(np.float64), gt)
+            assert np.allclose(ev["unoriented"][m], angles, atol=1e-3)
+            assert ev.attrs["rmse"][method] == pytest.approx(np.sqrt(np.mean(angles ** 2)), abs=1e-3)
+            assert np.allclose(ev["pgp"][m], [(angles < a).mean() for a in range(31)], atol=1e-6)
+
+
+def test_cnd_reference_is_the_clean_twins_normal_at_the_nearest_clean_point(tiny):
+    ws = tiny[0]
+    noisy, clean = (ws.open("source", "tiny", s) for s in ("d202k_noise_white_1.00e-01", "d202k"))
+    ev = ws.open("evaluate", "tiny", "d202k_noise_white_1.00e-01", params=PARAMS)
+    pred = ws.open("baseline", "tiny", "d202k_noise_white_1.00e-01", params=PARAMS)["normals"][1]
+    query = noisy["points"][noisy["pidx"]].astype(np.float64)
+    nearest = np.argmin(((query[:, None] - clean["points"][None].astype(np.float64)) ** 2).sum(2), axis=1)
+    assert np.allclose(ev["cnd"][1], _unoriented(pred.astype(np.float64), clean["normals"][nearest]), atol=1e-3)
+    same = ws.open("evaluate", "tiny", "d202k_ddist_minmax", params=PARAMS)
+    assert np.array_equal(same["cnd"], same["unoriented"])  # a clean shape is its own twin: CND = RMSE
+
+
+def test_pca_on_the_analytic_sphere_is_nearly_radial(tiny):
+    ev = tiny[0].open("evaluate", "tiny", "sphere_analytic2k", params=PARAMS)
+    assert ev.attrs["rmse"]["PCA (k=18)"] < 3.0
+
+
+def test_report_tables_are_column_means_of_per_shape_rmse(tiny, capsys):
+    ws, manifest, root = tiny
+    out = root / "report"
+    assert main(["report", "--manifest", str(manifest), "--dataset", "tiny", "--cache", str(ws.cache.root), *P,
+                 "--out", str(out), "--maps", "1"]) == 0
+    assert "Table 1: unoriented normal RMSE" in capsys.readouterr().out
+    per_shape = pd.read_csv(out / "per_shape.csv", keep_default_na=False)  # the column named None is not missing
+    assert set(per_shape.columns) == {"method", "shape", "column", "rmse", "oriented_rmse", "cnd_rmse"}
+    assert len(per_shape) == 3 * (2 * 4 + 1 * 2)  # 3 methods x (2 shapes x 4 noise columns + d20 x 2 density)
+    for name, metric in (("table1_unoriented", "rmse"), ("table2_oriented", "oriented_rmse"),
+                         ("table3_cnd", "cnd_rmse")):
+        table = pd.read_csv(out / f"{name}.csv", index_col=0)
+        expected = per_shape.groupby(["method", "column"])[metric].mean().unstack()
+        for method in expected.index:
+            for column in expected.columns:
+                assert table.loc[method, column] == pytest.approx(expected.loc[method, column], abs=1e-3)
+            assert table.loc[method, "Average"] == pytest.approx(expected.loc[method].mean(), abs=1e-3)
+        assert any(m.endswith(", quoted)") for m in table.index)
+    assert (out / "pgp.png").is_file() and len(list(out.glob("errors_*.png"))) == 1
+    md = (out / "table1_unoriented.md").read_text()
+    assert "| PCA (PCPNet, quoted) | 12.29 |" in md
+
+
+def test_imported_normals_join_the_tables(tiny, tmp_path, capsys):
+    ws, manifest, _ = tiny
+    gt_dir, flipped_dir = tmp_path / "gt", tmp_path / "flipped"
+    gt_dir.mkdir(), flipped_dir.mkdir()
+    view = ws.view("tiny")
+    tests = [s for s in view.shapes if view.in_group(s, "test")]
+    for shape in tests:
+        source = ws.open("source", "tiny", shape)
+        np.savetxt(gt_dir / f"{shape}.normals", source["normals"], fmt="%.6f")  # N rows
+        np.savetxt(flipped_dir / f"{shape}.normals", -source["normals"][source["pidx"]], fmt="%.6f")  # P rows
+    to = tmp_path / "mine.yaml"
+    common = ["--manifest", str(manifest), "--dataset", "tiny", "--cache", str(ws.cache.root), "--to", str(to)]
+    assert main(["import-normals", str(gt_dir), "--method", "GT", *common]) == 0
+    assert main(["import-normals", str(flipped_dir), "--method", "flipped GT", *common]) == 0
+    assert f"normals of {len(tests)} of {len(tests)} test shapes imported" in capsys.readouterr().out
+    mine = Workspace(PIPELINE, [SHIPPED_MANIFEST, manifest, to], ws.cache.root)
+    assert mine.run(datasets=["tiny"], params=PARAMS, only=["evaluate"], scheduler="sync").ok
+    ev = mine.open("evaluate", "tiny", "d202k_noise_white_5.00e-02", params=PARAMS)
+    assert ev.attrs["methods"][-2:] == ["GT", "flipped GT"]
+    assert ev.attrs["rmse"]["GT"] < 1e-3 and ev.attrs["oriented_rmse"]["GT"] < 1e-3
+    assert ev.attrs["rmse"]["flipped GT"] < 1e-3 and ev.attrs["flipped"]["flipped GT"]
+    assert ev.attrs["oriented_rmse"]["flipped GT"] < 1e-3  # the global flip rule undoes a flipped shape
+    assert not ev.attrs["flipped"]["GT"]
+
+
+def test_imported_file_with_wrong_row_count_fails_its_unit(tiny, tmp_path):
+    ws, manifest, _ = tiny
+    folder = tmp_path / "short"
+    folder.mkdir()
+    view = ws.view("tiny")
+    for shape in (s for s in view.shapes if view.in_group(s, "test")):
+        np.savetxt(folder / f"{shape}.normals", np.tile([0.0, 0.0, 1.0], (7, 1)))
+    extra = tmp_path / "m.yaml"
+    extra.write_text(f"datasets:\n  tiny:\n    kind: generated\n    points: 2000\n    pidx: 80\n    train: [torus]\n"
+                     f"    test: [d20]\n    analytic: [sphere_analytic]\n    train_noise: [0.0]\n"
+                     f"    imported: {{short: {folder}}}\n")
+    mine = Workspace(PIPELINE, [SHIPPED_MANIFEST, manifest, extra], ws.cache.root)
+    report = mine.run(datasets=["tiny"], params=PARAMS, only=["imported"], scheduler="sync", keep_going=True)
+    assert report.failures and "7 rows; expected 2000 (every point) or 80 (the .pidx points)" in report.failures[0].error
+
+
+def test_baseline_k_beyond_the_cached_knn_fails_clearly(tiny):
+    ws = tiny[0]
+    report = ws.run(datasets=["tiny"], params={**PARAMS, "baseline": {"pca_k": [18, 200]}}, only=["baseline"],
+                    scheduler="sync", keep_going=True)
+    assert report.failures and "needs knn.k >= 200; the cached kNN has k = 120" in report.failures[0].error
+
+
+def test_estimate_pca_on_a_sphere_is_radial_and_round_trips_through_ply(tmp_path):
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(3000, 3))
+    points /= np.linalg.norm(points, axis=1, keepdims=True)
+    np.savetxt(tmp_path / "s.xyz", points, fmt="%.6f")
+    assert main(["estimate", str(tmp_path / "s.xyz"), "--k", "30", "--out", str(tmp_path / "s.ply")]) == 0
+    import trimesh
+
+    cloud = trimesh.load(tmp_path / "s.ply")
+    assert np.allclose(cloud.vertices, points, atol=1e-6)
+    header = (tmp_path / "s.ply").read_bytes().split(b"end_header\n")[0].decode()
+    assert "property float nx" in header
+    body = np.frombuffer((tmp_path / "s.ply").read_bytes()[len(header) + len("end_header\n"):], dtype="<f4")
+    normals = body.reshape(-1, 6)[:, 3:]
+    assert np.abs((normals * points).sum(1)).min() > 0.99
+    jet = estimate_normals(points, "jet", 30)
+    assert np.abs((jet * points).sum(1)).min() > 0.999
+
+
+def test_pcd_ascii_and_binary_are_read(tmp_path):
+    points = np.arange(12, dtype=np.float32).reshape(4, 3)
+    head = "VERSION .7\nFIELDS x y z rgb\nSIZE 4 4 4 4\nTYPE F F F U\nCOUNT 1 1 1 1\nWIDTH 4\nHEIGHT 1\nPOINTS 4\n"
+    rows = "".join(f"{x} {y} {z} 7\n" for x, y, z in points)
+    (tmp_path / "a.pcd").write_text(head + "DATA ascii\n" + rows)
+    assert np.array_equal(read_cloud(tmp_path / "a.pcd"), points)
+    records = np.zeros(4, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<u4")])
+    records["x"], records["y"], records["z"] = points.T
+    (tmp_path / "b.pcd").write_bytes((head + "DATA binary\n").encode() + records.tobytes())
+    assert np.array_equal(read_cloud(tmp_path / "b.pcd"), points)
+    (tmp_path / "c.pcd").write_bytes((head + "DATA binary\n").encode() + records.tobytes()[:20])
+    with pytest.raises(Exception, match="fewer than the 4 points"):
+        read_cloud(tmp_path / "c.pcd")
+
+
+def test_estimate_errors_are_one_line(tmp_path, capsys):
+    (tmp_path / "junk.ply").write_bytes(b"not a ply at all")
+    assert main(["estimate", str(tmp_path / "junk.ply")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("normals: error: ") and "junk.ply" in err and "\n" not in err
+    write_normals(tmp_path / "few.xyz", np.zeros((2, 3)), np.zeros((2, 3)))
+    assert main(["estimate", str(tmp_path / "few.xyz"), "--k", "10"]) == 1
+    assert "k must be in [3, N=2] for pca; got 10" in capsys.readouterr().err
