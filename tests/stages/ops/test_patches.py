@@ -1,0 +1,65 @@
+"""Batch assembly against a per-sample loop, and the frame round trip."""
+import numpy as np
+import pytest
+
+from stages.ops.patches import ShapeArrays, assemble
+from stages.ops.pca import normalise_patch, pca_frames
+
+
+def _shape(n=400, q=30, k=16, d=2, r=50, seed=0):
+    rng = np.random.default_rng(seed)
+    points = rng.normal(size=(n, 3)).astype(np.float32)
+    normals = rng.normal(size=(n, 3)).astype(np.float32)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    ids = rng.choice(n, q, replace=False).astype(np.int32)
+    dist = np.linalg.norm(points[ids][:, None] - points[None], axis=2)
+    knn = np.argsort(dist, axis=1)[:, :k].astype(np.int32)
+    kth = np.take_along_axis(dist, knn[:, -1:], axis=1)[:, 0].astype(np.float32)
+    frames = pca_frames(points, knn, kth)
+    global_idx = np.stack([np.stack([rng.choice(n, r, replace=False) for _ in range(q)]) for _ in range(d)])
+    global_idx = global_idx.astype(np.int32)
+    global_idx[1, 0, -5:] = -1
+    return ShapeArrays(points, normals, ids, knn, kth, frames, global_idx, dist.max(axis=1).astype(np.float32))
+
+
+def test_assemble_matches_a_per_sample_loop():
+    s = _shape()
+    rows, draws = np.array([0, 3, 3, 29]), np.array([1, 0, 1, 1])
+    batch = assemble(s, rows, draws, m=5)
+    for b, (q, d) in enumerate(zip(rows, draws)):
+        u = s.frames[q].astype(np.float64)
+        p = s.points[s.ids[q]].astype(np.float64)
+        patch = (s.points[s.knn[q]] - p) / s.kth[q] @ u
+        assert np.allclose(batch.patch[b], patch, atol=1e-5)
+        g = s.global_idx[d, q]
+        expected = np.where((g >= 0)[:, None], (s.points[g] - p) / s.dmax[q] @ u, 0.0)
+        assert np.allclose(batch.global_sample[b], expected, atol=1e-5)
+        assert np.allclose(batch.normal[b], s.normals[s.ids[q]] @ u, atol=1e-6)
+        assert np.allclose(batch.neighbour_normals[b], s.normals[s.knn[q, :5]] @ u, atol=1e-6)
+    assert np.allclose(batch.patch[:, 0], 0) and np.abs(batch.patch).max() <= 1 + 1e-5
+    assert (batch.global_sample[0, -5:] == 0).all()
+    assert np.allclose(batch.patch, normalise_patch(s.points, s.knn, s.kth, s.frames)[rows], atol=1e-5)
+
+
+def test_frames_round_trip_the_target_to_the_world():
+    s = _shape(seed=1)
+    rows = np.arange(30)
+    batch = assemble(s, rows, np.zeros(30, int), m=1)
+    world = np.einsum("bk,bjk->bj", batch.normal, batch.frames)
+    assert np.allclose(world, s.normals[s.ids], atol=1e-5)
+
+
+@pytest.mark.parametrize("kwargs,message", [
+    ({"rows": np.array([30]), "draws": np.array([0])}, r"rows must be in \[0, Q=30\)"),
+    ({"rows": np.array([0]), "draws": np.array([2])}, r"draws must be in \[0, D=2\)"),
+    ({"rows": np.array([0, 1]), "draws": np.array([0])}, "equal-length"),
+])
+def test_bad_indices_are_refused(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        assemble(_shape(), m=3, **kwargs)
+
+
+def test_inconsistent_arrays_are_refused():
+    s = _shape()
+    with pytest.raises(ValueError, match=r"frames must have shape \(30, 3, 3\)"):
+        ShapeArrays(s.points, s.normals, s.ids, s.knn, s.kth, s.frames[:3], s.global_idx, s.dmax)
