@@ -1,0 +1,1 @@
+"""Training from the cache: the sample stream, the trainer and its profiles."""

@@ -1,0 +1,97 @@
+"""The training stream: every random choice of an epoch is made up front in the main process, then batches are
+assembled by index gathers from shapes' arrays held in memory (method.md §2.2-2.5, §7, §8).
+
+An epoch plan is a list of batches; each batch is (shape index (B,), row (B,), draw (B,)), drawn by ``EpochSampler``
+uniformly without replacement from the concatenated query rows of all shapes, with a NumPy generator that keeps
+running across epochs (its state is checkpointed). Because the plan fixes everything, any number of DataLoader
+workers gives the same batches in the same order, and no worker ever duplicates another's stream.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from stages.ops.patches import ShapeArrays, assemble
+
+
+@dataclass
+class EpochSampler:
+    """sizes: query rows per shape; draws: global-sample draws per shape (D_s); samples: per epoch (capped at the
+    total); batch_size: B; seed: the generator's seed."""
+
+    sizes: Sequence[int]
+    draws: Sequence[int]
+    samples: int
+    batch_size: int
+    seed: int = 2022
+
+    def __post_init__(self) -> None:
+        if len(self.sizes) != len(self.draws) or not self.sizes:
+            raise ValueError(f"sizes and draws must be equal-length and non-empty; got {len(self.sizes)}, {len(self.draws)}")
+        self.offsets = np.concatenate([[0], np.cumsum(self.sizes)])
+        self.rng = np.random.default_rng(self.seed)
+
+    def epoch(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The next epoch's batches: (shape (B,), row (B,), draw (B,)) int64 arrays; the last batch may be smaller."""
+        total = int(self.offsets[-1])
+        flat = self.rng.choice(total, size=min(self.samples, total), replace=False)
+        shape = np.searchsorted(self.offsets, flat, side="right") - 1
+        row = flat - self.offsets[shape]
+        draw = np.floor(self.rng.random(len(flat)) * np.asarray(self.draws)[shape]).astype(np.int64)
+        return [(shape[i:i + self.batch_size], row[i:i + self.batch_size], draw[i:i + self.batch_size])
+                for i in range(0, len(flat), self.batch_size)]
+
+    def state(self) -> dict:
+        return self.rng.bit_generator.state
+
+    def set_state(self, state: dict) -> None:
+        self.rng.bit_generator.state = state
+
+
+@dataclass(frozen=True)
+class TrainingShape:
+    """A shape's arrays and the per-query weight of its samples: c_S, c_N or 1 at each query (Q,) f32."""
+
+    arrays: ShapeArrays
+    weight: np.ndarray
+
+
+def assemble_batch(shapes: Sequence[TrainingShape], shape: np.ndarray, row: np.ndarray, draw: np.ndarray,
+                   m: int) -> dict[str, np.ndarray]:
+    """One batch across shapes, in the plan's order: patch, global_sample, normal, neighbour_normals, frames
+    (as ``stages.ops.patches.Batch``) and weight (B,) f32."""
+    order = np.argsort(shape, kind="stable")
+    parts = []
+    for s in np.unique(shape):
+        chosen = order[shape[order] == s]
+        batch = assemble(shapes[s].arrays, row[chosen], draw[chosen], m)
+        parts.append((chosen, batch, shapes[s].weight[row[chosen]]))
+    out: dict[str, np.ndarray] = {}
+    for name in ("patch", "global_sample", "normal", "neighbour_normals", "frames"):
+        first = getattr(parts[0][1], name)
+        full = np.empty((len(shape), *first.shape[1:]), dtype=first.dtype)
+        for chosen, batch, _ in parts:
+            full[chosen] = getattr(batch, name)
+        out[name] = full
+    weight = np.empty(len(shape), dtype=np.float32)
+    for chosen, _, w in parts:
+        weight[chosen] = w
+    out["weight"] = weight
+    return out
+
+
+class PlannedBatches:
+    """A torch map-style dataset over an epoch plan: item i is batch i, assembled on whichever worker asks."""
+
+    def __init__(self, shapes: Sequence[TrainingShape], plan: list, m: int):
+        self.shapes, self.plan, self.m = shapes, plan, m
+
+    def __len__(self) -> int:
+        return len(self.plan)
+
+    def __getitem__(self, i: int) -> dict:
+        import torch
+
+        return {k: torch.from_numpy(v) for k, v in assemble_batch(self.shapes, *self.plan[i], self.m).items()}
