@@ -138,8 +138,8 @@ class Workspace:
         return checked, corrupt
 
     def gc(self, params: Mapping[str, Mapping[str, Any]] | None = None, dry_run: bool = False) -> list[Path]:
-        """Remove stores that no current plan of any manifest dataset references, damaged stores set aside, and
-        temporary folders of writers that are gone. Datasets that cannot be resolved keep what their unit records
+        """Remove stores that no current plan of any manifest dataset references, damaged stores set aside,
+        temporary folders of writers that are gone, and working folders of units no plan references. Datasets that cannot be resolved keep what their unit records
         reference."""
         keep: set[str] = set()
         for name in sorted(self.manifest.datasets):
@@ -164,4 +164,10 @@ class Workspace:
             removed.append(path)
             if not dry_run:
                 shutil.rmtree(path, ignore_errors=True)
+        work = self.cache.root / "work"
+        for path in sorted(work.glob("*/*")) if work.is_dir() else []:
+            if path.name not in keep:
+                removed.append(path)
+                if not dry_run:
+                    shutil.rmtree(path, ignore_errors=True)
         return removed

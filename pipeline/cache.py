@@ -6,6 +6,7 @@
 <root>/stores/<stage>/<key>.zarr.corrupt-*  stores `verify` found damaged, kept aside for a look (gc removes them)
 <root>/units/<dataset>/<stage>/<shape>.json the provenance last published for a unit (explains plan reasons)
 <root>/locks/<key>.lock                     one lock per unit key
+<root>/work/<stage>/<key>/                  a unit's resumable working files until its store is published
 <root>/file-digests.json                    sha256 of input files, reused while size, mtime and inode agree
 ```
 """
@@ -33,6 +34,9 @@ class Cache:
 
     def store_path(self, stage: str, key: str) -> Path:
         return self.root / "stores" / stage / f"{key}.zarr"
+
+    def workdir(self, stage: str, key: str) -> Path:
+        return self.root / "work" / stage / key
 
     def unit_record_path(self, dataset: str, stage: str, shape: str | None) -> Path:
         return self.root / "units" / dataset / stage / f"{shape or GLOBAL_SHAPE}.json"

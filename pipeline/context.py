@@ -19,6 +19,15 @@ class Context:
     params: Any
     _cache_root: Path
     _deps: dict[str, dict[str, tuple[Any, str]]]
+    _stage: str = ""
+    _key: str = ""
+
+    def workdir(self) -> Path:
+        """A folder of this unit's own that survives a crash or kill (checkpoints of a long computation, so a rerun
+        resumes); the engine removes it once the unit's store is published."""
+        path = Cache(self._cache_root).workdir(self._stage, self._key)
+        path.mkdir(parents=True, exist_ok=True)
+        return path
 
     def load(self, alias: str, shape: str | None = None) -> StoreReader:
         """The upstream store known as ``alias``; ``shape`` picks one when the dependency spans several shapes."""

@@ -6,6 +6,7 @@ the run; with it, a failure only skips the units downstream of it.
 """
 from __future__ import annotations
 
+import shutil
 import time
 import traceback
 from collections import Counter
@@ -86,10 +87,11 @@ def execute_unit(task: UnitTask, dep_results: list[UnitResult]) -> UnitResult:
             if not item.forced and cache.is_complete(stage.name, item.key):
                 status = "reused"
             else:
-                ctx = Context(task.view, item.unit.shape, item.params, cache.root, item.deps)
+                ctx = Context(task.view, item.unit.shape, item.params, cache.root, item.deps, stage.name, item.key)
                 result = stage.compute(ctx, item.params)
                 publish(cache.store_path(stage.name, item.key), item.key, stage.name, stage.outputs,
                         result.arrays, result.attrs, replace=item.forced)
+                shutil.rmtree(cache.workdir(stage.name, item.key), ignore_errors=True)
                 status = "computed"
             cache.write_unit_record(item.unit.dataset, stage.name, item.unit.shape,
                                     {"key": item.key, "provenance": item.provenance})

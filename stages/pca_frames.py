@@ -1,20 +1,43 @@
-"""Stage ``pca_frames``: each query's PCA rotation of its normalised local patch (method.md §2.5)
--> frames (Q,3,3) f32, columns by decreasing variance (column 2 ~ the normal); p' = p @ frames[q]."""
+"""Stage ``pca_frames``: each query's PCA rotation of its normalised local patch (method.md §2.5), for a patch of
+the first ``k`` cached neighbours -> frames (Q,3,3) f32, columns by decreasing variance (column 2 ~ the normal),
+p' = p @ frames[q]; radius (Q,) f32 the distance to the k-th neighbour, the patch's scale.
+
+``k`` defaults to the cached kNN's k (the paper's 700); a smaller k serves reduced training profiles from the same
+kNN by prefix (neighbours are sorted, so the first k are the k nearest).
+"""
 from __future__ import annotations
 
+import numpy as np
+from pydantic import Field
+
 from pipeline.context import Context
-from pipeline.stage import Dep, NoParams, Output, Result, Stage
+from pipeline.errors import InputError
+from pipeline.stage import Dep, Output, Params, Result, Stage
 from stages.ops.pca import pca_frames
 
 NAME = "pca_frames"
-VERSION = 1
-OUTPUTS = (Output("frames", ("Q", 3, 3), "float32", chunk_rows=8192),)
+VERSION = 2
 
 
-def compute(ctx: Context, params: NoParams) -> Result:
+class PcaFramesParams(Params):
+    k: int | None = Field(None, ge=3, description="patch size; None: the cached kNN's k")
+
+
+OUTPUTS = (Output("frames", ("Q", 3, 3), "float32", chunk_rows=8192), Output("radius", ("Q",), "float32"))
+
+
+def compute(ctx: Context, params: PcaFramesParams) -> Result:
     knn = ctx.load("knn")
-    return Result({"frames": pca_frames(ctx.load("source")["points"], knn["idx"], knn["kth"])})
+    points = ctx.load("source")["points"]
+    cached = knn["idx"].shape[1]
+    k = params.k or cached
+    if k > cached:
+        raise InputError(f"{ctx.shape}: pca_frames.k = {k} exceeds the cached knn.k = {cached}")
+    idx = knn["idx"][:, :k]
+    radius = knn["kth"] if k == cached else np.linalg.norm(points[idx[:, -1]] - points[idx[:, 0]], axis=1)
+    radius = radius.astype(np.float32)
+    return Result({"frames": pca_frames(points, idx, radius), "radius": radius}, {"k": k})
 
 
-STAGE = Stage(NAME, VERSION, compute, OUTPUTS, deps=(Dep("source"), Dep("knn")),
-              description="PCA frame of each query's normalised patch")
+STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=PcaFramesParams, deps=(Dep("source"), Dep("knn")),
+              description="PCA frame and radius of each query's normalised patch")

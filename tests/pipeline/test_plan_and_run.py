@@ -153,3 +153,28 @@ def test_input_files_keyed_by_label_change_the_key_and_name_the_file(tmp_path):
     second = build_plan(pipeline, [view], cache, Selection())[0]
     assert second.key != first.key
     assert second.reasons[0].kind == "input" and second.reasons[0].detail == "input changed: second/x.txt"
+
+
+def test_a_units_workdir_survives_a_failure_and_is_removed_once_published(tmp_path):
+    import numpy as np
+
+    from pipeline.errors import InputError
+    from pipeline.stage import Output, Pipeline, Stage
+    from tests.pipeline import toy
+
+    def resumable(ctx, params):
+        marker = ctx.workdir() / "progress"
+        if not marker.exists():
+            marker.write_text("half done")
+            raise InputError("interrupted")
+        return toy.Result({"v": np.array([len(marker.read_text())], np.int32)})
+
+    pipeline = Pipeline((Stage("slow", 1, resumable, (Output("v", ("N",), "int32"),)),), toy.resolve,
+                        {"toy": toy.ToyKind})
+    ws = toy_workspace(tmp_path, shapes={"a": 1})
+    ws.pipeline = pipeline
+    first = ws.run(scheduler="sync", keep_going=True)
+    assert first.failures and (ws.cache.root / "work" / "slow").is_dir()
+    second = ws.run(scheduler="sync")
+    assert second.ok and ws.open("slow", "t", "a")["v"].tolist() == [9]
+    assert list((ws.cache.root / "work" / "slow").iterdir()) == []
