@@ -139,7 +139,7 @@ class Workspace:
 
     def gc(self, params: Mapping[str, Mapping[str, Any]] | None = None, dry_run: bool = False) -> list[Path]:
         """Remove stores that no current plan of any manifest dataset references, damaged stores set aside,
-        temporary folders of writers that are gone, and working folders of units no plan references. Datasets that cannot be resolved keep what their unit records
+        temporary folders of writers that are gone, and working and log folders of units no plan references. Datasets that cannot be resolved keep what their unit records
         reference."""
         keep: set[str] = set()
         for name in sorted(self.manifest.datasets):
@@ -164,8 +164,7 @@ class Workspace:
             removed.append(path)
             if not dry_run:
                 shutil.rmtree(path, ignore_errors=True)
-        work = self.cache.root / "work"
-        for path in sorted(work.glob("*/*")) if work.is_dir() else []:
+        for path in sorted(p for folder in ("work", "logs") for p in (self.cache.root / folder).glob("*/*")):
             if path.name not in keep:
                 removed.append(path)
                 if not dry_run:

@@ -7,6 +7,7 @@
 <root>/units/<dataset>/<stage>/<shape>.json the provenance last published for a unit (explains plan reasons)
 <root>/locks/<key>.lock                     one lock per unit key
 <root>/work/<stage>/<key>/                  a unit's resumable working files until its store is published
+<root>/logs/<stage>/<key>/                  a unit's unreproducible by-products (timing logs), kept with the unit
 <root>/file-digests.json                    sha256 of input files, reused while size, mtime and inode agree
 ```
 """
@@ -37,6 +38,9 @@ class Cache:
 
     def workdir(self, stage: str, key: str) -> Path:
         return self.root / "work" / stage / key
+
+    def logdir(self, stage: str, key: str) -> Path:
+        return self.root / "logs" / stage / key
 
     def unit_record_path(self, dataset: str, stage: str, shape: str | None) -> Path:
         return self.root / "units" / dataset / stage / f"{shape or GLOBAL_SHAPE}.json"

@@ -48,6 +48,17 @@ class Context:
         return {shape if shape != GLOBAL_SHAPE else None: StoreReader(cache.store_path(unit.stage, key), key)
                 for shape, (unit, key) in self._dep(alias).items()}
 
+    def logdir(self) -> Path:
+        """A folder for this unit's by-products that are not results and need not be reproducible (logs with
+        timings); unlike the store it is not checksummed, and it stays after publishing until gc drops the unit."""
+        path = Cache(self._cache_root).logdir(self._stage, self._key)
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+
+    def dep_shapes(self, alias: str) -> list[str]:
+        """The shapes the dependency ``alias`` spans, in plan order."""
+        return list(self._dep(alias))
+
     def _dep(self, alias: str) -> dict[str, tuple[Any, str]]:
         if alias not in self._deps:
             raise KeyError(f"no dependency {alias!r}; declared: {sorted(self._deps)}")

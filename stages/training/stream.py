@@ -34,14 +34,16 @@ class EpochSampler:
         self.rng = np.random.default_rng(self.seed)
 
     def epoch(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """The next epoch's batches: (shape (B,), row (B,), draw (B,)) int64 arrays; the last batch may be smaller."""
+        """The next epoch's batches: (shape (B,), row (B,), draw (B,)) int64 arrays; the last batch may be smaller
+        (but never a single sample)."""
         total = int(self.offsets[-1])
         flat = self.rng.choice(total, size=min(self.samples, total), replace=False)
         shape = np.searchsorted(self.offsets, flat, side="right") - 1
         row = flat - self.offsets[shape]
         draw = np.floor(self.rng.random(len(flat)) * np.asarray(self.draws)[shape]).astype(np.int64)
+        # a last batch of one sample is dropped: BatchNorm cannot normalise a single sample in training mode
         return [(shape[i:i + self.batch_size], row[i:i + self.batch_size], draw[i:i + self.batch_size])
-                for i in range(0, len(flat), self.batch_size)]
+                for i in range(0, len(flat), self.batch_size) if min(self.batch_size, len(flat) - i) > 1]
 
     def state(self) -> dict:
         return self.rng.bit_generator.state

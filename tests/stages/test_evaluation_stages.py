@@ -10,8 +10,9 @@ from stages.cloud_io import read_cloud, write_normals
 from stages.estimate import estimate_normals
 
 PARAMS = {"knn": {"k": 120}, "global_sampling": {"r": 64}, "queries": {"pool": 100},
-          "baseline": {"pca_k": [18, 112]}}
-P = ["-p", "knn.k=120", "-p", "global_sampling.r=64", "-p", "queries.pool=100", "-p", "baseline.pca_k=[18,112]"]
+          "baseline": {"pca_k": [18, 112]}, "pca_frames": {"k": 64}, "train": {"epochs": 1}}
+P = ["-p", "knn.k=120", "-p", "global_sampling.r=64", "-p", "queries.pool=100", "-p", "baseline.pca_k=[18,112]",
+     "-p", "pca_frames.k=64", "-p", "train.epochs=1"]
 
 
 def _unoriented(pred, gt):
@@ -38,9 +39,11 @@ def test_evaluate_matches_an_independent_computation(tiny):
         source = ws.open("source", "tiny", shape)
         baseline = ws.open("baseline", "tiny", shape, params=PARAMS)
         gt = source["normals"][source["pidx"]].astype(np.float64)
-        assert ev.attrs["methods"] == ["PCA (k=18)", "PCA (k=112)", "Jet (k=112)"]
+        assert ev.attrs["methods"] == ["PCA (k=18)", "PCA (k=112)", "Jet (k=112)", "Ours(N) [quick]"]
+        predicted = ws.open("predict", "tiny", shape, params=PARAMS)["normals"]
         for m, method in enumerate(ev.attrs["methods"]):
-            angles = _unoriented(baseline["normals"][m].astype(np.float64), gt)
+            pred = baseline["normals"][m] if m < 3 else predicted[0]
+            angles = _unoriented(pred.astype(np.float64), gt)
             assert np.allclose(ev["unoriented"][m], angles, atol=1e-3)
             assert ev.attrs["rmse"][method] == pytest.approx(np.sqrt(np.mean(angles ** 2)), abs=1e-3)
             assert np.allclose(ev["pgp"][m], [(angles < a).mean() for a in range(31)], atol=1e-6)
@@ -71,7 +74,7 @@ def test_report_tables_are_column_means_of_per_shape_rmse(tiny, capsys):
     assert "Table 1: unoriented normal RMSE" in capsys.readouterr().out
     per_shape = pd.read_csv(out / "per_shape.csv", keep_default_na=False)  # the column named None is not missing
     assert set(per_shape.columns) == {"method", "shape", "column", "rmse", "oriented_rmse", "cnd_rmse"}
-    assert len(per_shape) == 3 * (2 * 4 + 1 * 2)  # 3 methods x (2 shapes x 4 noise columns + d20 x 2 density)
+    assert len(per_shape) == 4 * (2 * 4 + 1 * 2)  # 4 methods x (2 shapes x 4 noise columns + d20 x 2 density)
     for name, metric in (("table1_unoriented", "rmse"), ("table2_oriented", "oriented_rmse"),
                          ("table3_cnd", "cnd_rmse")):
         table = pd.read_csv(out / f"{name}.csv", index_col=0)
@@ -176,3 +179,16 @@ def test_estimate_errors_are_one_line(tmp_path, capsys):
     write_normals(tmp_path / "few.xyz", np.zeros((2, 3)), np.zeros((2, 3)))
     assert main(["estimate", str(tmp_path / "few.xyz"), "--k", "10"]) == 1
     assert "k must be in [3, N=2] for pca; got 10" in capsys.readouterr().err
+
+
+def test_inspect_train_summarises_the_log_and_draws_the_curve(tiny, capsys):
+    ws, manifest, root = tiny
+    out = root / "train-report"
+    assert main(["inspect", "train", "--manifest", str(manifest), "--dataset", "tiny", "--cache", str(ws.cache.root),
+                 *P, "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith("Ours(N) [quick]: 1 epochs, ") and "data wait" in text
+    log = pd.read_csv(out / "training_log.csv")
+    store = ws.open("train", "tiny", params=PARAMS)
+    assert np.allclose(log[store.attrs["log_columns"]].to_numpy(), store["log"], rtol=1e-5)
+    assert (out / "training_curve.png").read_bytes()[:4] == b"\x89PNG"

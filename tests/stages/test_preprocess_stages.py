@@ -6,8 +6,8 @@ import pytest
 from pipeline.api import Workspace
 from stages.app import PIPELINE, SHIPPED_MANIFEST
 
-PARAMS = {"knn": {"k": 32}, "global_sampling": {"r": 128}, "queries": {"pool": 300},
-          "baseline": {"pca_k": [8, 32], "jet_k": 32}}
+PARAMS = {"knn": {"k": 64}, "global_sampling": {"r": 128}, "queries": {"pool": 300},
+          "baseline": {"pca_k": [8, 32], "jet_k": 32}, "train": {"epochs": 1}}
 
 
 @pytest.fixture(scope="module")
@@ -55,11 +55,11 @@ def test_knn_rows_start_with_the_query_and_are_sorted(tiny):
     ids = ws.open("queries", "tiny", "torus1500", params=PARAMS)["ids"]
     knn = ws.open("knn", "tiny", "torus1500", params=PARAMS)
     idx = knn["idx"]
-    assert idx.shape == (300, 32) and np.array_equal(idx[:, 0], ids)
+    assert idx.shape == (300, 64) and np.array_equal(idx[:, 0], ids)
     dist = np.linalg.norm(points[idx] - points[ids][:, None], axis=2)
     assert (np.diff(dist, axis=1) >= -1e-6).all()
     assert np.allclose(knn["kth"], dist[:, -1], atol=1e-5)
-    brute = np.sort(np.linalg.norm(points[None] - points[ids][:, None], axis=2), axis=1)[:, :32]
+    brute = np.sort(np.linalg.norm(points[None] - points[ids][:, None], axis=2), axis=1)[:, :64]
     assert np.allclose(np.sort(dist, axis=1), brute, atol=1e-5)
 
 
@@ -86,12 +86,14 @@ def test_a_clean_shape_is_fully_confident_and_noise_lowers_confidence(tiny):
     assert np.allclose(noisy["c_s"], expected, rtol=1e-6)
 
 
-def test_a_sigma_change_recomputes_only_confidence(tiny):
+def test_a_sigma_change_recomputes_only_confidence_and_its_dependents(tiny):
     ws = tiny[0]
     plan = ws.plan(["tiny"], params={**PARAMS, "confidence": {"sigma_n": 0.03}})
     rerun = {i.unit.stage for i in plan if i.action == "run"}
-    assert rerun == {"confidence"}
-    assert all(i.reasons[0].kind == "params" for i in plan if i.action == "run")
+    assert rerun == {"confidence", "train", "predict", "evaluate"}  # the kd-tree matching stays cached
+    reasons = {i.unit.stage: i.reasons[0] for i in plan if i.action == "run"}
+    assert reasons["confidence"].kind == "params" and "confidence.sigma_n 0.06→0.03" in reasons["confidence"].detail
+    assert reasons["train"].kind == "upstream" and "confidence.sigma_n" in reasons["train"].detail
 
 
 def test_only_training_shapes_get_confidences(tiny):

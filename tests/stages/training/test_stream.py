@@ -59,3 +59,8 @@ def test_any_worker_count_yields_the_same_batches(workers):
     assert len(got) == len(reference)
     for g, r in zip(got, reference):
         assert np.array_equal(g["patch"].numpy(), r["patch"]) and np.array_equal(g["weight"].numpy(), r["weight"])
+
+
+def test_a_last_batch_of_one_is_dropped():
+    sampler = EpochSampler(sizes=[17], draws=[1], samples=17, batch_size=8, seed=0)
+    assert [len(b[0]) for b in sampler.epoch()] == [8, 8]

@@ -1,0 +1,66 @@
+"""Stage ``predict``: the trained network's normals at a test shape's evaluation points -> normals (1,P,3) f32 in
+the world frame (n = n'' @ R.T @ U.T, method.md §9.9); attrs ``methods`` = [the train unit's label].
+
+Each query's patch is its first K cached neighbours with the ``pca_frames`` frame, and its global sample the first
+R points of draw 0 (test shapes have one draw).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.context import Context
+from pipeline.stage import Dep, NoParams, Output, Result, Stage
+from stages.baseline import is_test_shape
+from stages.ops.patches import ShapeArrays, assemble
+
+NAME = "predict"
+VERSION = 1
+OUTPUTS = (Output("normals", ("M", "P", 3), "float32", chunks=(1, None, None)),)
+BATCH = 256
+
+
+def load_network(store):
+    """The trained network of a ``train`` store, in eval mode on the CPU."""
+    from stages.model.network import NetworkConfig
+    from stages.training.trainer import TrainConfig, build_model, load_state
+
+    network = dict(store.attrs["config"]["network"])
+    network["qstn_widths"] = tuple(network["qstn_widths"])
+    model = build_model(TrainConfig(network=NetworkConfig(**network)))
+    load_state(model, store["weights"], store.attrs["layout"])
+    return model.eval()
+
+
+def predict_normals(model, arrays: ShapeArrays, global_branch: bool) -> np.ndarray:
+    """(Q,3) f32 world normals of every query row of ``arrays`` (draw 0)."""
+    import torch
+
+    from stages.model.network import to_world
+
+    out = np.empty((len(arrays.ids), 3), dtype=np.float32)
+    with torch.no_grad():
+        for start in range(0, len(arrays.ids), BATCH):
+            rows = np.arange(start, min(start + BATCH, len(arrays.ids)))
+            batch = assemble(arrays, rows, np.zeros_like(rows), 1)
+            result = model(torch.from_numpy(batch.patch),
+                           torch.from_numpy(batch.global_sample) if global_branch else None)
+            out[rows] = to_world(result.normal, result.rotation, torch.from_numpy(batch.frames)).numpy()
+    return out
+
+
+def compute(ctx: Context, params: NoParams) -> Result:
+    trained = ctx.load("train")
+    network = trained.attrs["config"]["network"]
+    k, r = network["patch_points"], network["global_points"]
+    source, frames, sample = ctx.load("source"), ctx.load("pca_frames"), ctx.load("global_sampling")
+    arrays = ShapeArrays(source["points"], source["normals"], ctx.load("queries")["ids"],
+                         ctx.load("knn")["idx"][:, :k], frames["radius"], frames["frames"],
+                         np.ascontiguousarray(sample["idx"][:1, :, :r]), sample["dmax"])
+    normals = predict_normals(load_network(trained), arrays, network["global_branch"])
+    return Result({"normals": normals[None]}, {"methods": [trained.attrs["label"]]})
+
+
+STAGE = Stage(NAME, VERSION, compute, OUTPUTS,
+              deps=(Dep("source"), Dep("queries"), Dep("knn"), Dep("global_sampling"), Dep("pca_frames"),
+                    Dep("train")),
+              applies=is_test_shape, description="the trained network's normals at the evaluation points")

@@ -1,0 +1,114 @@
+"""Stage ``train`` (one unit per dataset): the two-branch network trained on the cached patches of every training
+shape, with per-sample confidence weights (method.md §2-4, §7-9) -> weights (W,) f32, the flattened state of the
+trained network (attrs ``layout`` rebuilds it); log (S, C) f64, one row per step of the reproducible columns
+(attrs ``log_columns``: epoch, step, lr, loss and its terms). The full per-step CSV, timings included (patches/s,
+data-wait seconds), is the unit's ``log.csv`` in its log folder (``normals inspect train`` shows it).
+
+The profile picks the setting: ``paper`` (700 / 1200 points, batch 145, 800 epochs; for a GPU), ``cpu`` (reduced,
+about an hour on 2 cores) or ``quick`` (minutes). The patches use the first K cached neighbours and the frames of
+``pca_frames`` at that K, the global samples the first R of the cached eq. 1 draws (the draw order is sequential, so a
+prefix is itself a weighted draw without replacement). Checkpoints live in the unit's workdir, so a killed run resumes.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+
+from pipeline.context import Context
+from pipeline.datasets import DatasetView
+from pipeline.errors import InputError
+from pipeline.stage import Dep, Output, Params, Result, Stage
+from stages.ops.patches import ShapeArrays
+from stages.training.stream import TrainingShape
+from stages.train_report import inspect_training
+from stages.training.trainer import PROFILES, REPRODUCIBLE_COLUMNS, TrainConfig, config_json, flatten_state, train
+
+NAME = "train"
+VERSION = 1
+
+
+class TrainParams(Params):
+    profile: Literal["quick", "cpu", "paper"] = "quick"
+    weighting: Literal["c_s", "c_n", "none"] = Field("c_n", description="per-sample confidence: Ours(S), Ours(N)")
+    target: Literal["gt", "cnd"] = Field("gt", description="'cnd': CMG-Net's modified GT as the targets (§8)")
+    epochs: int | None = Field(None, ge=1, description="override the profile's epochs")
+    seed: int = Field(2022, ge=0)
+    workers: int = Field(0, ge=0, description="DataLoader workers (batches are the same for any count)")
+    global_branch: bool = True
+    qstn: bool = True
+    lambda_z: float | None = Field(None, ge=0, description="override the z-loss weight (0: Table 4 without z-loss)")
+    consistency: Literal["sin", "mse"] = "sin"
+
+
+OUTPUTS = (Output("weights", ("W",), "float32"), Output("log", ("S", len(REPRODUCIBLE_COLUMNS)), "float64"))
+
+
+def training_shapes(view: DatasetView, shape: str | None) -> list[str]:
+    return list(view.groups.get("train", ()))
+
+
+def label(params: TrainParams) -> str:
+    """The table row name: Ours(S) / Ours(N) / Ours (unweighted), with the profile and any ablation."""
+    name = {"c_s": "Ours(S)", "c_n": "Ours(N)", "none": "Ours (unweighted)"}[params.weighting]
+    notes = [] if params.profile == "paper" else [params.profile]
+    notes += [n for n, on in (("single branch", not params.global_branch), ("no QSTN", not params.qstn),
+                              ("modified GT", params.target == "cnd")) if on]
+    if params.lambda_z is not None:
+        notes.append(f"lambda_z={params.lambda_z:g}")
+    if params.consistency != "sin":
+        notes.append(f"consistency={params.consistency}")
+    return name + (f" [{', '.join(notes)}]" if notes else "")
+
+
+def train_config(params: TrainParams) -> TrainConfig:
+    base = PROFILES[params.profile]
+    network = dataclasses.replace(base.network, global_branch=params.global_branch, qstn=params.qstn)
+    loss = dataclasses.replace(base.loss, consistency=params.consistency,
+                               **({} if params.lambda_z is None else {"lambda_z": params.lambda_z}))
+    return dataclasses.replace(base, network=network, loss=loss, epochs=params.epochs or base.epochs,
+                               seed=params.seed, workers=params.workers)
+
+
+def load_training_shape(ctx: Context, shape: str, config: TrainConfig, params: TrainParams) -> TrainingShape:
+    """One shape's arrays for the stream: patches of the first K neighbours, global samples of the first R draws."""
+    k, r = config.network.patch_points, config.network.global_points
+    frames = ctx.load("pca_frames", shape)
+    if frames.attrs["k"] != k:
+        raise InputError(f"train profile {params.profile!r} uses {k}-point patches but pca_frames has k = "
+                         f"{frames.attrs['k']}; run with -p pca_frames.k={k}")
+    sample = ctx.load("global_sampling", shape)
+    if sample["idx"].shape[2] < r:
+        raise InputError(f"train profile {params.profile!r} needs {r} global points; global_sampling.r = "
+                         f"{sample['idx'].shape[2]}")
+    source = ctx.load("source", shape)
+    ids = ctx.load("queries", shape)["ids"]
+    normals = ctx.load("twin_match", shape)["cnd_normals"] if params.target == "cnd" else source["normals"]
+    arrays = ShapeArrays(source["points"], normals, ids, ctx.load("knn", shape)["idx"][:, :k], frames["radius"],
+                         frames["frames"], np.ascontiguousarray(sample["idx"][:, :, :r]), sample["dmax"])
+    if params.weighting == "none":
+        weight = np.ones(len(ids), np.float32)
+    else:
+        weight = ctx.load("confidence", shape)[params.weighting][ids]
+    return TrainingShape(arrays, weight)
+
+
+def compute(ctx: Context, params: TrainParams) -> Result:
+    config = train_config(params)
+    shapes = ctx.dep_shapes("source")
+    if not shapes:
+        raise InputError(f"dataset {ctx.dataset.name!r} has no training shapes")
+    data = [load_training_shape(ctx, s, config, params) for s in shapes]
+    model, log = train(data, config, ctx.workdir(), ctx.logdir() / "log.csv")
+    weights, layout = flatten_state(model)
+    return Result({"weights": weights, "log": np.ascontiguousarray(log[:, :len(REPRODUCIBLE_COLUMNS)])},
+                  {"layout": layout, "config": config_json(config), "label": label(params),
+                   "log_columns": list(REPRODUCIBLE_COLUMNS), "shapes": shapes})
+
+
+_DEPS = tuple(Dep(name, shapes=training_shapes)
+              for name in ("source", "queries", "knn", "global_sampling", "pca_frames", "twin_match", "confidence"))
+STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=TrainParams, deps=_DEPS, scope="global",
+              inspector=inspect_training, description="the two-branch network trained with confidence weights")

@@ -1,0 +1,179 @@
+"""The trainer: Adam with a step schedule, a checkpoint every epoch, resume after a kill, a per-step log.
+
+``train(shapes, config, workdir)`` trains a ``stages.model.network.Network`` on the stream of
+``stages.training.stream`` and returns (model, log). Everything random is seeded: the epoch plans by the sampler,
+torch's initialisation by ``config.seed``. The checkpoint (``workdir/checkpoint.pt``, replaced atomically at the end
+of each epoch) holds the model, optimiser, schedule and sampler states and the log so far, so a run killed at any
+point resumes from its last finished epoch and, on CPU, continues bit-identically.
+
+Log rows (``LOG_COLUMNS``): epoch, step, lr, loss, the five loss terms, patches_per_s, data_wait_s, step_s, where
+data_wait_s is the time the step waited for its batch.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from stages.model.losses import TERMS, LossConfig
+from stages.model.network import NetworkConfig
+from stages.training.stream import EpochSampler, PlannedBatches, TrainingShape
+
+LOG_COLUMNS = ("epoch", "step", "lr", "loss", *TERMS, "patches_per_s", "data_wait_s", "step_s")
+# the columns a rerun reproduces exactly; the timings are not
+REPRODUCIBLE_COLUMNS = LOG_COLUMNS[:4 + len(TERMS)]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that decides a trained model (method.md §4). milestones: epochs after which the LR is multiplied
+    by ``gamma`` (not below ``lr_floor``); samples_per_shape: patches per shape per epoch (the epoch draws
+    samples_per_shape x shapes samples uniformly without replacement from all shapes' queries, §2.2)."""
+
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    epochs: int = 800
+    batch_size: int = 145
+    samples_per_shape: int = 1000
+    lr: float = 0.0009
+    milestones: tuple[int, ...] = (400, 600, 800)
+    gamma: float = 0.2
+    lr_floor: float = 1e-6
+    seed: int = 2022
+    workers: int = 0
+
+
+# Measured here (2 CPU cores): the cpu network takes 0.50 s per batch of 64 (127 patches/s), so 50 epochs of
+# 250 patches per shape on synth's 36 training shapes is about an hour; the quick network 0.09 s per batch of 32.
+PROFILES = {
+    "paper": TrainConfig(),
+    # reduced for 2 CPU cores, about an hour on synth (not the paper setting; method.md §4 CPU note)
+    "cpu": TrainConfig(network=NetworkConfig(patch_points=128, global_points=192, encode_knn=8, conv_channels=16,
+                                             growth_rate=8, position_width=32, fusion_width=96, fusion_out=32,
+                                             encoder_width=64, decoder_width=64, attention_width=32,
+                                             qstn_widths=(32, 64, 128, 64, 32)),
+                       epochs=50, batch_size=64, samples_per_shape=250, milestones=(25, 40)),
+    # a minute or two on synth-mini: the default main job's model
+    "quick": TrainConfig(network=NetworkConfig.tiny(), epochs=10, batch_size=32, samples_per_shape=200,
+                         milestones=(7,)),
+}
+
+
+def _device():
+    import torch
+
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def _save_atomic(state: dict, path: Path) -> None:
+    import torch
+
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def build_model(config: TrainConfig):
+    import torch
+
+    from stages.model.network import Network
+
+    torch.manual_seed(config.seed)
+    return Network(config.network)
+
+
+def _append_csv(path: Path, rows: list[list[float]]) -> None:
+    new = not path.exists()
+    with open(path, "a", encoding="utf-8") as fh:
+        if new:
+            fh.write(",".join(LOG_COLUMNS) + "\n")
+        fh.writelines(",".join(f"{v:.6g}" for v in row) + "\n" for row in rows)
+
+
+def train(shapes: Sequence[TrainingShape], config: TrainConfig, workdir: Path, log_csv: Path | None = None):
+    """Train on ``shapes``; returns (model in eval mode on the CPU, log (S, len(LOG_COLUMNS)) float64). Each
+    finished epoch's rows are appended to ``log_csv`` (with header), so a long run can be watched."""
+    import torch
+
+    from stages.model.losses import LossTargets, total_loss
+
+    device = _device()
+    model = build_model(config).to(device)
+    optimiser = torch.optim.Adam(model.parameters(), lr=config.lr)
+    schedule = torch.optim.lr_scheduler.LambdaLR(
+        optimiser, lambda epoch: max(config.gamma ** sum(epoch >= m for m in config.milestones),
+                                     config.lr_floor / config.lr))
+    sampler = EpochSampler([len(s.arrays.ids) for s in shapes], [s.arrays.global_idx.shape[0] for s in shapes],
+                           config.samples_per_shape * len(shapes), config.batch_size, config.seed)
+    rows: list[list[float]] = []
+    start_epoch = 0
+    Path(workdir).mkdir(parents=True, exist_ok=True)
+    checkpoint = Path(workdir) / "checkpoint.pt"
+    if checkpoint.exists():
+        state = torch.load(checkpoint, map_location=device, weights_only=False)
+        model.load_state_dict(state["model"])
+        optimiser.load_state_dict(state["optimiser"])
+        schedule.load_state_dict(state["schedule"])
+        sampler.set_state(state["sampler"])
+        torch.set_rng_state(state["torch_rng"])
+        rows, start_epoch = state["log"], state["epoch"]
+    m = config.network.neighbours
+    for epoch in range(start_epoch, config.epochs):
+        first_row = len(rows)
+        model.train()
+        loader = torch.utils.data.DataLoader(PlannedBatches(shapes, sampler.epoch(), m), batch_size=None,
+                                             num_workers=config.workers, persistent_workers=False)
+        waited = time.perf_counter()
+        for step, batch in enumerate(loader):
+            began = time.perf_counter()
+            batch = {k: v.to(device) for k, v in batch.items()}
+            outputs = model(batch["patch"], batch["global_sample"] if config.network.global_branch else None)
+            targets = LossTargets(batch["normal"], batch["neighbour_normals"], batch["patch"])
+            loss, terms = total_loss(outputs, targets, batch["weight"], config.loss)
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            done = time.perf_counter()
+            rows.append([epoch, step, optimiser.param_groups[0]["lr"], float(loss),
+                         *(float(terms[t]) for t in TERMS), len(batch["patch"]) / (done - waited),
+                         began - waited, done - began])
+            waited = time.perf_counter()
+        schedule.step()
+        _save_atomic({"model": model.state_dict(), "optimiser": optimiser.state_dict(),
+                      "schedule": schedule.state_dict(), "sampler": sampler.state(),
+                      "torch_rng": torch.get_rng_state(), "log": rows, "epoch": epoch + 1}, checkpoint)
+        if log_csv is not None:
+            _append_csv(log_csv, rows[first_row:])
+    return model.cpu().eval(), np.asarray(rows, dtype=np.float64).reshape(-1, len(LOG_COLUMNS))
+
+
+def flatten_state(model) -> tuple[np.ndarray, list[dict]]:
+    """A model's state as one float32 vector (W,) and its layout [{name, shape, dtype, offset}] to rebuild it."""
+    parts, layout, offset = [], [], 0
+    for name, tensor in model.state_dict().items():
+        values = tensor.detach().cpu().numpy()
+        layout.append({"name": name, "shape": list(values.shape), "dtype": str(values.dtype), "offset": offset})
+        parts.append(values.astype(np.float32).ravel())
+        offset += values.size
+    return (np.concatenate(parts) if parts else np.zeros(0, np.float32)), layout
+
+
+def load_state(model, weights: np.ndarray, layout: list[dict]) -> None:
+    """Inverse of ``flatten_state``: load the vector into ``model`` (integer buffers cast back exactly)."""
+    import torch
+
+    state = {}
+    for entry in layout:
+        size = int(np.prod(entry["shape"])) if entry["shape"] else 1
+        values = weights[entry["offset"]:entry["offset"] + size].reshape(entry["shape"])
+        state[entry["name"]] = torch.from_numpy(values.astype(entry["dtype"]))
+    model.load_state_dict(state)
+
+
+def config_json(config: TrainConfig) -> dict:
+    return dataclasses.asdict(config)

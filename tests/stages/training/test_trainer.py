@@ -1,0 +1,78 @@
+"""The trainer: one paper-profile step on CPU, bit-identical resume after a stop, state round trip."""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from stages.ops.patches import ShapeArrays
+from stages.ops.pca import pca_frames
+from stages.training.stream import TrainingShape
+from stages.training.trainer import LOG_COLUMNS, PROFILES, build_model, flatten_state, load_state, train
+
+
+def _training_shape(n, k, r, q=8, seed=0):
+    """A noisy sphere's arrays: q queries, their k nearest neighbours, one global draw of r points."""
+    rng = np.random.default_rng(seed)
+    points = rng.normal(size=(n, 3))
+    points /= np.linalg.norm(points, axis=1, keepdims=True)
+    normals = points.astype(np.float32)
+    points = (points + rng.normal(scale=0.01, size=points.shape)).astype(np.float32)
+    ids = rng.choice(n, q, replace=False).astype(np.int32)
+    dist = np.linalg.norm(points[ids][:, None] - points[None], axis=2)
+    knn = np.argsort(dist, axis=1)[:, :k].astype(np.int32)
+    radius = np.take_along_axis(dist, knn[:, -1:], axis=1)[:, 0].astype(np.float32)
+    draws = np.stack([rng.choice(n, r, replace=False) for _ in range(q)])[None].astype(np.int32)
+    arrays = ShapeArrays(points, normals, ids, knn, radius, pca_frames(points, knn, radius), draws,
+                         dist.max(axis=1).astype(np.float32))
+    return TrainingShape(arrays, rng.random(q).astype(np.float32))
+
+
+def test_one_paper_profile_step_on_cpu(tmp_path):
+    config = dataclasses.replace(PROFILES["paper"], epochs=1, batch_size=2, samples_per_shape=2)
+    shapes = [_training_shape(1300, 700, 1200, q=4)]
+    model, log = train(shapes, config, tmp_path)
+    assert log.shape == (1, len(LOG_COLUMNS)) and np.isfinite(log).all()
+    row = dict(zip(LOG_COLUMNS, log[0]))
+    assert row["loss"] > 0 and row["lr"] == pytest.approx(0.0009) and row["patches_per_s"] > 0
+    out = model(torch.zeros(1, 700, 3), torch.zeros(1, 1200, 3))
+    assert out.normal.shape == (1, 3) and out.neighbour_normals.shape == (1, 43, 3)
+
+
+def _quick(epochs):
+    return dataclasses.replace(PROFILES["quick"], epochs=epochs, batch_size=8, samples_per_shape=16, milestones=(1,))
+
+
+def test_resume_after_a_stop_continues_bit_identically(tmp_path):
+    shapes = [_training_shape(300, 64, 64, q=24, seed=s) for s in range(2)]
+    straight, straight_log = train(shapes, _quick(3), tmp_path / "straight")
+    train(shapes, _quick(1), tmp_path / "resumed")  # stops after epoch 1, checkpoint on disk
+    resumed, resumed_log = train(shapes, _quick(3), tmp_path / "resumed")
+    for a, b in zip(straight.state_dict().values(), resumed.state_dict().values()):
+        assert torch.equal(a, b)
+    columns = [LOG_COLUMNS.index(c) for c in ("epoch", "step", "lr", "loss", "center")]
+    assert np.array_equal(straight_log[:, columns], resumed_log[:, columns])
+    assert sorted(set(straight_log[:, 0])) == [0, 1, 2] and straight_log[-1, 2] == pytest.approx(0.0009 * 0.2)
+
+
+def test_confidence_zero_samples_do_not_move_the_weights_through_weighted_terms(tmp_path):
+    shape = _training_shape(300, 64, 64, q=16)
+    zero = TrainingShape(shape.arrays, np.zeros(16, np.float32))
+    config = dataclasses.replace(_quick(1), loss=dataclasses.replace(PROFILES["quick"].loss, lambda_transform=0.0,
+                                                                     lambda_z=0.0))
+    before = build_model(config)
+    after, log = train([zero], config, tmp_path)
+    weighted = [LOG_COLUMNS.index(c) for c in ("center", "weight", "consistency", "loss")]
+    assert np.all(log[:, weighted] == 0)
+    for (name, a), b in zip(before.state_dict().items(), after.state_dict().values()):
+        if "running" not in name and "num_batches" not in name:
+            assert torch.equal(a, b), name
+
+
+def test_state_flattens_and_loads_back_exactly():
+    model = build_model(PROFILES["quick"])
+    weights, layout = flatten_state(model)
+    other = build_model(dataclasses.replace(PROFILES["quick"], seed=7))
+    load_state(other, weights, layout)
+    for a, b in zip(model.state_dict().values(), other.state_dict().values()):
+        assert torch.equal(a, b)
