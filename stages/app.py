@@ -5,15 +5,16 @@ from pathlib import Path
 
 from pipeline.api import Workspace
 from pipeline.stage import Pipeline
-from stages import (baseline, confidence, estimate, evaluate, export, global_sampling, imported, knn, pca_frames,
-                    predict, queries, report, source, train, twin_match)
+from stages import (baseline, confidence, estimate, evaluate, export, global_sampling, imported, knn, orient,
+                    pca_frames, predict, queries, report, source, train, twin_match)
 from stages.datasets import KINDS, resolve_dataset
 
 SHIPPED_MANIFEST = Path(__file__).resolve().parents[1] / "data_manifest.yaml"
 
 PIPELINE = Pipeline(
     stages=(source.STAGE, queries.STAGE, knn.STAGE, global_sampling.STAGE, pca_frames.STAGE, twin_match.STAGE,
-            confidence.STAGE, baseline.STAGE, train.STAGE, predict.STAGE, imported.STAGE, evaluate.STAGE),
+            confidence.STAGE, baseline.STAGE, train.STAGE, predict.STAGE, orient.STAGE, imported.STAGE,
+            evaluate.STAGE),
     resolve_dataset=resolve_dataset,
     dataset_kinds=KINDS,
 )

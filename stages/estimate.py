@@ -16,6 +16,8 @@ from pipeline.errors import InputError
 from stages.cloud_io import read_cloud, write_normals
 from stages.ops.baselines import jet_coefficient_count, jet_normals, pca_normals
 from stages.ops.knn import KnnIndex
+from stages.ops.neural_gf import NeuralGFConfig, orient_neural_gf
+from stages.ops.orient_mst import orient_mst
 
 BLOCK = 20_000
 
@@ -46,6 +48,9 @@ def _args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", choices=("pca", "jet"), default="pca")
     parser.add_argument("--k", type=int, default=112, help="neighbours per point, itself included (default 112)")
     parser.add_argument("--degree", type=int, default=2, help="jet degree (default 2)")
+    parser.add_argument("--orient", choices=("mst", "neural_gf"), default=None,
+                        help="orient the normals consistently: Hoppe's MST, or the sign of a neural gradient field "
+                             "(CPU profile, about a minute per 100k points)")
     parser.add_argument("--out", type=Path, default=None,
                         help="output .ply (points + normals), .xyz (+ .normals) or .normals; default CLOUD.normals.ply")
 
@@ -64,8 +69,13 @@ def cmd_estimate(args: argparse.Namespace, ws: Any) -> int:
                                        on_block=lambda n: progress.advance(task, n))
         except ValueError as exc:
             raise InputError(f"{args.cloud}: {exc}") from None
+    if args.orient == "mst":
+        normals = orient_mst(points, normals)
+    elif args.orient == "neural_gf":
+        normals = orient_neural_gf(points, normals, NeuralGFConfig.cpu())
     files = write_normals(out, points, normals)
-    print(f"{len(points)} normals ({args.method}, k={args.k}) -> {', '.join(map(str, files))}", file=sys.stdout)
+    how = f"{args.method}, k={args.k}" + (f", oriented by {args.orient}" if args.orient else ", unoriented")
+    print(f"{len(points)} normals ({how}) -> {', '.join(map(str, files))}", file=sys.stdout)
     return 0
 
 

@@ -19,7 +19,7 @@ from stages.twin_match import clean_twin
 NAME = "evaluate"
 VERSION = 1
 # Stages whose store holds normals (M,P,3) at the evaluation points with attrs["methods"].
-METHOD_STAGES = ("baseline", "predict", "imported")
+METHOD_STAGES = ("baseline", "predict", "orient", "imported")
 OUTPUTS = (
     Output("unoriented", ("M", "P"), "float32"),
     Output("oriented", ("M", "P"), "float32"),
@@ -67,5 +67,5 @@ def compute(ctx: Context, params: NoParams) -> Result:
 
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS,
               deps=(Dep("source"), Dep("source", alias="clean", shapes=clean_twin), Dep("baseline"), Dep("predict"),
-                    Dep("imported", shapes=_imported_shape)),
+                    Dep("orient"), Dep("imported", shapes=_imported_shape)),
               applies=is_test_shape, description="per-point angle errors, per-shape RMSE and PGP of every method")

@@ -39,9 +39,12 @@ def test_evaluate_matches_an_independent_computation(tiny):
         source = ws.open("source", "tiny", shape)
         baseline = ws.open("baseline", "tiny", shape, params=PARAMS)
         gt = source["normals"][source["pidx"]].astype(np.float64)
-        assert ev.attrs["methods"] == ["PCA (k=18)", "PCA (k=112)", "Jet (k=112)", "Ours(N) [quick]"]
+        assert ev.attrs["methods"] == ["PCA (k=18)", "PCA (k=112)", "Jet (k=112)", "Ours(N) [quick]",
+                                       "PCA (k=112) + MST", "Ours(N) [quick] + MST"]
         predicted = ws.open("predict", "tiny", shape, params=PARAMS)["normals"]
         for m, method in enumerate(ev.attrs["methods"]):
+            if m > 3:
+                break
             pred = baseline["normals"][m] if m < 3 else predicted[0]
             angles = _unoriented(pred.astype(np.float64), gt)
             assert np.allclose(ev["unoriented"][m], angles, atol=1e-3)
@@ -74,7 +77,7 @@ def test_report_tables_are_column_means_of_per_shape_rmse(tiny, capsys):
     assert "Table 1: unoriented normal RMSE" in capsys.readouterr().out
     per_shape = pd.read_csv(out / "per_shape.csv", keep_default_na=False)  # the column named None is not missing
     assert set(per_shape.columns) == {"method", "shape", "column", "rmse", "oriented_rmse", "cnd_rmse"}
-    assert len(per_shape) == 4 * (2 * 4 + 1 * 2)  # 4 methods x (2 shapes x 4 noise columns + d20 x 2 density)
+    assert len(per_shape) == 6 * (2 * 4 + 1 * 2)  # 6 methods x (2 shapes x 4 noise columns + d20 x 2 density)
     for name, metric in (("table1_unoriented", "rmse"), ("table2_oriented", "oriented_rmse"),
                          ("table3_cnd", "cnd_rmse")):
         table = pd.read_csv(out / f"{name}.csv", index_col=0)
@@ -192,3 +195,27 @@ def test_inspect_train_summarises_the_log_and_draws_the_curve(tiny, capsys):
     store = ws.open("train", "tiny", params=PARAMS)
     assert np.allclose(log[store.attrs["log_columns"]].to_numpy(), store["log"], rtol=1e-5)
     assert (out / "training_curve.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_mst_orientation_makes_the_oriented_error_the_unoriented_one(tiny):
+    ws = tiny[0]
+    ev = ws.open("evaluate", "tiny", "sphere_analytic2k", params=PARAMS)
+    oriented, unoriented = ev.attrs["oriented_rmse"], ev.attrs["rmse"]
+    assert oriented["PCA (k=112)"] > 60  # canonical signs point half the sphere inward
+    assert oriented["PCA (k=112) + MST"] == pytest.approx(unoriented["PCA (k=112)"], abs=1e-3)
+    normals = ws.open("orient", "tiny", "sphere_analytic2k", params=PARAMS)["normals"][0]
+    source = ws.open("source", "tiny", "sphere_analytic2k")
+    dots = (normals * source["points"][source["pidx"]]).sum(1)
+    assert (dots > 0).all() or (dots < 0).all()
+
+
+def test_estimate_orients_with_mst(tmp_path):
+    rng = np.random.default_rng(1)
+    points = rng.normal(size=(2000, 3))
+    points /= np.linalg.norm(points, axis=1, keepdims=True)
+    np.savetxt(tmp_path / "s.xyz", points, fmt="%.6f")
+    assert main(["estimate", str(tmp_path / "s.xyz"), "--k", "20", "--orient", "mst",
+                 "--out", str(tmp_path / "o.xyz")]) == 0
+    normals = np.loadtxt(tmp_path / "o.normals")
+    dots = (normals * points).sum(1)
+    assert (dots > 0).all() or (dots < 0).all()
