@@ -139,7 +139,7 @@ def train(shapes: Sequence[TrainingShape], config: TrainConfig, workdir: Path, l
             loss.backward()
             optimiser.step()
             done = time.perf_counter()
-            rows.append([epoch, step, optimiser.param_groups[0]["lr"], float(loss),
+            rows.append([epoch, step, optimiser.param_groups[0]["lr"], float(loss.detach()),
                          *(float(terms[t]) for t in TERMS), len(batch["patch"]) / (done - waited),
                          began - waited, done - began])
             waited = time.perf_counter()
