@@ -60,6 +60,23 @@ def cmd_export(args: argparse.Namespace, ws: Workspace) -> int:
     return 0
 
 
+def _read_manifest(path: Path) -> dict:
+    return (yaml.safe_load(path.read_text()) if path.is_file() else None) or {}
+
+
+def _record_and_run(ws: Workspace, to: Path, name: str, entry: dict, stage: str):
+    """Write ``entry`` as dataset ``name`` into the manifest file ``to`` (kept with its other datasets), then
+    compute ``stage`` for it with that file merged in, printing each failed unit. Returns (workspace, report)."""
+    manifest = _read_manifest(to)
+    manifest.setdefault("datasets", {})[name] = entry
+    to.write_text(yaml.safe_dump(manifest, sort_keys=False))
+    ws = Workspace(ws.pipeline, [*ws.manifest_paths, to], ws.cache.root)
+    report = ws.run(datasets=[name], only=[stage], keep_going=True)
+    for r in report.failures:
+        print(f"  failed {r.unit}: {r.error}")
+    return ws, report
+
+
 def _add_meshes_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dir", type=Path, help="folder of meshes (OBJ, OFF, PLY, STL)")
     parser.add_argument("--name", required=True, help="name of the new dataset")
@@ -72,15 +89,9 @@ def _add_meshes_args(parser: argparse.ArgumentParser) -> None:
 def cmd_add_meshes(args: argparse.Namespace, ws: Workspace) -> int:
     if not args.dir.is_dir():
         raise SetupError(f"{args.dir}: not a folder")
-    manifest = (yaml.safe_load(args.to.read_text()) if args.to.is_file() else None) or {}
-    manifest.setdefault("datasets", {})[args.name] = {"kind": "mesh_dir", "root": str(args.dir.resolve()),
-                                                      "points": args.points, "train": args.train}
-    args.to.write_text(yaml.safe_dump(manifest, sort_keys=False))
-    ws = Workspace(ws.pipeline, [*ws.manifest_paths, args.to], ws.cache.root)
+    entry = {"kind": "mesh_dir", "root": str(args.dir.resolve()), "points": args.points, "train": args.train}
+    ws, report = _record_and_run(ws, args.to, args.name, entry, "source")
     view = ws.view(args.name)
-    report = ws.run(datasets=[args.name], only=["source"], keep_going=True)
-    for r in report.failures:
-        print(f"  failed {r.unit}: {r.error}")
     print(f"dataset {args.name!r} ({len(view.shapes)} clouds) added to {args.to}; "
           f"use: normals run --manifest {args.to} --dataset {args.name}")
     return 0 if report.ok else 1
@@ -116,15 +127,9 @@ def cmd_import_normals(args: argparse.Namespace, ws: Workspace) -> int:
     if not found:
         raise SetupError(f"{folder}: no <shape>.normals file for any test shape of {args.dataset!r} "
                          f"(e.g. {tests[0]}.normals)")
-    manifest = (yaml.safe_load(args.to.read_text()) if args.to.is_file() else None) or {}
-    entry = manifest.setdefault("datasets", {}).get(args.dataset) or _portable_entry(ws, args.dataset)
+    entry = _read_manifest(args.to).get("datasets", {}).get(args.dataset) or _portable_entry(ws, args.dataset)
     entry.setdefault("imported", {})[args.method] = str(folder)
-    manifest["datasets"][args.dataset] = entry
-    args.to.write_text(yaml.safe_dump(manifest, sort_keys=False))
-    ws = Workspace(ws.pipeline, [*ws.manifest_paths, args.to], ws.cache.root)
-    report = ws.run(datasets=[args.dataset], only=["imported"], keep_going=True)
-    for r in report.failures:
-        print(f"  failed {r.unit}: {r.error}")
+    _, report = _record_and_run(ws, args.to, args.dataset, entry, "imported")
     print(f"method {args.method!r}: normals of {len(found)} of {len(tests)} test shapes imported, recorded in "
           f"{args.to}; tables: normals report --manifest {args.to} --dataset {args.dataset}")
     return 0 if report.ok else 1
