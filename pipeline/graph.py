@@ -129,8 +129,8 @@ def build_params(pipeline: Pipeline, overrides: Mapping[str, Mapping[str, Any]])
     return params
 
 
-def _merge_params(base: Mapping[str, Mapping[str, Any]], over: Mapping[str, Mapping[str, Any]]) -> dict:
-    """A dataset's parameter defaults with the command line's overrides on top, per stage and field."""
+def merge_params(base: Mapping[str, Mapping[str, Any]], over: Mapping[str, Mapping[str, Any]]) -> dict:
+    """``over`` on top of ``base`` per stage and field (stage -> field -> value); neither is changed."""
     merged = {stage: dict(values) for stage, values in base.items()}
     for stage, values in over.items():
         merged.setdefault(stage, {}).update(values)
@@ -190,7 +190,7 @@ def build_plan(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache, s
     digests = FileDigests(cache)
     items: dict[Unit, PlanItem] = {}
     for view in views:
-        params = build_params(pipeline, _merge_params(getattr(view.entry, "params", None) or {}, selection.overrides))
+        params = build_params(pipeline, merge_params(getattr(view.entry, "params", None) or {}, selection.overrides))
         units_of = {s.name: stage_units(s, view) for s in stages}
         for stage in stages:
             stage_params = params[stage.name]

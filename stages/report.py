@@ -19,6 +19,13 @@ import pandas as pd
 
 from pipeline.errors import SetupError
 from stages.datasets import COLUMNS
+from stages.experiments import (
+    EXPERIMENTS,
+    TABLE_TITLES,
+    Experiment,
+    in_table,
+    is_trained,
+)
 from stages.ops.metrics import category_mean, table_average
 
 # method.md §6 (seed Tables 1 and 2, PCPNet); Table 3 quotes only what §9.7 gives.
@@ -84,21 +91,26 @@ def _markdown(table: pd.DataFrame, title: str, note: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot_pgp(evaluations: dict[str, Any], path: Path, title: str) -> None:
+def plot_pgp(evaluation_sets: list[dict[str, Any]], path: Path, title: str) -> None:
+    """The mean PGP curve per column and method; a (shape, method) met in several sets is drawn once."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(COLUMNS), figsize=(3.2 * len(COLUMNS), 3.2), sharey=True)
+    thresholds = next(iter(evaluation_sets[0].values())).attrs["thresholds"]
     for axis, column in zip(axes, COLUMNS):
         curves: dict[str, list[np.ndarray]] = {}
-        thresholds = None
-        for store in evaluations.values():
-            if column in store.attrs["columns"]:
-                thresholds = store.attrs["thresholds"]
+        seen: set[tuple[str, str]] = set()
+        for evaluations in evaluation_sets:
+            for shape, store in evaluations.items():
+                if column not in store.attrs["columns"]:
+                    continue
                 for method, curve in zip(store.attrs["methods"], store["pgp"]):
-                    curves.setdefault(method, []).append(curve)
+                    if (shape, method) not in seen:
+                        seen.add((shape, method))
+                        curves.setdefault(method, []).append(curve)
         for method, values in curves.items():
             axis.plot(thresholds, np.mean(values, axis=0), label=method)
         axis.set_title(column)
@@ -132,17 +144,41 @@ def plot_error_map(points: np.ndarray, errors: np.ndarray, path: Path, title: st
     plt.close(fig)
 
 
-def write_report(ws: Any, dataset: str | None, out: Path | None, params: dict, maps: int = 3) -> list[Path]:
-    """Evaluate (or reuse) every test shape of ``dataset`` and write the tables and figures; returns the files."""
-    name = ws.dataset_names([dataset] if dataset else None)[0]
+def _evaluations(ws: Any, name: str, params: dict) -> dict[str, Any]:
+    """shape -> the evaluate store of every test shape of ``name`` under ``params``, computing what is missing."""
     report = ws.run(datasets=[name], only=["evaluate"], params=params, keep_going=True)
     if report.failures:
         first = report.failures[0]
         raise SetupError(f"cannot report: {len(report.failures)} units failed, e.g. {first.unit}: {first.error}")
-    evaluations = {u.shape: ws.open("evaluate", name, u.shape, params=params) for u in ws.units("evaluate", name)}
+    return {u.shape: ws.open("evaluate", name, u.shape, params=params) for u in ws.units("evaluate", name)}
+
+
+def experiment_table(results: list[tuple[Experiment, str, pd.DataFrame]]) -> pd.DataFrame:
+    """One row per (experiment, its model's label, its per-shape frame): that model's columns and Average, and the
+    paper's quoted Average."""
+    rows = []
+    for experiment, label, per_shape in results:
+        row = paper_table(per_shape[per_shape["method"] == label], "rmse").iloc[0]
+        rows.append(pd.Series({**row, "Average (PCPNet, quoted)": experiment.quoted}, name=experiment.title))
+    return pd.DataFrame(rows)
+
+
+def write_report(ws: Any, dataset: str | None, out: Path | None, params: dict, maps: int = 3) -> list[Path]:
+    """Evaluate (or reuse) every test shape of ``dataset`` under ``params`` and under each trained experiment, and
+    write the tables and figures; returns the files."""
+    name = ws.dataset_names([dataset] if dataset else None)[0]
+    evaluations = _evaluations(ws, name, params)
+    trained = [e for e in EXPERIMENTS.values() if is_trained(ws, name, e, params)]
+    untrained = [e.name for e in EXPERIMENTS.values() if e not in trained]
+    results = []
+    for experiment in trained:
+        exp_params = experiment.params(params)
+        label = ws.open("train", name, None, params=exp_params).attrs["label"]
+        results.append((experiment, label, _evaluations(ws, name, exp_params)))
     folder = out or Path("reports") / name
     folder.mkdir(parents=True, exist_ok=True)
-    per_shape = per_shape_frame(evaluations)
+    sets = [evaluations, *(r[2] for r in results if r[0].table == "table1")]
+    per_shape = pd.concat([per_shape_frame(e) for e in sets]).drop_duplicates(["method", "shape", "column"])
     written = [folder / "per_shape.csv"]
     per_shape.to_csv(written[0], index=False, float_format="%.4f")
     note = (f"Dataset `{name}` ({len(evaluations)} test clouds), made by `normals report --dataset {name}`. "
@@ -153,7 +189,16 @@ def write_report(ws: Any, dataset: str | None, out: Path | None, params: dict, m
         table.to_csv(folder / f"{table_name}.csv", float_format="%.4f")
         (folder / f"{table_name}.md").write_text(_markdown(table, TITLES[table_name], note))
         written += [folder / f"{table_name}.csv", folder / f"{table_name}.md"]
-    plot_pgp(evaluations, folder / "pgp.png", f"{name}: PGP by column")
+    for table_key, file_name in (("table4", "table4_ablation"), ("table5", "table5_sigma")):
+        chosen = [(e, label, per_shape_frame(ev)) for e, label, ev in results if e.table == table_key]
+        if chosen:
+            table = experiment_table(chosen)
+            table.to_csv(folder / f"{file_name}.csv", float_format="%.4f")
+            missing = [e.name for e in in_table(table_key) if e.name in untrained]
+            extra = f" Not trained: {', '.join(missing)}." if missing else ""
+            (folder / f"{file_name}.md").write_text(_markdown(table, TABLE_TITLES[table_key], note + extra))
+            written += [folder / f"{file_name}.csv", folder / f"{file_name}.md"]
+    plot_pgp(sets, folder / "pgp.png", f"{name}: PGP by column")
     written.append(folder / "pgp.png")
     for shape in list(evaluations)[:maps]:
         store = evaluations[shape]
@@ -164,6 +209,9 @@ def write_report(ws: Any, dataset: str | None, out: Path | None, params: dict, m
         plot_error_map(source["points"][source["pidx"]], errors, path,
                        f"{shape}: {method}, RMSE {store.attrs['rmse'][method]:.2f}°")
         written.append(path)
+    if untrained:
+        print(f"experiments not trained for these parameters (`normals experiments --run NAME` trains one): "
+              f"{', '.join(untrained)}")
     return written
 
 

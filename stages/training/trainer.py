@@ -140,7 +140,7 @@ def train(shapes: Sequence[TrainingShape], config: TrainConfig, workdir: Path, l
             optimiser.step()
             done = time.perf_counter()
             rows.append([epoch, step, optimiser.param_groups[0]["lr"], float(loss.detach()),
-                         *(float(terms[t]) for t in TERMS), len(batch["patch"]) / (done - waited),
+                         *(float(terms[t].detach()) for t in TERMS), len(batch["patch"]) / (done - waited),
                          began - waited, done - began])
             waited = time.perf_counter()
         schedule.step()

@@ -219,3 +219,33 @@ def test_estimate_orients_with_mst(tmp_path):
     normals = np.loadtxt(tmp_path / "o.normals")
     dots = (normals * points).sum(1)
     assert (dots > 0).all() or (dots < 0).all()
+
+
+def test_trained_experiments_join_table1_and_the_ablation_table(tiny, capsys):
+    """Runs last in this module: it adds models to the tiny cache that the row counts above do not expect."""
+    ws, manifest, root = tiny
+    common = ["--manifest", str(manifest), "--dataset", "tiny", "--cache", str(ws.cache.root), *P]
+    assert main(["experiments", *common]) == 0
+    listing = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()}
+    assert "not trained" not in listing["ours_n"] and "not trained" in listing["ours_s"]
+    assert main(["experiments", *common, "--run", "ours_s", "t4_baseline"]) == 0
+    capsys.readouterr()
+    out = root / "experiments-report"
+    assert main(["report", *common, "--out", str(out), "--maps", "0"]) == 0
+    printed = capsys.readouterr().out
+    assert "experiments not trained" in printed and "t4_qstn" in printed and "ours_s," not in printed
+    table1 = pd.read_csv(out / "table1_unoriented.csv", index_col=0)
+    assert {"Ours(N) [quick]", "Ours(S) [quick]", "Ours(S) [quick] + MST"} <= set(table1.index)
+    assert "Ours (unweighted) [quick, no QSTN, lambda_z=0, consistency=mse]" not in table1.index  # Table 4 only
+    ablation = pd.read_csv(out / "table4_ablation.csv", index_col=0)
+    assert list(ablation.index) == ["two branch: baseline", "+ surface confidence (sigma_S = 0.05)"]  # = ours_s
+    t4 = {"train": {**PARAMS["train"], "weighting": "none", "qstn": False, "lambda_z": 0.0, "consistency": "mse"}}
+    params = {**PARAMS, **t4}
+    label = ws.open("train", "tiny", params=params).attrs["label"]
+    rmse = pd.DataFrame([{"column": c, "rmse": ws.open("evaluate", "tiny", u.shape, params=params).attrs["rmse"][label]}
+                         for u in ws.units("evaluate", "tiny")
+                         for c in ws.open("evaluate", "tiny", u.shape, params=params).attrs["columns"]])
+    expected = rmse.groupby("column")["rmse"].mean()
+    assert ablation.loc["two branch: baseline", "Average"] == pytest.approx(expected.mean(), abs=1e-3)
+    assert ablation.loc["two branch: baseline", "Average (PCPNet, quoted)"] == 9.97
+    assert "Not trained:" in (out / "table4_ablation.md").read_text()

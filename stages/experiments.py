@@ -1,0 +1,118 @@
+"""Named experiments: parameter overrides on top of a base setting (the profile, epochs, ... given by ``-p``), one
+trained network each, and the table of the paper each belongs to (method.md §6 Table 4, §9.6-9.7 Table 5).
+
+An experiment's row enters the report when its ``train`` unit is complete for base + overrides ("renders whichever
+were trained"); ``normals experiments --run NAME`` trains and evaluates one. Experiments whose overrides give the
+same parameters share one cached network (``unweighted`` is Table 4's "+ neighbour-sin", ``ours_s`` its
+"+ surface confidence").
+"""
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass, field
+from typing import Any
+
+from pipeline.graph import merge_params
+
+TABLE_TITLES = {"table1": "Table 1 (confidence weighting)",
+                "table4": "Table 4: ablation, Average unoriented RMSE (degrees)",
+                "table5": "Table 5: confidence sigma sweep, Average unoriented RMSE (degrees)"}
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """``overrides``: stage -> field -> value over the base parameters; ``quoted``: the paper's PCPNet Average."""
+
+    name: str
+    table: str
+    title: str
+    overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+    quoted: float | None = None
+
+    def params(self, base: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+        return merge_params(base, self.overrides)
+
+
+def _train(**values: Any) -> dict[str, dict[str, Any]]:
+    return {"train": values}
+
+
+# Table 4 is cumulative: a baseline without QSTN, z-loss or the sine consistency, then each addition in turn.
+_BASELINE = {"weighting": "none", "qstn": False, "lambda_z": 0.0, "consistency": "mse"}
+_BEST = {"weighting": "none"}
+_SIGMAS = (0.01, 0.02, 0.05, 0.06, 0.1)
+_QUOTED_SIGMA_S = {0.1: 11.75, 0.06: 9.85, 0.05: 9.66, 0.02: 11.49, 0.01: 9.77}
+_QUOTED_SIGMA_N = {0.06: 9.65, 0.05: 9.70}
+
+EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
+    Experiment("ours_n", "table1", "Ours(N)", _train(weighting="c_n"), 9.65),
+    Experiment("ours_s", "table1", "Ours(S)", _train(weighting="c_s"), 9.66),
+    Experiment("unweighted", "table1", "Ours (unweighted)", _train(weighting="none")),
+    Experiment("t4_single_baseline", "table4", "single branch: baseline",
+               _train(**_BASELINE, global_branch=False), 9.89),
+    Experiment("t4_single_best", "table4", "single branch: best", _train(**_BEST, global_branch=False), 9.83),
+    Experiment("t4_single_surf", "table4", "single branch: best + surface confidence",
+               _train(weighting="c_s", global_branch=False), 9.73),
+    Experiment("t4_single_norm", "table4", "single branch: best + normal confidence (sigma_N = 0.05)",
+               {"train": {"weighting": "c_n", "global_branch": False}, "confidence": {"sigma_n": 0.05}}, 9.72),
+    Experiment("t4_baseline", "table4", "two branch: baseline", _train(**_BASELINE), 9.97),
+    Experiment("t4_qstn", "table4", "+ QSTN", _train(**{**_BASELINE, "qstn": True}), 10.07),
+    Experiment("t4_z", "table4", "+ z-loss", _train(weighting="none", consistency="mse"), 9.82),
+    Experiment("t4_sin", "table4", "+ neighbour-sin (best)", _train(**_BEST), 9.72),
+    Experiment("t4_cnd", "table4", "+ modified GT", _train(**_BEST, target="cnd"), 9.87),
+    Experiment("t4_surf", "table4", "+ surface confidence (sigma_S = 0.05)", _train(weighting="c_s"), 9.66),
+    Experiment("t4_norm", "table4", "+ normal confidence (sigma_N = 0.05)",
+               {"train": {"weighting": "c_n"}, "confidence": {"sigma_n": 0.05}}, 9.70),
+    *(Experiment(f"t5_sigma_s_{s:g}", "table5", f"surface confidence, sigma_S = {s:g}",
+                 {"train": {"weighting": "c_s"}, "confidence": {"sigma_s": s}}, _QUOTED_SIGMA_S.get(s))
+      for s in _SIGMAS),
+    *(Experiment(f"t5_sigma_n_{s:g}", "table5", f"normal confidence, sigma_N = {s:g}",
+                 {"train": {"weighting": "c_n"}, "confidence": {"sigma_n": s}}, _QUOTED_SIGMA_N.get(s))
+      for s in _SIGMAS),
+)}
+
+
+def in_table(table: str) -> list[Experiment]:
+    return [e for e in EXPERIMENTS.values() if e.table == table]
+
+
+def is_trained(ws: Any, dataset: str, experiment: Experiment, base: dict[str, dict[str, Any]]) -> bool:
+    """Whether the experiment's ``train`` unit is complete in the cache for base + overrides."""
+    plan = ws.plan([dataset], only=["train"], params=experiment.params(base))
+    return all(item.action == "reuse" for item in plan if item.unit.stage == "train")
+
+
+def _experiments_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dataset")
+    parser.add_argument("-p", dest="params", action="append", default=[], metavar="STAGE.PARAM=VALUE",
+                        help="the base setting every experiment's overrides go on top of")
+    parser.add_argument("--run", nargs="+", default=[], metavar="NAME", help="train and evaluate these experiments")
+    parser.add_argument("--scheduler", default="threads")
+
+
+def cmd_experiments(args: argparse.Namespace, ws: Any) -> int:
+    from pipeline.cli import parse_overrides
+    from pipeline.errors import SetupError
+
+    base = parse_overrides(args.params)
+    dataset = ws.dataset_names([args.dataset] if args.dataset else None)[0]
+    unknown = [n for n in args.run if n not in EXPERIMENTS]
+    if unknown:
+        raise SetupError(f"unknown experiment {unknown[0]!r}; the experiments are {', '.join(EXPERIMENTS)}")
+    for name in args.run:
+        report = ws.run([dataset], only=["evaluate"], params=EXPERIMENTS[name].params(base),
+                        scheduler=args.scheduler, keep_going=True)
+        if report.failures:
+            print(f"{name}: {len(report.failures)} units failed, e.g. {report.failures[0].unit}: "
+                  f"{report.failures[0].error}")
+            return 1
+        print(f"{name}: trained and evaluated")
+    if not args.run:
+        for experiment in EXPERIMENTS.values():
+            state = "trained" if is_trained(ws, dataset, experiment, base) else "not trained"
+            print(f"{experiment.name:22} {experiment.table}  {state:11}  {experiment.title}")
+    return 0
+
+
+COMMANDS = (("experiments", "list the named experiments (Tables 1, 4, 5) and whether each is trained, or run them",
+             _experiments_args, cmd_experiments),)
