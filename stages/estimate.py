@@ -1,12 +1,16 @@
 """``normals estimate CLOUD``: normals for a user's own cloud by PCA or n-jet over its k nearest neighbours.
 
-Queries are processed in blocks (kNN, then the normals of that block), so memory stays bounded and a progress bar
-can show large clouds.
+Queries are processed in blocks of neighbouring points (the kd-tree's leaf order), one block per thread at a time:
+each thread runs its block's kNN and then its normals, so both cores stay busy through the whole job (the tree
+query and numpy's gathers and matmuls release the GIL), memory stays bounded, and a progress bar can show large
+clouds. The blocks' order never changes a normal.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +23,9 @@ from stages.ops.knn import KnnIndex
 from stages.ops.neural_gf import NeuralGFConfig, orient_neural_gf
 from stages.ops.orient_mst import orient_mst
 
-BLOCK = 20_000
+# Rows per block: measured 2000 / 5000 / 10000 on a 100k cloud at k = 112; small blocks keep the gathered
+# neighbourhoods in cache and let the threads' kNN and numpy phases overlap.
+BLOCK = 2000
 
 
 def estimate_normals(points: np.ndarray, method: str = "pca", k: int = 112, degree: int = 2,
@@ -32,14 +38,19 @@ def estimate_normals(points: np.ndarray, method: str = "pca", k: int = 112, degr
     if not lowest <= k <= len(points):
         raise ValueError(f"k must be in [{lowest}, N={len(points)}] for {method}; got {k}")
     index = KnnIndex(points)
+    order = index.locality_order(np.arange(len(points), dtype=np.int32)).astype(np.int32)
     normals = np.empty((len(points), 3), dtype=np.float32)
-    for start in range(0, len(points), BLOCK):
-        ids = np.arange(start, min(start + BLOCK, len(points)), dtype=np.int32)
-        idx = index.query(ids, k).idx
+
+    def block_normals(ids: np.ndarray) -> int:
+        idx = index.query(ids, k, block=len(ids), workers=1).idx
         normals[ids] = (pca_normals(index.points, idx, k) if method == "pca"
                         else jet_normals(index.points, idx, k, degree=degree))
-        if on_block is not None:
-            on_block(len(ids))
+        return len(ids)
+
+    with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
+        for done in pool.map(block_normals, [order[s:s + BLOCK] for s in range(0, len(order), BLOCK)]):
+            if on_block is not None:
+                on_block(done)
     return normals
 
 

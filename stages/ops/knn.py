@@ -11,10 +11,14 @@ Out: ``Neighbours(idx, dist)``:
 
 Every slot holds a real neighbour because k <= N is required: there is no fill value.
 The trees are built once per cloud by ``KnnIndex`` and reused by every query through it; queries run in row
-blocks so that the backend's float64/int64 temporaries stay near block * k * 16 bytes.
+blocks so that the backend's float64/int64 temporaries stay near block * k * 16 bytes. Id queries are visited in
+the kd-tree's leaf order (``locality_order``): consecutive queries then walk the same branches and touch the same
+points, which makes large batches 6-30% faster (benchmarks/knn_backends.py); each query's answer does not depend on
+the order, so the result is the same array.
 """
 from __future__ import annotations
 
+import threading
 from typing import NamedTuple
 
 import numpy as np
@@ -55,38 +59,53 @@ class KnnIndex:
     def __init__(self, points: np.ndarray):
         self.points = np.ascontiguousarray(check_points(points), dtype=np.float64)
         self._trees: dict[str, KDTree | cKDTree] = {}
+        self._leaf_rank: np.ndarray | None = None
+        self._lock = threading.Lock()
 
     @property
     def n(self) -> int:
         """N, the number of points in the cloud."""
         return len(self.points)
 
-    def query(self, queries: np.ndarray, k: int, *, block: int = DEFAULT_BLOCK) -> Neighbours:
+    def query(self, queries: np.ndarray, k: int, *, block: int = DEFAULT_BLOCK, workers: int = -1) -> Neighbours:
         """The k nearest neighbours of each query; see the module docstring for shapes and order.
 
         queries: (Q,) integer point ids in [0, N), or (Q, 3) float finite positions.
         k: int in [1, N].
         block: int >= 1, query rows per backend call (bounds memory, never changes the result).
+        workers: threads of a scipy query (-1: every core); pykdtree always uses every OpenMP thread.
         """
         _check_int("k", k, 1, self.n, f" (N = {self.n})")
         _check_int("block", block, 1, None, "")
         ids, positions = self._check_queries(queries)
-        tree = self._tree(knn_backend(k))
+        backend = knn_backend(k)
+        tree = self._tree(backend)
         idx = np.empty((len(positions), k), dtype=np.int32)
         dist = np.empty((len(positions), k), dtype=np.float32)
+        order = self.locality_order(ids) if ids is not None and backend == "scipy" else np.arange(len(positions))
+        kwargs = {"workers": workers} if backend == "scipy" else {}
         for start in range(0, len(positions), block):
-            rows = slice(start, start + block)
-            block_dist, block_idx = tree.query(positions[rows], k=k, **_query_kwargs(tree))
-            idx[rows] = np.asarray(block_idx).reshape(-1, k)
-            dist[rows] = np.asarray(block_dist).reshape(-1, k)
+            rows = order[start:start + block]
+            block_dist, block_idx = tree.query(positions[rows], k=k, **kwargs)
+            block_idx = np.asarray(block_idx, dtype=np.int32).reshape(-1, k)
             if ids is not None:
-                _put_query_first(idx[rows], ids[rows])
+                _put_query_first(block_idx, ids[rows])
+            idx[rows] = block_idx
+            dist[rows] = np.asarray(block_dist).reshape(-1, k)
         return Neighbours(idx, dist)
 
+    def locality_order(self, ids: np.ndarray) -> np.ndarray:
+        """(Q,) positions into ``ids`` (point ids (Q,)) sorted by the points' places in the scipy tree's leaves."""
+        if self._leaf_rank is None:
+            self._leaf_rank = np.empty(self.n, dtype=np.int64)
+            self._leaf_rank[self._tree("scipy").indices] = np.arange(self.n)
+        return np.argsort(self._leaf_rank[ids], kind="stable")
+
     def _tree(self, backend: str) -> KDTree | cKDTree:
-        if backend not in self._trees:
-            self._trees[backend] = KDTree(self.points) if backend == "pykdtree" else cKDTree(self.points)
-        return self._trees[backend]
+        with self._lock:  # threads may share one index; build each tree once
+            if backend not in self._trees:
+                self._trees[backend] = KDTree(self.points) if backend == "pykdtree" else cKDTree(self.points)
+            return self._trees[backend]
 
     def _check_queries(self, queries: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
         queries = np.asarray(queries)
@@ -113,11 +132,6 @@ def knn(points: np.ndarray, queries: np.ndarray, k: int, *, block: int = DEFAULT
     Build a ``KnnIndex`` yourself to query one cloud several times without rebuilding its tree.
     """
     return KnnIndex(points).query(queries, k, block=block)
-
-
-def _query_kwargs(tree: KDTree | cKDTree) -> dict:
-    # cKDTree is single-threaded unless told; pykdtree always uses every OpenMP thread.
-    return {"workers": -1} if isinstance(tree, cKDTree) else {}
 
 
 def _put_query_first(idx: np.ndarray, ids: np.ndarray) -> None:

@@ -157,6 +157,13 @@ def test_estimate_pca_on_a_sphere_is_radial_and_round_trips_through_ply(tmp_path
     assert np.abs((normals * points).sum(1)).min() > 0.99
     jet = estimate_normals(points, "jet", 30)
     assert np.abs((jet * points).sum(1)).min() > 0.999
+    # the threaded leaf-order blocks give exactly the one-shot computation over the whole kNN
+    from stages.ops.baselines import pca_normals
+    from stages.ops.knn import KnnIndex
+
+    index = KnnIndex(points)
+    whole = pca_normals(index.points, index.query(np.arange(3000), 30).idx, 30)
+    np.testing.assert_array_equal(estimate_normals(points, "pca", 30), whole)
 
 
 def test_pcd_ascii_and_binary_are_read(tmp_path):

@@ -105,6 +105,25 @@ def test_row_block_never_changes_the_result(backend):
         np.testing.assert_array_equal(part.dist, whole.dist)
 
 
+def test_leaf_order_visit_is_invisible_in_the_result(backend):
+    """Queries are visited in the tree's leaf order: any permutation of the ids permutes the rows and nothing else,
+    and the order itself is a permutation that groups neighbouring points."""
+    points = sphere_cloud(3000, seed=5)
+    index = KnnIndex(points)
+    ids = np.random.default_rng(6).permutation(3000)[:700]
+    order = index.locality_order(ids)
+    assert np.array_equal(np.sort(order), np.arange(700))
+    steps = np.linalg.norm(np.diff(points[ids[order]], axis=0), axis=1)
+    assert np.median(steps) < 0.5 * np.median(np.linalg.norm(np.diff(points[ids], axis=0), axis=1))
+    whole = index.query(ids, 40, block=64)
+    perm = np.random.default_rng(7).permutation(700)
+    shuffled = index.query(ids[perm], 40, block=64, workers=1)
+    np.testing.assert_array_equal(shuffled.idx, whole.idx[perm])
+    np.testing.assert_array_equal(shuffled.dist, whole.dist[perm])
+    brute_idx, _ = _brute_knn(points, points[ids[:5]], 40)
+    np.testing.assert_array_equal(np.sort(whole.idx[:5], axis=1), np.sort(brute_idx, axis=1))
+
+
 def test_index_reuse_matches_fresh_calls_on_both_sides_of_the_crossover():
     points = sphere_cloud(2000, seed=4)
     index = KnnIndex(points)
