@@ -16,7 +16,9 @@ from stages.ops.patches import ShapeArrays, assemble
 NAME = "predict"
 VERSION = 1
 OUTPUTS = (Output("normals", ("M", "P", 3), "float32", chunks=(1, None, None)),)
-BATCH = 256
+# Patches per forward pass. On 2 CPU threads 64 runs 1.5x faster than 256 (bigger activations fall out of cache:
+# 240 vs 155 patches/s per thread, measured on synth's cpu-profile model); the normals are the same for any size.
+BATCH = 64
 
 
 def load_network(store):

@@ -204,6 +204,26 @@ def test_inspect_train_summarises_the_log_and_draws_the_curve(tiny, capsys):
     assert (out / "training_curve.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def test_predicted_normals_do_not_depend_on_the_batch_size(tiny, monkeypatch):
+    import stages.predict as predict
+    from stages.ops.patches import ShapeArrays
+
+    ws, shape = tiny[0], "d202k_noise_white_1.00e-01"
+    trained = ws.open("train", "tiny", params=PARAMS)
+    network = trained.attrs["config"]["network"]
+    k, r = network["patch_points"], network["global_points"]
+    load = {s: ws.open(s, "tiny", shape, params=PARAMS) for s in ("source", "queries", "knn", "pca_frames",
+                                                                    "global_sampling")}
+    arrays = ShapeArrays(load["source"]["points"], load["source"]["normals"], load["queries"]["ids"],
+                         load["knn"]["idx"][:, :k], load["pca_frames"]["radius"], load["pca_frames"]["frames"],
+                         np.ascontiguousarray(load["global_sampling"]["idx"][:1, :, :r]),
+                         load["global_sampling"]["dmax"])
+    monkeypatch.setattr(predict, "BATCH", 7)
+    odd = predict.predict_normals(predict.load_network(trained), arrays, network["global_branch"])
+    stored = ws.open("predict", "tiny", shape, params=PARAMS)["normals"][0]
+    np.testing.assert_allclose(odd, stored, atol=1e-6)
+
+
 def test_mst_orientation_makes_the_oriented_error_the_unoriented_one(tiny):
     ws = tiny[0]
     ev = ws.open("evaluate", "tiny", "sphere_analytic2k", params=PARAMS)
