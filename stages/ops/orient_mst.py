@@ -1,6 +1,7 @@
 """Normal orientation: Hoppe's minimum-spanning-tree propagation and sign correction by a field (method.md §5).
 
     orient_mst(points (N,3) f32|f64, normals (N,3) f32|f64, k=10) -> (N,3) f32, normals[i] times +-1
+    orient_through_cloud(cloud (N,3), ids (P,), normals (P,3), bridge (N,3), k=10) -> (P,3) f32, normals[p] times +-1
     sign_correct(normals (N,3) f32|f64, field (N,3) f32|f64)   -> (N,3) f32, sign(field[i] . normals[i]) normals[i]
 
 Both only choose a sign per row: every output row is the input row or its negation, with the input's length (f32).
@@ -11,6 +12,11 @@ spanning forest, and per connected component a seed at its highest point (larges
 whose normal is turned to n_z > 0. Each normal is then flipped when it points against its tree parent's, the parent
 already oriented. Hoppe also adds the Euclidean MST edges to the graph; we use the kNN graph alone, so a k too small
 for the sampling splits a surface into components that are oriented independently (CGAL's docs suggest k = 18).
+
+``orient_through_cloud`` orients normals known only at some points of a cloud (the evaluation points) over the
+graph of the whole cloud: the other points carry ``bridge`` normals (e.g. PCA's), so the tree follows the surface at
+the cloud's own spacing instead of jumping across the gaps of a sparse subset (on synth's cup, clean: 117 -> 9
+degrees oriented RMSE for PCA normals at 5000 of 100k points).
 """
 from __future__ import annotations
 
@@ -25,7 +31,7 @@ from scipy.sparse.csgraph import (
 from stages.ops._checks import check_float_rows, check_points
 from stages.ops.knn import KnnIndex
 
-__all__ = ["EDGE_EPSILON", "orient_mst", "sign_correct"]
+__all__ = ["EDGE_EPSILON", "graph_neighbours", "orient_mst", "orient_through_cloud", "sign_correct"]
 
 # Added to every edge cost: sparse graph routines treat a stored 0 as "no edge", so two exactly parallel normals
 # (cost 0) would otherwise drop out of the graph and could split a component. 1e-9 is far below any cost
@@ -33,13 +39,41 @@ __all__ = ["EDGE_EPSILON", "orient_mst", "sign_correct"]
 EDGE_EPSILON = 1e-9
 
 
-def orient_mst(points: np.ndarray, normals: np.ndarray, k: int = 10) -> np.ndarray:
+def graph_neighbours(points: np.ndarray, k: int) -> np.ndarray:
+    """(N, k) int32: the k nearest neighbours of every point, itself excluded; the MST's graph, reusable by calls
+    of ``orient_mst`` on the same points."""
+    points = check_points(points)
+    n = points.shape[0]
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= n - 1:
+        raise ValueError(f"k must be an int in [1, N - 1 = {n - 1}]; got {k!r}")
+    # Column 0 of an id query is the point itself, so columns 1..k are the k neighbours proper.
+    return KnnIndex(points).query(np.arange(n, dtype=np.int64), int(k) + 1).idx[:, 1:]
+
+
+def orient_through_cloud(cloud: np.ndarray, ids: np.ndarray, normals: np.ndarray, bridge: np.ndarray,
+                         k: int = 10, *, neighbours: np.ndarray | None = None) -> np.ndarray:
+    """Orient normals (P, 3) at the points cloud[ids] (ids (P,) distinct, in [0, N)) by ``orient_mst`` over the
+    whole cloud (N, 3), whose other points carry the unoriented ``bridge`` normals (N, 3); -> (P, 3) f32, each
+    row normals[p] or -normals[p]. ``neighbours``: ``graph_neighbours(cloud, k)`` when already computed."""
+    bridge = _check_normals(bridge, check_points(cloud).shape[0])
+    ids = np.asarray(ids)
+    if ids.ndim != 1 or ids.dtype.kind not in "iu" or len(np.unique(ids)) != len(ids):
+        raise ValueError(f"ids must be distinct integer point ids (P,); got {ids.dtype} {ids.shape}")
+    normals = _check_normals(normals, len(ids))
+    full = bridge.astype(np.float64)
+    full[ids] = normals
+    return orient_mst(cloud, full, k, neighbours=neighbours)[ids]
+
+
+def orient_mst(points: np.ndarray, normals: np.ndarray, k: int = 10, *,
+               neighbours: np.ndarray | None = None) -> np.ndarray:
     """Consistently orient unoriented normals by propagation along a minimum spanning tree.
 
     Args:
         points: (N, 3) float32 or float64, finite; the cloud, N >= 2.
         normals: (N, 3) float, finite, no zero rows; normals[i] belongs to points[i], any sign and length.
         k: neighbours per point in the graph (the point itself not counted), an int in [1, N - 1].
+        neighbours: (N, k) ``graph_neighbours(points, k)`` when already computed.
 
     Returns:
         (N, 3) float32: normals[i] or -normals[i]. In every connected component of the kNN graph the highest
@@ -49,12 +83,11 @@ def orient_mst(points: np.ndarray, normals: np.ndarray, k: int = 10) -> np.ndarr
     points = check_points(points)
     normals = _check_normals(normals, points.shape[0])
     n = points.shape[0]
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= n - 1:
-        raise ValueError(f"k must be an int in [1, N - 1 = {n - 1}]; got {k!r}")
+    if neighbours is None:
+        neighbours = graph_neighbours(points, k)
+    elif neighbours.shape != (n, k):
+        raise ValueError(f"neighbours must be graph_neighbours(points, k), shape ({n}, {k}); got {neighbours.shape}")
     unit = normals / np.linalg.norm(normals, axis=1, keepdims=True)
-
-    # Column 0 of an id query is the point itself, so columns 1..k are the k neighbours proper.
-    neighbours = KnnIndex(points).query(np.arange(n, dtype=np.int64), int(k) + 1).idx[:, 1:]
     rows = np.repeat(np.arange(n), k)
     cols = neighbours.ravel().astype(np.int64)
     cost = 1.0 - np.abs(np.einsum("ij,ij->i", unit[rows], unit[cols])) + EDGE_EPSILON

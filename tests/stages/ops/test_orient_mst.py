@@ -10,7 +10,7 @@ from scipy.spatial import cKDTree
 from stages.ops.baselines import pca_normals
 from stages.ops.knn import KnnIndex
 from stages.ops.metrics import oriented_angles, rmse
-from stages.ops.orient_mst import EDGE_EPSILON, orient_mst, sign_correct
+from stages.ops.orient_mst import EDGE_EPSILON, graph_neighbours, orient_mst, orient_through_cloud, sign_correct
 
 _MIRROR = np.array([-1.0, 1.0, 1.0])
 
@@ -109,6 +109,29 @@ def test_matches_slow_bfs_oracle_with_random_signs():
     normals *= rng.choice([-1.0, 1.0], size=(270, 1))
     for k in (3, 8, 20):
         np.testing.assert_array_equal(orient_mst(points, normals, k=k), _hoppe_loop(points, normals, k))
+
+
+def test_orienting_through_the_cloud_reaches_a_sparse_subset():
+    """A thin torus's 150 scattered evaluation points are too sparse for a 6-NN graph of their own (it links
+    opposite walls of the tube); through the 6000-point cloud, with PCA normals as the bridge, every one comes out
+    outward (or every one inward)."""
+    points, truth = torus_with_normals(6000, seed=8, small=0.1)
+    ids = np.random.default_rng(9).choice(6000, 150, replace=False)
+    index = KnnIndex(points)
+    bridge = pca_normals(index.points, index.query(np.arange(6000), 20).idx, 20)
+    scrambled = truth[ids] * np.random.default_rng(10).choice([-1.0, 1.0], size=(150, 1))
+    oriented = orient_through_cloud(points, ids, scrambled, bridge, k=6)
+    assert np.array_equal(np.abs(oriented), np.abs(scrambled))
+    dots = (oriented * truth[ids]).sum(1)
+    assert (dots > 0).all() or (dots < 0).all()
+    alone = (orient_mst(points[ids], scrambled, k=6) * truth[ids]).sum(1)
+    assert 0 < (alone > 0).sum() < 150  # the subset's own graph does not manage it
+    # every point evaluated: the same as orienting the cloud itself, with or without a precomputed graph
+    everything = np.arange(6000)
+    np.testing.assert_array_equal(orient_through_cloud(points, everything, bridge, truth, k=6),
+                                  orient_mst(points, bridge, k=6))
+    np.testing.assert_array_equal(orient_mst(points, bridge, k=6, neighbours=graph_neighbours(points, 6)),
+                                  orient_mst(points, bridge, k=6))
 
 
 def test_separate_components_each_seeded_at_their_top():
