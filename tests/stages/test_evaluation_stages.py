@@ -276,3 +276,33 @@ def test_trained_experiments_join_table1_and_the_ablation_table(tiny, capsys):
     assert ablation.loc["two branch: baseline", "Average"] == pytest.approx(expected.mean(), abs=1e-3)
     assert ablation.loc["two branch: baseline", "Average (PCPNet, quoted)"] == 9.97
     assert "Not trained:" in (out / "table4_ablation.md").read_text()
+
+
+def test_poisson_from_radial_normals_recovers_the_sphere():
+    pytest.importorskip("pymeshlab", reason="Poisson reconstruction is the optional extra normals[poisson]")
+    from stages.poisson import poisson_mesh, surface_distances
+
+    rng = np.random.default_rng(2)
+    points = rng.normal(size=(4000, 3))
+    points /= np.linalg.norm(points, axis=1, keepdims=True)
+    vertices, faces = poisson_mesh(points, points, depth=6)
+    radius = np.linalg.norm(vertices, axis=1)
+    assert len(faces) > 1000 and np.abs(radius - 1).max() < 0.05
+    scores = surface_distances(vertices, points)
+    assert scores["mesh_to_clean"] < 0.01 and scores["clean_to_mesh"] < 0.01
+
+
+def test_reconstruct_writes_a_mesh_per_oriented_row(tiny, capsys):
+    pytest.importorskip("pymeshlab", reason="Poisson reconstruction is the optional extra normals[poisson]")
+    ws, manifest, root = tiny
+    out = root / "poisson"
+    assert main(["reconstruct", "--manifest", str(manifest), "--dataset", "tiny", "--cache", str(ws.cache.root), *P,
+                 "--shape", "sphere_analytic2k", "--method", "PCA (k=112) + MST", "--depth", "5",
+                 "--out", str(out)]) == 0
+    scores = pd.read_csv(out / "poisson_sphere_analytic2k.csv")
+    assert list(scores["method"]) == ["PCA (k=112) + MST"] and scores["mesh_to_clean"].iloc[0] < 0.02
+    assert (out / "poisson_sphere_analytic2k.png").read_bytes()[:4] == b"\x89PNG"
+    assert (out / "poisson_sphere_analytic2k_0.ply").is_file()
+    assert main(["reconstruct", "--manifest", str(manifest), "--dataset", "tiny", "--cache", str(ws.cache.root), *P,
+                 "--shape", "sphere_analytic2k", "--method", "nope", "--out", str(out)]) == 2
+    assert "no oriented row 'nope'" in capsys.readouterr().err
