@@ -6,7 +6,7 @@ from pathlib import Path
 from pipeline.api import Workspace
 from pipeline.stage import Pipeline
 from stages import (baseline, confidence, estimate, evaluate, experiments, export, global_sampling, imported, knn,
-                    orient, pca_frames, poisson, predict, queries, report, source, train, twin_match)
+                    model_file, orient, pca_frames, poisson, predict, queries, report, source, train, twin_match)
 from stages.datasets import KINDS, resolve_dataset
 
 SHIPPED_MANIFEST = Path(__file__).resolve().parents[1] / "data_manifest.yaml"
@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
 
     return engine_main(argv, pipeline=PIPELINE, shipped_manifest=SHIPPED_MANIFEST, prog="normals",
                        extra=(*export.COMMANDS, *report.COMMANDS, *experiments.COMMANDS, *estimate.COMMANDS,
-                              *poisson.COMMANDS))
+                              *model_file.COMMANDS, *poisson.COMMANDS))
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""``normals estimate CLOUD``: normals for a user's own cloud by PCA or n-jet over its k nearest neighbours.
+"""``normals estimate CLOUD``: normals for a user's own cloud by PCA or n-jet over its k nearest neighbours, or by
+a trained network (``--method model --checkpoint FILE``; stages/model_file.py).
 
 Queries are processed in blocks of neighbouring points (the kd-tree's leaf order), one block per thread at a time:
 each thread runs its block's kNN and then its normals, so both cores stay busy through the whole job (the tree
@@ -16,8 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, SetupError
 from stages.cloud_io import read_cloud, write_normals
+from stages.model_file import cloud_normals, load_model_file
 from stages.ops.baselines import jet_coefficient_count, jet_normals, pca_normals
 from stages.ops.knn import KnnIndex
 from stages.ops.neural_gf import NeuralGFConfig, orient_neural_gf
@@ -56,7 +58,9 @@ def estimate_normals(points: np.ndarray, method: str = "pca", k: int = 112, degr
 
 def _args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("cloud", type=Path, help=".xyz, .ply, .pcd or any file trimesh reads")
-    parser.add_argument("--method", choices=("pca", "jet"), default="pca")
+    parser.add_argument("--method", choices=("pca", "jet", "model"), default="pca",
+                        help="'model': a trained network (--checkpoint FILE from `normals export-model`)")
+    parser.add_argument("--checkpoint", type=Path, default=None, help="model file for --method model")
     parser.add_argument("--k", type=int, default=112, help="neighbours per point, itself included (default 112)")
     parser.add_argument("--degree", type=int, default=2, help="jet degree (default 2)")
     parser.add_argument("--orient", choices=("mst", "neural_gf"), default=None,
@@ -70,14 +74,18 @@ def cmd_estimate(args: argparse.Namespace, ws: Any) -> int:
     from rich.console import Console
     from rich.progress import Progress
 
+    if (args.method == "model") != (args.checkpoint is not None):
+        raise SetupError("--checkpoint FILE goes with --method model, and --method model needs it")
+    model = load_model_file(args.checkpoint) if args.checkpoint else None
     points = read_cloud(args.cloud)
     out = args.out or args.cloud.with_name(args.cloud.stem + ".normals.ply")
     err = Console(stderr=True)
     with Progress(console=err, disable=not err.is_terminal or len(points) <= BLOCK) as progress:
-        task = progress.add_task(f"{args.method} k={args.k}", total=len(points))
+        task = progress.add_task(model.label if model else f"{args.method} k={args.k}", total=len(points))
+        advance = lambda n: progress.advance(task, n)  # noqa: E731
         try:
-            normals = estimate_normals(points, args.method, args.k, args.degree,
-                                       on_block=lambda n: progress.advance(task, n))
+            normals = (cloud_normals(points, model, on_block=advance) if model else
+                       estimate_normals(points, args.method, args.k, args.degree, on_block=advance))
         except ValueError as exc:
             raise InputError(f"{args.cloud}: {exc}") from None
     if args.orient == "mst":
@@ -85,9 +93,9 @@ def cmd_estimate(args: argparse.Namespace, ws: Any) -> int:
     elif args.orient == "neural_gf":
         normals = orient_neural_gf(points, normals, NeuralGFConfig.cpu())
     files = write_normals(out, points, normals)
-    how = f"{args.method}, k={args.k}" + (f", oriented by {args.orient}" if args.orient else ", unoriented")
+    how = (model.label if model else f"{args.method}, k={args.k}") + (f", oriented by {args.orient}" if args.orient else ", unoriented")
     print(f"{len(points)} normals ({how}) -> {', '.join(map(str, files))}", file=sys.stdout)
     return 0
 
 
-COMMANDS = (("estimate", "normals for your own point cloud (PCA or n-jet)", _args, cmd_estimate),)
+COMMANDS = (("estimate", "normals for your own point cloud (PCA, n-jet or a trained model)", _args, cmd_estimate),)

@@ -23,13 +23,18 @@ BATCH = 64
 
 def load_network(store):
     """The trained network of a ``train`` store, in eval mode on the CPU."""
+    return network_from_parts(store.attrs["config"]["network"], store["weights"], store.attrs["layout"])
+
+
+def network_from_parts(network: dict, weights: np.ndarray, layout: list[dict]):
+    """The network of config ``network`` (TrainConfig.network as JSON) with the flat weights (W,) of ``layout``."""
     from stages.model.network import NetworkConfig
     from stages.training.trainer import TrainConfig, build_model, load_state
 
-    network = dict(store.attrs["config"]["network"])
+    network = dict(network)
     network["qstn_widths"] = tuple(network["qstn_widths"])
     model = build_model(TrainConfig(network=NetworkConfig(**network)))
-    load_state(model, store["weights"], store.attrs["layout"])
+    load_state(model, np.asarray(weights, dtype=np.float32), layout)
     return model.eval()
 
 

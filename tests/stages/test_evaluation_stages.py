@@ -306,3 +306,34 @@ def test_reconstruct_writes_a_mesh_per_oriented_row(tiny, capsys):
     assert main(["reconstruct", "--manifest", str(manifest), "--dataset", "tiny", "--cache", str(ws.cache.root), *P,
                  "--shape", "sphere_analytic2k", "--method", "nope", "--out", str(out)]) == 2
     assert "no oriented row 'nope'" in capsys.readouterr().err
+
+
+def test_exported_model_estimates_a_users_cloud_as_the_predict_stage_does(tiny, tmp_path, capsys):
+    import zlib
+
+    from stages.model_file import cloud_normals, load_model_file
+
+    ws, manifest, _ = tiny
+    common = ["--manifest", str(manifest), "--dataset", "tiny", "--cache", str(ws.cache.root), *P]
+    assert main(["export-model", *common, "--out", str(tmp_path / "m.pt")]) == 0
+    assert "Ours(N) [quick]" in capsys.readouterr().out
+    model = load_model_file(tmp_path / "m.pt")
+    assert model.r_prime == 64 and model.label == "Ours(N) [quick]"
+    shape = "d202k_noise_white_1.00e-01"
+    source = ws.open("source", "tiny", shape)
+    from stages.global_sampling import GlobalSamplingParams
+
+    seed = [GlobalSamplingParams().seed, zlib.crc32(shape.encode())]
+    normals = cloud_normals(source["points"], model, seed=seed)
+    stored = ws.open("predict", "tiny", shape, params=PARAMS)["normals"][0]
+    np.testing.assert_allclose(normals[source["pidx"]], stored, atol=2e-4)
+    np.savetxt(tmp_path / "c.xyz", source["points"], fmt="%.6f")
+    assert main(["estimate", str(tmp_path / "c.xyz"), "--method", "model", "--checkpoint", str(tmp_path / "m.pt"),
+                 "--out", str(tmp_path / "c.ply")]) == 0
+    assert "Ours(N) [quick]" in capsys.readouterr().out
+    (tmp_path / "junk.pt").write_bytes(b"nope")
+    assert main(["estimate", str(tmp_path / "c.xyz"), "--method", "model", "--checkpoint",
+                 str(tmp_path / "junk.pt")]) == 1
+    err = capsys.readouterr().err
+    assert "junk.pt: not a readable torch file" in err and "\n" not in err.strip()
+    assert main(["estimate", str(tmp_path / "c.xyz"), "--method", "model"]) == 2
