@@ -27,6 +27,7 @@ from stages.experiments import (
     is_trained,
 )
 from stages.ops.metrics import category_mean, table_average
+from stages.orient import SUFFIX as ORIENT_SUFFIX
 
 # method.md §6 (seed Tables 1 and 2, PCPNet); Table 3 quotes only what §9.7 gives.
 QUOTED = {
@@ -178,14 +179,20 @@ def write_report(ws: Any, dataset: str | None, out: Path | None, params: dict, m
     folder = out or Path("reports") / name
     folder.mkdir(parents=True, exist_ok=True)
     sets = [evaluations, *(r[2] for r in results if r[0].table == "table1")]
-    per_shape = pd.concat([per_shape_frame(e) for e in sets]).drop_duplicates(["method", "shape", "column"])
+    per_shape = pd.concat([per_shape_frame(e) for e in sets], ignore_index=True).drop_duplicates(
+        ["method", "shape", "column"])
+    oriented = per_shape["method"].str.endswith(tuple(f" + {s}" for s in ORIENT_SUFFIX.values()))
+    per_shape = pd.concat([per_shape[~oriented], per_shape[oriented]], ignore_index=True)  # unoriented rows first
+    unoriented_rows = per_shape.iloc[:int((~oriented).sum())]
     written = [folder / "per_shape.csv"]
     per_shape.to_csv(written[0], index=False, float_format="%.4f")
     note = (f"Dataset `{name}` ({len(evaluations)} test clouds), made by `normals report --dataset {name}`. "
             "Each column is the mean of the per-shape RMSE over its list; Average is the mean of the six columns. "
             "Rows marked quoted are the paper's numbers on the real PCPNet benchmark, not measured here.")
     for table_name, metric in TABLES.items():
-        table = with_quoted(paper_table(per_shape, metric), table_name)
+        # orienting changes no unoriented or CND error, so the oriented rows appear in Table 2 alone
+        rows = per_shape if metric == "oriented_rmse" else unoriented_rows
+        table = with_quoted(paper_table(rows, metric), table_name)
         table.to_csv(folder / f"{table_name}.csv", float_format="%.4f")
         (folder / f"{table_name}.md").write_text(_markdown(table, TITLES[table_name], note))
         written += [folder / f"{table_name}.csv", folder / f"{table_name}.md"]

@@ -82,7 +82,12 @@ def test_report_tables_are_column_means_of_per_shape_rmse(tiny, capsys):
                          ("table3_cnd", "cnd_rmse")):
         table = pd.read_csv(out / f"{name}.csv", index_col=0)
         expected = per_shape.groupby(["method", "column"])[metric].mean().unstack()
-        for method in expected.index:
+        measured = [m for m in table.index if not m.endswith(", quoted)")]
+        oriented = {"PCA (k=112) + MST", "Ours(N) [quick] + MST"}
+        # oriented rows only in Table 2 (orienting changes no unoriented error), after the unoriented rows
+        assert set(measured) == (set(expected.index) if name == "table2_oriented" else set(expected.index) - oriented)
+        assert name != "table2_oriented" or measured[-2:] == ["PCA (k=112) + MST", "Ours(N) [quick] + MST"]
+        for method in measured:
             for column in expected.columns:
                 assert table.loc[method, column] == pytest.approx(expected.loc[method, column], abs=1e-3)
             assert table.loc[method, "Average"] == pytest.approx(expected.loc[method].mean(), abs=1e-3)
@@ -262,7 +267,8 @@ def test_trained_experiments_join_table1_and_the_ablation_table(tiny, capsys):
     printed = capsys.readouterr().out
     assert "experiments not trained" in printed and "t4_qstn" in printed and "ours_s," not in printed
     table1 = pd.read_csv(out / "table1_unoriented.csv", index_col=0)
-    assert {"Ours(N) [quick]", "Ours(S) [quick]", "Ours(S) [quick] + MST"} <= set(table1.index)
+    assert {"Ours(N) [quick]", "Ours(S) [quick]"} <= set(table1.index)
+    assert "Ours(S) [quick] + MST" in pd.read_csv(out / "table2_oriented.csv", index_col=0).index
     assert "Ours (unweighted) [quick, no QSTN, lambda_z=0, consistency=mse]" not in table1.index  # Table 4 only
     ablation = pd.read_csv(out / "table4_ablation.csv", index_col=0)
     assert list(ablation.index) == ["two branch: baseline", "+ surface confidence (sigma_S = 0.05)"]  # = ours_s
