@@ -3,8 +3,9 @@
 
 The surface comes from pymeshlab's screened Poisson filter (the optional extra ``pip install 'normals[poisson]'``).
 Its input is a test shape's evaluation points with the normals of the ``orient`` rows chosen by ``--method``. Each
-mesh is scored against the clean twin's points: the mean distance from the mesh's vertices to the clean cloud
-and from the clean cloud to the vertices, both as a fraction of the clean cloud's bounding-box diagonal.
+mesh is scored against the clean twin: the mean distance from the mesh's vertices to the clean surface (to the
+tangent plane of the nearest clean point, so the cloud's own spacing does not count) and from the clean points to
+the nearest vertex (coverage), both as a fraction of the clean cloud's bounding-box diagonal.
 Writes ``poisson_<shape>.png`` (the meshes side by side, faces coloured by their distance to the clean cloud),
 ``poisson_<shape>_<n>.ply`` per method and ``poisson_<shape>.csv`` with the scores.
 """
@@ -39,12 +40,20 @@ def poisson_mesh(points: np.ndarray, normals: np.ndarray, depth: int = DEFAULT_D
     return mesh.vertex_matrix().copy(), mesh.face_matrix().astype(np.int32)
 
 
-def surface_distances(vertices: np.ndarray, reference: np.ndarray) -> dict[str, float]:
-    """Mean distances vertices (V,3) -> reference points (R,3) and back, over the reference's bbox diagonal."""
-    diagonal = float(np.linalg.norm(np.ptp(reference, axis=0)))
-    to_reference = cKDTree(reference).query(vertices, workers=-1)[0]
-    to_mesh = cKDTree(vertices).query(reference, workers=-1)[0]
-    return {"mesh_to_clean": float(to_reference.mean()) / diagonal, "clean_to_mesh": float(to_mesh.mean()) / diagonal}
+def plane_distances(queries: np.ndarray, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(Q,) distance of each query (Q,3) to the tangent plane of its nearest point of points (R,3), normals (R,3)."""
+    nearest = cKDTree(points).query(queries, workers=-1)[1]
+    unit = normals[nearest] / np.linalg.norm(normals[nearest], axis=1, keepdims=True)
+    return np.abs(np.einsum("ij,ij->i", queries - points[nearest], unit))
+
+
+def surface_distances(vertices: np.ndarray, points: np.ndarray, normals: np.ndarray) -> dict[str, float]:
+    """Mean distance of vertices (V,3) to the surface of points (R,3) with normals (R,3), and of the points to the
+    nearest vertex, both over the points' bbox diagonal."""
+    diagonal = float(np.linalg.norm(np.ptp(points, axis=0)))
+    to_mesh = cKDTree(vertices).query(points, workers=-1)[0]
+    return {"mesh_to_clean": float(plane_distances(vertices, points, normals).mean()) / diagonal,
+            "clean_to_mesh": float(to_mesh.mean()) / diagonal}
 
 
 def plot_meshes(meshes: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]], path: Path, title: str,
@@ -69,7 +78,7 @@ def plot_meshes(meshes: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]], pa
         axis.set_axis_off()
         axis.set_title(name, fontsize=9)
     mappable = plt.cm.ScalarMappable(cmap=colours, norm=plt.Normalize(0, limit))
-    fig.colorbar(mappable, ax=fig.axes, shrink=0.6, label="face distance to the clean cloud")
+    fig.colorbar(mappable, ax=fig.axes, shrink=0.6, label="face distance to the clean surface")
     fig.suptitle(title)
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -91,20 +100,21 @@ def reconstruct(ws: Any, dataset: str | None, shape: str, methods: list[str] | N
     if missing:
         raise SetupError(f"{shape}: no oriented row {missing[0]!r}; the orient rows are {', '.join(available)}")
     source = ws.open("source", name, shape)
-    clean = ws.open("source", name, parse_shape_name(shape).clean_twin)["points"]
+    twin = ws.open("source", name, parse_shape_name(shape).clean_twin)
+    clean, clean_normals = twin["points"], twin["normals"]
     points = source["points"][source["pidx"]]
     out.mkdir(parents=True, exist_ok=True)
     rows, drawn = [], []
     for n, method in enumerate(methods):
         vertices, faces = poisson_mesh(points, oriented["normals"][available.index(method)], depth)
-        scores = surface_distances(vertices, clean)
-        face_distance = cKDTree(clean).query(vertices[faces].mean(axis=1), workers=-1)[0]
+        scores = surface_distances(vertices, clean, clean_normals)
+        face_distance = plane_distances(vertices[faces].mean(axis=1), clean, clean_normals)
         mesh_path = out / f"poisson_{shape}_{n}.ply"
         _write_ply(mesh_path, vertices, faces)
         rows.append({"method": method, "vertices": len(vertices), "faces": len(faces), **scores,
                      "mesh": mesh_path.name})
         drawn.append((f"{method}\nmesh->clean {scores['mesh_to_clean']:.4f}", vertices, faces, face_distance))
-    limit = 0.02 * float(np.linalg.norm(np.ptp(clean, axis=0)))
+    limit = 0.003 * float(np.linalg.norm(np.ptp(clean, axis=0)))  # 0.3% of the diagonal: where the meshes differ
     plot_meshes(drawn, out / f"poisson_{shape}.png", f"{shape}: screened Poisson (depth {depth}) from "
                 f"{len(points)} oriented points", limit)
     table = pd.DataFrame(rows)

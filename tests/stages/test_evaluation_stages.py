@@ -294,7 +294,7 @@ def test_poisson_from_radial_normals_recovers_the_sphere():
     vertices, faces = poisson_mesh(points, points, depth=6)
     radius = np.linalg.norm(vertices, axis=1)
     assert len(faces) > 1000 and np.abs(radius - 1).max() < 0.05
-    scores = surface_distances(vertices, points)
+    scores = surface_distances(vertices, points, points)
     assert scores["mesh_to_clean"] < 0.01 and scores["clean_to_mesh"] < 0.01
 
 
