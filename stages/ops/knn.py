@@ -13,8 +13,9 @@ Every slot holds a real neighbour because k <= N is required: there is no fill v
 The trees are built once per cloud by ``KnnIndex`` and reused by every query through it; queries run in row
 blocks so that the backend's float64/int64 temporaries stay near block * k * 16 bytes. Id queries are visited in
 the kd-tree's leaf order (``locality_order``): consecutive queries then walk the same branches and touch the same
-points, which makes large batches 6-30% faster (benchmarks/knn_backends.py); each query's answer does not depend on
-the order, so the result is the same array.
+points. On a quiet machine this is level with the given order (benchmarks/preprocess.py: op / bare cKDTree 1.00-1.06);
+with other jobs on the cores it measured 20-35% faster. Each query's answer does not depend on the order, so the
+result is the same array.
 """
 from __future__ import annotations
 
