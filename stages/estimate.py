@@ -93,7 +93,8 @@ def cmd_estimate(args: argparse.Namespace, ws: Any) -> int:
     elif args.orient == "neural_gf":
         normals = orient_neural_gf(points, normals, NeuralGFConfig.cpu())
     files = write_normals(out, points, normals)
-    how = (model.label if model else f"{args.method}, k={args.k}") + (f", oriented by {args.orient}" if args.orient else ", unoriented")
+    how = (model.label if model else f"{args.method}, k={args.k}") + (
+        f", oriented by {args.orient}" if args.orient else ", unoriented")
     print(f"{len(points)} normals ({how}) -> {', '.join(map(str, files))}", file=sys.stdout)
     return 0
 

@@ -105,9 +105,11 @@ def export_model(ws: Any, dataset: str | None, params: dict, out: Path) -> Model
     if report.failures:
         raise SetupError(f"cannot export: training failed: {report.failures[0].error}")
     store = ws.open("train", name, None, params=params)
-    r_prime = ws.open("global_sampling", name, ws.view(name).groups["train"][0], params=params)["idx"].shape[2]
+    # r' is global_sampling's parameter as the plan resolved it (manifest defaults and -p merged)
+    sampling = next(i for i in ws.plan([name], only=["global_sampling"], params=params)
+                    if i.unit.stage == "global_sampling")
     model = ModelFile(store.attrs["label"], store.attrs["config"]["network"], np.asarray(store["weights"]),
-                      store.attrs["layout"], int(r_prime))
+                      store.attrs["layout"], int(sampling.params.r))
     save_model_file(out, model)
     return model
 

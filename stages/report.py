@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.errors import SetupError
+from pipeline.keys import canonical_json
 from stages.datasets import COLUMNS
 from stages.experiments import (
     EXPERIMENTS,
@@ -171,11 +172,14 @@ def write_report(ws: Any, dataset: str | None, out: Path | None, params: dict, m
     evaluations = _evaluations(ws, name, params)
     trained = [e for e in EXPERIMENTS.values() if is_trained(ws, name, e, params)]
     untrained = [e.name for e in EXPERIMENTS.values() if e not in trained]
-    results = []
+    results, evaluated = [], {}
     for experiment in trained:
         exp_params = experiment.params(params)
-        label = ws.open("train", name, None, params=exp_params).attrs["label"]
-        results.append((experiment, label, _evaluations(ws, name, exp_params)))
+        same = canonical_json(exp_params)  # experiments with the same parameters share one model: evaluate it once
+        if same not in evaluated:
+            label = ws.open("train", name, None, params=exp_params).attrs["label"]
+            evaluated[same] = (label, _evaluations(ws, name, exp_params))
+        results.append((experiment, *evaluated[same]))
     folder = out or Path("reports") / name
     folder.mkdir(parents=True, exist_ok=True)
     sets = [evaluations, *(r[2] for r in results if r[0].table == "table1")]

@@ -8,6 +8,7 @@ from pipeline.api import Workspace
 from stages.app import PIPELINE, SHIPPED_MANIFEST, main
 from stages.cloud_io import read_cloud, write_normals
 from stages.estimate import estimate_normals
+from tests.tiny import tiny_workspace
 
 PARAMS = {"knn": {"k": 120}, "global_sampling": {"r": 64}, "queries": {"pool": 100},
           "baseline": {"pca_k": [18, 112]}, "pca_frames": {"k": 64}, "train": {"epochs": 1}}
@@ -24,11 +25,8 @@ def _unoriented(pred, gt):
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("eval")
-    manifest = root / "tiny.yaml"
-    manifest.write_text("datasets:\n  tiny:\n    kind: generated\n    points: 2000\n    pidx: 80\n    train: [torus]\n"
-                        "    test: [d20]\n    analytic: [sphere_analytic]\n    train_noise: [0.0]\n")
-    ws = Workspace(PIPELINE, [SHIPPED_MANIFEST, manifest], root / "cache")
-    assert ws.run(datasets=["tiny"], params=PARAMS, only=["evaluate"], scheduler="sync").ok
+    ws, manifest = tiny_workspace(root, "points: 2000\npidx: 80\ntrain: [torus]\ntest: [d20]\n"
+                                  "analytic: [sphere_analytic]\ntrain_noise: [0.0]", PARAMS, only=("evaluate",))
     return ws, manifest, root
 
 

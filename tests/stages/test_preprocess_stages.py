@@ -5,6 +5,7 @@ import pytest
 
 from pipeline.api import Workspace
 from stages.app import PIPELINE, SHIPPED_MANIFEST
+from tests.tiny import tiny_workspace
 
 PARAMS = {"knn": {"k": 64}, "global_sampling": {"r": 128}, "queries": {"pool": 300},
           "baseline": {"pca_k": [8, 32], "jet_k": 32}, "train": {"epochs": 1}}
@@ -13,11 +14,8 @@ PARAMS = {"knn": {"k": 64}, "global_sampling": {"r": 128}, "queries": {"pool": 3
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("tiny")
-    manifest = root / "tiny.yaml"
-    manifest.write_text("datasets:\n  tiny:\n    kind: generated\n    points: 1500\n    pidx: 60\n"
-                        "    train: [torus]\n    test: [d20]\n    analytic: []\n    train_noise: [0.0, 0.05]\n")
-    ws = Workspace(PIPELINE, [SHIPPED_MANIFEST, manifest], root / "cache")
-    assert ws.run(datasets=["tiny"], params=PARAMS, scheduler="sync").ok
+    ws, manifest = tiny_workspace(root, "points: 1500\npidx: 60\ntrain: [torus]\ntest: [d20]\nanalytic: []\n"
+                                  "train_noise: [0.0, 0.05]", PARAMS)
     return ws, manifest, root
 
 
