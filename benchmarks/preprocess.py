@@ -6,16 +6,20 @@ reports each unit's time and the process's peak RSS above its baseline after loa
 knn stage is rerun (forced) beside a bare ``scipy.spatial.cKDTree(points).query(queries, k=700, workers=-1)`` of
 the same queries, and the time ratio printed; stored bytes per stage are summed from the cache folder.
 
-    python benchmarks/preprocess.py
+    python benchmarks/preprocess.py [--synth]
 
+With ``--synth`` it also times the whole ``synth`` preprocessing (every preprocessing stage of all 144 clouds,
+generation included) in a fresh cache through ``normals run --scheduler processes`` with one worker per core.
 Writes reports/benchmarks/preprocess.json and reports/benchmarks/preprocess.md.
 """
 from __future__ import annotations
 
+import argparse
 import contextlib
 import io
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -33,6 +37,7 @@ from stages.export import write_pcpnet_files  # noqa: E402
 from stages.synth.generate import generate_cloud  # noqa: E402
 
 TEST, TRAIN = "torus100k", "torus100k_noise_white_5.00e-02"
+REPEATS = 5  # best of, for each of the three timings
 STAGES = ["source", "queries", "knn", "global_sampling", "pca_frames", "twin_match", "confidence"]
 
 CHILD = """
@@ -77,9 +82,15 @@ def knn_ratio(cache: Path, manifest: Path) -> dict:
         points = ws.open("source", "bench", shape)["points"]
         ids = ws.open("queries", "bench", shape)["ids"]
         best_stage = best_bare = best_op = np.inf
-        for _ in range(3):
-            plan = [i for i in ws.plan(["bench"], only=["knn"], force=["knn"])
+        for _ in range(REPEATS):
+            # A first computation, as a user's run makes it: the store is removed (untimed) rather than replaced
+            # by --force, whose removal of the old store would count in the unit's time.
+            plan = [i for i in ws.plan(["bench"], only=["knn"])
                     if i.unit.stage == "knn" and i.unit.shape == shape]
+            shutil.rmtree(ws.cache.store_path("knn", plan[0].key), ignore_errors=True)
+            plan = [i for i in ws.plan(["bench"], only=["knn"])
+                    if i.unit.stage == "knn" and i.unit.shape == shape]
+            assert plan[0].action == "run"
             with contextlib.redirect_stdout(io.StringIO()):
                 report = ws.run(plan=plan, scheduler="sync")
             best_stage = min(best_stage, report.results[0].seconds)
@@ -95,6 +106,25 @@ def knn_ratio(cache: Path, manifest: Path) -> dict:
     return out
 
 
+def synth_preprocessing(root: Path, dataset: str = "synth") -> dict:
+    """Wall time of a whole dataset's preprocessing in a fresh cache, and each stage's summed unit seconds."""
+    ws = workspace(cache=root / "synth-cache")
+    plan = ws.plan([dataset], only=STAGES)
+    workers = os.cpu_count() or 1
+    start = time.perf_counter()
+    with contextlib.redirect_stdout(io.StringIO()):
+        report = ws.run(plan=plan, scheduler="processes", workers=workers)
+    wall = time.perf_counter() - start
+    assert report.ok, [r.error for r in report.failures]
+    unit_s: dict[str, float] = {}
+    for r in report.results:
+        unit_s[r.unit.stage] = unit_s.get(r.unit.stage, 0.0) + r.seconds
+    return {"command": f"normals run --dataset {dataset} --only {' --only '.join(STAGES)} --scheduler processes "
+                       f"--workers {workers}", "units": len(report.results), "wall_s": round(wall, 1),
+            "unit_s_by_stage": {k: round(v, 1) for k, v in unit_s.items()},
+            "stored_mb": round(sum(stored_mb(root / "synth-cache", stage) for stage in STAGES), 1)}
+
+
 def markdown(result: dict) -> str:
     lines = ["# Preprocessing on 100k-point clouds (k = 700)", "", f"Command: `{result['command']}` "
              f"({result['cores']} cores). Test cloud: {TEST} (5000 .pidx queries); training cloud: {TRAIN} "
@@ -104,17 +134,29 @@ def markdown(result: dict) -> str:
         lines.append(f"| {stage} | {row['units'].get(TEST, '–')} | {row['units'].get(TRAIN, '–')} | "
                      f"{row['peak_rss_mb']:.0f} | {row['stored_mb']:.1f} |")
     lines += ["", "kNN stage vs a bare `cKDTree(points).query(queries, k=700, workers=-1)` in one process "
-              "(best of 3). The stage includes reading its inputs and publishing its store (write, read-back check, "
-              "fsync); the op is `stages.ops.knn.KnnIndex(points).query(ids, 700)` alone:", "",
+              f"(best of {REPEATS}, each a first computation of the unit). The stage includes reading its inputs "
+              "and publishing its store (write, read-back check, fsync); the op is "
+              "`stages.ops.knn.KnnIndex(points).query(ids, 700)` alone:", "",
               "| cloud | queries | stage s | op s | bare cKDTree s | stage / bare | op / bare |",
               "|---|---|---|---|---|---|---|"]
     for shape, row in result["knn_vs_ckdtree"].items():
         lines.append(f"| {shape} | {row['queries']} | {row['stage_s']} | {row['op_s']} | {row['bare_ckdtree_s']} | "
                      f"{row['ratio']} | {row['op_ratio']} |")
+    synth = result.get("synth_preprocessing")
+    if synth is None:
+        lines += ["", "Whole `synth` preprocessing: not measured in this run (`--synth`)."]
+    else:
+        lines += ["", f"Whole `synth` preprocessing (144 clouds of 100k points, every stage above, fresh cache): "
+                  f"**{synth['wall_s'] / 60:.1f} min** wall for {synth['units']} units (`{synth['command']}`); "
+                  f"{synth['stored_mb']} MB stored. Summed unit seconds by stage: "
+                  + ", ".join(f"{k} {v}" for k, v in synth["unit_s_by_stage"].items()) + "."]
     return "\n".join(lines) + "\n"
 
 
 def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--synth", action="store_true", help="also time the whole synth preprocessing")
+    args = parser.parse_args()
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
@@ -130,8 +172,13 @@ def main() -> None:
             stages[stage] = row
             print(stage, row)
         ratio = knn_ratio(cache, manifest)
-    result = {"command": "python benchmarks/preprocess.py", "cores": os.cpu_count(), "k": 700, "stages": stages,
-              "knn_vs_ckdtree": ratio, "target": "knn stage / bare cKDTree <= 1.2"}
+        print("knn_vs_ckdtree", ratio, flush=True)
+        synth = synth_preprocessing(root) if args.synth else None
+    result = {"command": "python benchmarks/preprocess.py" + (" --synth" if args.synth else ""),
+              "cores": os.cpu_count(), "k": 700, "stages": stages, "knn_vs_ckdtree": ratio,
+              "target": "knn stage / bare cKDTree <= 1.2"}
+    if synth is not None:
+        result["synth_preprocessing"] = synth
     write_result("preprocess", result)
     (REPO / "reports" / "benchmarks" / "preprocess.md").write_text(markdown(result))
 

@@ -12,6 +12,7 @@ import os
 import shutil
 import uuid
 from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -100,28 +101,15 @@ def publish(final: Path, key: str, stage: str, outputs: tuple[Output, ...], arra
     Returns True if this call published, False if a complete store for ``key`` was already there (a concurrent
     writer won; its bytes are the same by construction). With ``replace`` an existing store is swapped out.
     """
-    import zarr
-    from zarr.codecs import BloscCodec
-
     check_arrays(outputs, arrays, stage)
     attrs_json = json.loads(canonical_json(dict(attrs)))
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = final.with_name(f"{final.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:12]}")
     try:
-        group = zarr.open_group(store=str(tmp), mode="w-")
-        group.attrs.update(attrs_json)
-        for out in outputs:
-            data = np.ascontiguousarray(arrays[out.name])
-            zarr_array = group.create_array(out.name, shape=data.shape, dtype=data.dtype, chunks=_chunks(out, data.shape),
-                                            compressors=[BloscCodec(**COMPRESSOR)], fill_value=out.fill)
-            if data.size:
-                zarr_array[...] = data
+        digests = _write_verified(tmp, outputs, arrays, attrs_json)
         record = {"key": key, "stage": stage, "attrs": attrs_json,
-                  "arrays": {name: {"sha256": array_digest(np.ascontiguousarray(arrays[name])),
-                                    "dtype": np.dtype(arrays[name].dtype).str, "shape": list(arrays[name].shape)}
-                             for name in sorted(arrays)}}
-        _check_read_back(tmp, arrays)
-        _fsync_tree(tmp)
+                  "arrays": {name: {"sha256": digests[name], "dtype": np.dtype(arrays[name].dtype).str,
+                                    "shape": list(arrays[name].shape)} for name in sorted(arrays)}}
         write_json_atomic(tmp / RECORD, record)
         if replace and final.exists():
             trash = final.with_name(f"{final.name}.old-{uuid.uuid4().hex[:12]}")
@@ -138,6 +126,32 @@ def publish(final: Path, key: str, stage: str, outputs: tuple[Output, ...], arra
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _write_verified(tmp: Path, outputs: tuple[Output, ...], arrays: Mapping[str, np.ndarray],
+                    attrs: dict) -> dict[str, str]:
+    """Write the zarr group at ``tmp``, read it back against ``arrays``, fsync its files; return name -> sha256.
+
+    The checksums are taken while zarr writes and the chunk files are fsynced while they are read back: hashlib,
+    blosc and fsync release the GIL, so the steps overlap on a second core instead of adding up.
+    """
+    import zarr
+    from zarr.codecs import BloscCodec
+
+    with ThreadPoolExecutor(2) as pool:
+        digests = {name: pool.submit(array_digest, np.ascontiguousarray(arrays[name])) for name in sorted(arrays)}
+        group = zarr.open_group(store=str(tmp), mode="w-")
+        group.attrs.update(attrs)
+        for out in outputs:
+            data = np.ascontiguousarray(arrays[out.name])
+            zarr_array = group.create_array(out.name, shape=data.shape, dtype=data.dtype, chunks=_chunks(out, data.shape),
+                                            compressors=[BloscCodec(**COMPRESSOR)], fill_value=out.fill)
+            if data.size:
+                zarr_array[...] = data
+        synced = pool.submit(_fsync_tree, tmp)
+        _check_read_back(tmp, arrays)
+        synced.result()
+        return {name: digest.result() for name, digest in digests.items()}
 
 
 def read_record(path: Path, key: str) -> dict | None:

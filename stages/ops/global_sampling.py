@@ -22,7 +22,9 @@ on the block size, on D, or on which other queries are asked for (and a repeated
 """
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import numpy as np
@@ -71,25 +73,30 @@ def global_sample(
     draws: int = 1,
     seed: int | Sequence[int] = 0,
     block: int = DEFAULT_BLOCK,
+    workers: int = -1,
 ) -> GlobalSample:
     """Draw D global samples of r distinct ids per query; see the module docstring for shapes and law.
 
     points: (N, 3) float, finite. queries: (Q,) integer ids in [0, N). r: int >= 1. draws: int >= 1.
     seed: a non-negative int or a sequence of them (the shape's entropy). block: int >= 1, queries per
-    vectorised block (bounds memory to a few block * N floats, never changes the result).
+    vectorised block (bounds memory to a few block * N floats, never changes the result). workers: threads
+    that draw blocks at once, an int >= 1 or -1 for one per core (never changes the result).
     """
     points = check_points(points)
     n = len(points)
     queries = _check_ids("queries", queries, n)
     for name, value in (("r", r), ("draws", draws), ("block", block)):
         _check_count(name, value)
+    if workers != -1 and (not isinstance(workers, (int, np.integer)) or isinstance(workers, bool) or workers < 1):
+        raise ValueError(f"workers must be -1 or an int >= 1; got {workers!r}")
     entropy = _check_seed(seed)
     m = random_set_size(r)
     idx = np.full((draws, len(queries), r), -1, dtype=np.int32)
     r_set = np.full((draws, len(queries), m), -1, dtype=np.int32)
     dmax = np.empty(len(queries), dtype=np.float32)
     coords = np.asarray(points, dtype=np.float64).T.copy()
-    for start in range(0, len(queries), block):
+
+    def fill_block(start: int) -> None:
         rows = slice(start, start + block)
         ids = queries[rows]
         dist = _distances(coords, coords[:, ids])
@@ -98,10 +105,15 @@ def global_sample(
             for draw in range(draws):
                 for row, query in enumerate(ids):
                     idx[draw, start + row, :n] = _rng(entropy, draw, query).permutation(n)
-            continue
+            return
         weights = _weights(dist, dmax[rows])
         for draw in range(draws):
             idx[draw, rows], r_set[draw, rows] = _draw(weights, ids, r, m, entropy, draw)
+
+    # Blocks write disjoint rows and each row depends on its own generator alone, so threads cannot change a bit;
+    # the exponentials, divisions and partitions release the GIL.
+    with ThreadPoolExecutor(_thread_count(workers)) as pool:
+        list(pool.map(fill_block, range(0, len(queries), block)))
     return GlobalSample(idx, dmax, r_set)
 
 
@@ -178,6 +190,10 @@ def _smallest(keys: np.ndarray, r: int, stride: int) -> np.ndarray:
     candidates = np.flatnonzero(keys <= bound)
     chosen = candidates[np.argpartition(keys[candidates], r - 1)[:r]]
     return chosen[np.argsort(keys[chosen])]
+
+
+def _thread_count(workers: int) -> int:
+    return (os.cpu_count() or 1) if workers == -1 else workers
 
 
 def _check_ids(name: str, ids: np.ndarray, n: int, *, allow_fill: bool = False) -> np.ndarray:

@@ -142,13 +142,14 @@ def _put_query_first(idx: np.ndarray, ids: np.ndarray) -> None:
     all hold distance 0, so swapping slots 0 and j keeps the order. Where more than k - 1 duplicates pushed the
     query out of the row, every slot holds distance 0: shift the row right by one, dropping the last slot.
     """
-    hit = idx == ids[:, None]
+    # Only rows whose first slot is not the query need a look; on a cloud without duplicates there are none.
+    rows = np.flatnonzero(idx[:, 0] != ids)
+    hit = idx[rows] == ids[rows, None]
     found = hit.any(axis=1)
-    rows = np.flatnonzero(found & ~hit[:, 0])
-    slots = hit[rows].argmax(axis=1)
-    idx[rows, slots] = idx[rows, 0]
-    idx[rows, 0] = ids[rows]
-    missing = np.flatnonzero(~found)
+    swap = rows[found]
+    idx[swap, hit[found].argmax(axis=1)] = idx[swap, 0]
+    idx[swap, 0] = ids[swap]
+    missing = rows[~found]
     idx[missing, 1:] = idx[missing, :-1]
     idx[missing, 0] = ids[missing]
 

@@ -119,12 +119,12 @@ def test_rows_hold_the_query_distinct_ids_and_fill_only_past_n(n, r):
                 assert row[0] == queries[q]
 
 
-def test_rows_do_not_depend_on_block_draw_count_or_other_queries():
+def test_rows_do_not_depend_on_block_threads_draw_count_or_other_queries():
     points = np.random.default_rng(0).random((300, 3))
     queries = np.array([4, 99, 17, 250, 3, 0, 299])
-    whole = global_sample(points, queries, 40, draws=3, seed=(8, 2), block=16)
-    for block in (1, 3, 5):
-        part = global_sample(points, queries, 40, draws=3, seed=(8, 2), block=block)
+    whole = global_sample(points, queries, 40, draws=3, seed=(8, 2), block=16, workers=1)
+    for block, workers in ((1, 3), (3, 2), (5, 1), (2, -1)):
+        part = global_sample(points, queries, 40, draws=3, seed=(8, 2), block=block, workers=workers)
         np.testing.assert_array_equal(part.idx, whole.idx)
         np.testing.assert_array_equal(part.r_set, whole.r_set)
     single = global_sample(points, queries[2:4], 40, draws=1, seed=(8, 2))
@@ -177,6 +177,7 @@ def test_far_points_get_the_floor_and_coincident_clouds_weigh_one():
         ({"r": 3.0}, r"r must be an int >= 1; got 3.0"),
         ({"draws": 0}, r"draws must be an int >= 1; got 0"),
         ({"block": 0}, r"block must be an int >= 1; got 0"),
+        ({"workers": 0}, r"workers must be -1 or an int >= 1; got 0"),
         ({"seed": -1}, r"seed must be an int >= 0 or a non-empty sequence of them; got -1"),
         ({"seed": (1, -2)}, r"seed must be an int >= 0 or a non-empty sequence of them; got \(1, -2\)"),
         ({"seed": ()}, r"seed must be an int >= 0 or a non-empty sequence of them; got \(\)"),
