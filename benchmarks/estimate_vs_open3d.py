@@ -1,7 +1,9 @@
 """Benchmark: ``normals estimate --method pca --k 112`` (``stages.estimate.estimate_normals``) on a 100k cloud
 against Open3D's ``estimate_normals(KDTreeSearchParamKNN(112))`` on the same points, in one process: time ratio
-and agreement in degrees (unoriented). Without Open3D, the reference is a plain per-point numpy loop (cKDTree query
-and ``np.linalg.eigh`` per point) on the first 2000 points, timed and scaled to the cloud.
+and agreement in degrees (unoriented). Also timed: the bare scipy cKDTree kNN of every point (build and query,
+``workers=-1``) that ours is built on, a floor for any estimator over that kNN. Without Open3D, the reference is
+a plain per-point numpy loop (cKDTree query and ``np.linalg.eigh`` per point) on the first 2000 points, timed and
+scaled to the cloud.
 
     python benchmarks/estimate_vs_open3d.py
     # Open3D needs Debian's libusb-1.0-0; here it ran in a venv with: pip install --no-deps open3d-cpu plotly dash
@@ -77,9 +79,17 @@ def numpy_loop(points: np.ndarray, count: int = 2000) -> np.ndarray:
     return out
 
 
+def knn_alone(points: np.ndarray) -> None:
+    """The kNN that our estimate is built on, alone: a bare cKDTree build and query of every point, both cores."""
+    from scipy.spatial import cKDTree
+
+    cKDTree(points).query(points, k=K, workers=-1)
+
+
 def main() -> None:
     name, points = load_points()
     ours_s, ours = best_of(lambda: estimate_normals(points, "pca", K))
+    knn_s, _ = best_of(lambda: knn_alone(points))
     try:
         version, run = open3d_normals(points)
         ref_s, ref = best_of(run)
@@ -93,7 +103,8 @@ def main() -> None:
     write_result("estimate_vs_open3d", {
         "command": "python benchmarks/estimate_vs_open3d.py", "cloud": name, "points": len(points), "k": K,
         "cores": os.cpu_count(), "reference": reference, "ours_s": round(ours_s, 3), "reference_s": round(ref_s, 3),
-        "ours_over_reference": round(ours_s / ref_s, 3),
+        "ours_over_reference": round(ours_s / ref_s, 3), "bare_ckdtree_knn_s": round(knn_s, 3),
+        "bare_ckdtree_knn_over_reference": round(knn_s / ref_s, 3),
         "agreement_degrees": {"mean": float(diff.mean()), "p99": float(np.quantile(diff, 0.99)),
                               "max": float(diff.max())},
         "target": "no slower than Open3D (ratio <= 1)"})
