@@ -71,6 +71,11 @@ def stored_mb(cache: Path, stage: str) -> float:
     return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()) / 1e6
 
 
+def knn_plan(ws, shape: str) -> list:
+    """The plan of the knn unit of one bench shape alone (its upstream units are complete)."""
+    return [i for i in ws.plan(["bench"], only=["knn"]) if i.unit.stage == "knn" and i.unit.shape == shape]
+
+
 def knn_ratio(cache: Path, manifest: Path) -> dict:
     from scipy.spatial import cKDTree
 
@@ -85,11 +90,8 @@ def knn_ratio(cache: Path, manifest: Path) -> dict:
         for _ in range(REPEATS):
             # A first computation, as a user's run makes it: the store is removed (untimed) rather than replaced
             # by --force, whose removal of the old store would count in the unit's time.
-            plan = [i for i in ws.plan(["bench"], only=["knn"])
-                    if i.unit.stage == "knn" and i.unit.shape == shape]
-            shutil.rmtree(ws.cache.store_path("knn", plan[0].key), ignore_errors=True)
-            plan = [i for i in ws.plan(["bench"], only=["knn"])
-                    if i.unit.stage == "knn" and i.unit.shape == shape]
+            shutil.rmtree(ws.cache.store_path("knn", knn_plan(ws, shape)[0].key), ignore_errors=True)
+            plan = knn_plan(ws, shape)
             assert plan[0].action == "run"
             with contextlib.redirect_stdout(io.StringIO()):
                 report = ws.run(plan=plan, scheduler="sync")
