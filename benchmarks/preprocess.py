@@ -3,8 +3,9 @@
 One test cloud (torus100k: its 5000 .pidx queries) and one training cloud (its noisy twin at s = 0.05: a pool of
 20000 queries) are written as PCPNet files. Each stage runs in a fresh process (upstream stores cached), which
 reports each unit's time and the process's peak RSS above its baseline after loading. Then, in this process, the
-knn stage is rerun (forced) beside a bare ``scipy.spatial.cKDTree(points).query(queries, k=700, workers=-1)`` of
-the same queries, and the time ratio printed; stored bytes per stage are summed from the cache folder.
+knn stage is computed again (its store removed first, untimed) beside a bare
+``scipy.spatial.cKDTree(points).query(queries, k=700, workers=-1)`` of the same queries, and the time ratio
+printed; stored bytes per stage are summed from the cache folder.
 
     python benchmarks/preprocess.py [--synth]
 

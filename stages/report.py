@@ -186,8 +186,8 @@ def write_report(ws: Any, dataset: str | None, out: Path | None, params: dict, m
     per_shape = pd.concat([per_shape_frame(e) for e in sets], ignore_index=True).drop_duplicates(
         ["method", "shape", "column"])
     oriented = per_shape["method"].str.endswith(tuple(f" + {s}" for s in ORIENT_SUFFIX.values()))
-    per_shape = pd.concat([per_shape[~oriented], per_shape[oriented]], ignore_index=True)  # unoriented rows first
-    unoriented_rows = per_shape.iloc[:int((~oriented).sum())]
+    unoriented_rows = per_shape[~oriented]
+    per_shape = pd.concat([unoriented_rows, per_shape[oriented]], ignore_index=True)  # unoriented rows first
     written = [folder / "per_shape.csv"]
     per_shape.to_csv(written[0], index=False, float_format="%.4f")
     note = (f"Dataset `{name}` ({len(evaluations)} test clouds), made by `normals report --dataset {name}`. "
