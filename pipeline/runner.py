@@ -17,14 +17,17 @@ from typing import Any
 from pipeline.cache import Cache
 from pipeline.context import Context
 from pipeline.datasets import DatasetView
-from pipeline.errors import InputError, SetupError, StoreError
+from pipeline.errors import SetupError, classify, describe
 from pipeline.graph import PlanItem
 from pipeline.stage import Pipeline
 from pipeline.store import publish
 
 @dataclass
 class UnitResult:
-    """How one unit ended: status is computed, reused, failed, skipped (upstream failed) or not run."""
+    """How one unit ended: status is computed, reused, failed, skipped (upstream failed) or not run.
+
+    kind: for a failed unit, its class in ``pipeline.errors.EXIT_CODES`` (input, environment, internal); error: one
+    line for the user; traceback: kept for an internal error only (the CLI shows it under ``--debug``)."""
 
     unit: Any
     key: str
@@ -32,6 +35,7 @@ class UnitResult:
     seconds: float = 0.0
     error: str | None = None
     traceback: str | None = None
+    kind: str | None = None
 
 
 class UnitFailed(Exception):
@@ -80,7 +84,7 @@ def execute_unit(task: UnitTask, dep_results: list[UnitResult]) -> UnitResult:
         return UnitResult(item.unit, item.key, "skipped", error=f"upstream {blocked[0].unit} {blocked[0].status}")
     stage = task.pipeline.stage(item.unit.stage)
     cache = Cache(task.cache_root)
-    error = tb = None
+    error = tb = kind = None
     status = "failed"
     try:
         with cache.lock(item.key):
@@ -95,13 +99,11 @@ def execute_unit(task: UnitTask, dep_results: list[UnitResult]) -> UnitResult:
                 status = "computed"
             cache.write_unit_record(item.unit.dataset, stage.name, item.unit.shape,
                                     {"key": item.key, "provenance": item.provenance})
-    except (InputError, StoreError) as exc:
-        error = str(exc)
-    except Exception as exc:  # an unexpected failure of one unit must not hide the others' results
-        error = f"unexpected {type(exc).__name__}: {exc}"
-        tb = traceback.format_exc()
+    except Exception as exc:  # one unit's failure, whatever its class, must not hide the others' results
+        kind, error = classify(exc), describe(exc)
+        tb = traceback.format_exc() if kind == "internal" else None
     outcome = UnitResult(item.unit, item.key, status if error is None else "failed",
-                         time.perf_counter() - start, error, tb)
+                         time.perf_counter() - start, error, tb, kind)
     if error is not None and not task.keep_going:
         raise UnitFailed(outcome)
     return outcome
