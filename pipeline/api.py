@@ -21,12 +21,12 @@ from filelock import Timeout
 
 from pipeline.cache import Cache
 from pipeline.datasets import DatasetView
-from pipeline.errors import SetupError, StoreError
+from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault, SetupError, StoreError
 from pipeline.graph import PlanItem, Selection, Unit, build_plan, stage_units
 from pipeline.manifest import Manifest, load_manifest
 from pipeline.runner import RunReport, run_plan
 from pipeline.stage import Pipeline
-from pipeline.store import StoreReader, read_record, verify_store
+from pipeline.store import StoreReader, read_record, seal_of, verify_arrays
 
 DEFAULT_CACHE = ".normals-cache"
 
@@ -37,9 +37,22 @@ def default_cache_dir() -> Path:
 
 @dataclass
 class CorruptStore:
+    """A store verify found damaged; ``path`` is where it now is (its ``.corrupt-`` name once ``set_aside``)."""
+
     stage: str
     path: Path
     error: str
+    set_aside: bool = True
+
+
+@dataclass
+class VerifyReport:
+    """What verify found: stores checked, corrupt ones, and ``busy`` ones skipped because a writer held their unit's
+    lock (verify them again once it is done)."""
+
+    checked: int
+    corrupt: list[CorruptStore]
+    busy: list[Path]
 
 
 class Workspace:
@@ -87,6 +100,16 @@ class Workspace:
             plan: list[PlanItem] | None = None) -> RunReport:
         plan = plan if plan is not None else self.plan(datasets, only, force, params)
         views = {item.unit.dataset: self.view(item.unit.dataset) for item in plan}
+        self.cache.clean_stale()
+        first = next((item for item in plan if item.action == "run"), None)
+        if first is not None:
+            # one clear line up front on a read-only cache, instead of the same refusal once per unit
+            lock = self.cache.lock(first.key)
+            try:
+                lock.acquire(timeout=0)
+                lock.release()
+            except Timeout:  # another run is computing it: the runner waits for that one
+                pass
         return run_plan(plan, views, self.pipeline, self.cache, scheduler, workers, keep_going, on_done)
 
     def units(self, stage: str, dataset: str | None = None) -> list[Unit]:
@@ -121,26 +144,62 @@ class Workspace:
             out[item.unit.stage][state] += 1
         return out
 
-    def verify(self) -> tuple[int, list[CorruptStore]]:
-        """Re-read every complete store against its checksums; damaged ones are set aside (the next run
-        recomputes them). Returns (stores checked, corrupt ones)."""
-        checked, corrupt = 0, []
+    def verify(self) -> VerifyReport:
+        """Re-read every complete store against its checksums; damaged ones (an incomplete store too) are set aside
+        and the next run recomputes them. Each store is checked under its unit's lock, taken without waiting: a
+        store a writer holds is skipped as busy, and one that vanishes meanwhile is not counted. On a read-only
+        cache it checks without locks (nothing can write there) and reports what it cannot set aside."""
+        checked, corrupt, busy = 0, [], []
         for stage, path in list(self.cache.iter_store_dirs()):
             if not path.name.endswith(".zarr"):
                 continue
             key = path.name[: -len(".zarr")]
-            checked += 1
+            lock, held = self.cache.lock(key), False
             try:
-                verify_store(path, key)
-            except StoreError as exc:
-                target = self.cache.quarantine(stage, key)
-                corrupt.append(CorruptStore(stage, target, str(exc)))
-        return checked, corrupt
+                lock.acquire(timeout=0)
+                held = True
+            except Timeout:
+                busy.append(path)
+                continue
+            except EnvironmentFault:
+                pass
+            try:
+                outcome = self._verify_one(stage, key, path)
+            finally:
+                if held:
+                    lock.release()
+            if outcome is not None:
+                checked += 1
+                if isinstance(outcome, CorruptStore):
+                    corrupt.append(outcome)
+        return VerifyReport(checked, corrupt, busy)
+
+    def _verify_one(self, stage: str, key: str, path: Path) -> CorruptStore | bool | None:
+        """True if the store at ``path`` is sound, a CorruptStore if not, None if it is gone."""
+        seal = seal_of(path, key)
+        if seal is None:
+            return None
+        try:
+            if seal[0] is None:
+                raise StoreError(f"{path}: incomplete store (no completion record)")
+            verify_arrays(path, seal[0])
+            return True
+        except StoreError as exc:
+            error = str(exc)
+        try:
+            target = self.cache.quarantine(stage, key, seal)
+        except OSError as exc:
+            if exc.errno not in ENVIRONMENT_ERRNOS:
+                raise
+            return CorruptStore(stage, path, f"{error}; not set aside: read-only cache ({exc.strerror})", False)
+        if target is None:  # replaced since it was read (only possible unlocked): the new one is not this one
+            return None
+        return CorruptStore(stage, target, error)
 
     def gc(self, params: Mapping[str, Mapping[str, Any]] | None = None, dry_run: bool = False) -> list[Path]:
         """Remove stores that no current plan of any manifest dataset references, damaged stores set aside,
-        temporary folders of writers that are gone, and working and log folders of units no plan references. Datasets that cannot be resolved keep what their unit records
-        reference."""
+        temporaries of writers that are gone (``Cache.clean_stale``), and working and log folders of units no plan
+        references. Datasets that cannot be resolved keep what their unit records reference."""
         keep: set[str] = set()
         for name in sorted(self.manifest.datasets):
             try:
@@ -149,18 +208,13 @@ class Workspace:
                 base = self.cache.root / "units" / name
                 for record in base.rglob("*.json") if base.is_dir() else []:
                     keep.add(json.loads(record.read_text()).get("key", ""))
-        removed = []
+        removed = self.cache.clean_stale(dry_run=dry_run)
         for stage, path in list(self.cache.iter_store_dirs()):
             key, _, suffix = path.name.partition(".zarr")
+            if suffix.startswith((".tmp-", ".old-")):  # clean_stale's: what it kept, a live writer holds
+                continue
             if suffix == "" and key in keep and read_record(path, key) is not None:
                 continue
-            if suffix.startswith(".tmp-"):
-                lock = self.cache.lock(key)
-                try:
-                    lock.acquire(timeout=0)
-                except Timeout:  # a live writer holds it: its temporary folder is in use
-                    continue
-                lock.release()
             removed.append(path)
             if not dry_run:
                 shutil.rmtree(path, ignore_errors=True)

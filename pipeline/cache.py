@@ -2,29 +2,114 @@
 
 ```
 <root>/stores/<stage>/<key>.zarr            complete stores (see pipeline.store)
-<root>/stores/<stage>/<key>.zarr.tmp-*      writes in progress, or left by a killed writer (gc removes them)
-<root>/stores/<stage>/<key>.zarr.corrupt-*  stores `verify` found damaged, kept aside for a look (gc removes them)
+<root>/stores/<stage>/<key>.zarr.tmp-*      writes in progress, or left by a killed writer
+<root>/stores/<stage>/<key>.zarr.old-*      a replaced store being removed (where no atomic exchange exists)
+<root>/stores/<stage>/<key>.zarr.corrupt-*  stores found damaged, kept aside for a look (gc removes them)
 <root>/units/<dataset>/<stage>/<shape>.json the provenance last published for a unit (explains plan reasons)
 <root>/locks/<key>.lock                     one lock per unit key
 <root>/work/<stage>/<key>/                  a unit's resumable working files until its store is published
 <root>/logs/<stage>/<key>/                  a unit's unreproducible by-products (timing logs), kept with the unit
 <root>/file-digests.json                    sha256 of input files, reused while size, mtime and inode agree
 ```
+
+Temporaries (``*.zarr.tmp-*``, ``*.zarr.old-*`` and the ``.*.json.tmp-<pid>-*`` of atomic JSON writes) that no live
+process holds are removed at the start of every run and by gc (``Cache.clean_stale``).
+
+What must be written and what may be lost: stores are the results, so a refused store write fails its unit with an
+environment-class error. Unit records and the file-digest memo are written best effort: a unit record only explains
+plan reasons (and lets gc keep the stores of a dataset that no longer resolves), the memo only saves re-hashing
+input files, so on a full disk or a read-only cache losing them changes no result, and plan, status, inspect and a
+run with nothing to compute still work.
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
-import uuid
+import shutil
+import time
 from pathlib import Path
 from typing import Any
 
-from filelock import FileLock
+from filelock import FileLock, Timeout
 
-from pipeline.store import read_record, write_json_atomic
+from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault
+from pipeline.store import read_record, seal_of, set_aside, write_json_atomic
 
 GLOBAL_SHAPE = "_global"
+# A JSON temporary whose pid is alive here is kept unless it is this old: then its pid was reused, or it was written
+# from another machine sharing the cache (an atomic JSON write takes milliseconds, and losing one is harmless).
+STALE_JSON_SECONDS = 3600.0
+
+
+def refusal(folder: Path, exc: OSError) -> EnvironmentFault:
+    """The one line for the machine refusing a write under ``folder``."""
+    if exc.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+        what = "read-only cache"
+    elif exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        what = "disk full"
+    else:
+        what = "cannot write"
+    return EnvironmentFault(f"{folder}: {what} ({exc.strerror or exc}); computing needs a writable cache with free "
+                            f"space (--cache DIR), while plan, status and inspect only read")
+
+
+class UnitLock:
+    """One unit key's lock (a ``FileLock``) whose refusal by the machine is an EnvironmentFault, not an OSError."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._lock = FileLock(str(path))
+
+    def acquire(self, timeout: float = -1) -> None:
+        """Block (or wait ``timeout`` seconds: filelock.Timeout) until held; EnvironmentFault if it cannot be made."""
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._lock.acquire(timeout=timeout)
+        except Timeout:
+            raise
+        except OSError as exc:
+            if exc.errno in ENVIRONMENT_ERRNOS:
+                raise refusal(self.path.parent, exc) from None
+            raise
+
+    def release(self) -> None:
+        self._lock.release()
+
+    def __enter__(self) -> "UnitLock":
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.release()
+
+
+def _harmless_loss(exc: OSError) -> bool:
+    """True for the machine refusing a best-effort write (full disk, read-only or unwritable folder)."""
+    return exc.errno in ENVIRONMENT_ERRNOS
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def _json_temp_stale(path: Path, now: float) -> bool:
+    """A ``.<name>.tmp-<pid>-<hex>`` left by a writer that is gone: its pid is not alive, or it is very old."""
+    try:
+        age = now - path.lstat().st_mtime
+    except FileNotFoundError:
+        return False
+    pid_text = path.name.rpartition(".tmp-")[2].partition("-")[0]
+    if pid_text.isdigit() and not _pid_alive(int(pid_text)):
+        return True
+    return age > STALE_JSON_SECONDS
 
 
 class Cache:
@@ -45,25 +130,39 @@ class Cache:
     def unit_record_path(self, dataset: str, stage: str, shape: str | None) -> Path:
         return self.root / "units" / dataset / stage / f"{shape or GLOBAL_SHAPE}.json"
 
-    def lock(self, key: str) -> FileLock:
-        path = self.root / "locks" / f"{key}.lock"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        return FileLock(str(path))
+    @classmethod
+    def of_store(cls, path: Path) -> "Cache | None":
+        """The cache holding the store at ``path`` (``<root>/stores/<stage>/<key>.zarr``); None for one elsewhere."""
+        path = Path(path)
+        if len(path.parents) >= 3 and path.parent.parent.name == "stores":
+            return cls(path.parents[2])
+        return None
+
+    def lock(self, key: str) -> UnitLock:
+        """The lock of unit ``key``: a writer holds it while any temporary of that unit's store exists."""
+        return UnitLock(self.root / "locks" / f"{key}.lock")
 
     def is_complete(self, stage: str, key: str) -> bool:
         return read_record(self.store_path(stage, key), key) is not None
+
+    def is_incomplete(self, stage: str, key: str) -> bool:
+        """True if something is at the store's path without a completion record for ``key`` (a record deleted or
+        damaged by hand); publishing swaps it out."""
+        path = self.store_path(stage, key)
+        return os.path.lexists(path) and read_record(path, key) is None
 
     def has_corrupt(self, stage: str, key: str) -> bool:
         """True if `verify` set a damaged store for this key aside (and nothing has replaced it yet)."""
         folder = self.root / "stores" / stage
         return folder.is_dir() and any(folder.glob(f"{key}.zarr.corrupt-*"))
 
-    def quarantine(self, stage: str, key: str) -> Path:
-        """Move a damaged store aside so that nothing reads it and the next run recomputes it."""
+    def quarantine(self, stage: str, key: str, seal: tuple[dict | None, int] | None = None) -> Path | None:
+        """Move a damaged store aside so that nothing reads it and the next run recomputes it; the caller holds the
+        unit's lock. ``seal`` (from ``store.seal_of`` when it was found damaged) restricts this to that very
+        directory. Returns where it went, or None if the store is gone or has been replaced since."""
         path = self.store_path(stage, key)
-        target = path.with_name(f"{path.name}.corrupt-{uuid.uuid4().hex[:8]}")
-        os.rename(path, target)
-        return target
+        seal = seal if seal is not None else seal_of(path, key)
+        return set_aside(path, key, seal) if seal is not None else None
 
     def read_unit_record(self, dataset: str, stage: str, shape: str | None) -> dict | None:
         try:
@@ -73,9 +172,14 @@ class Cache:
             return None
 
     def write_unit_record(self, dataset: str, stage: str, shape: str | None, record: dict[str, Any]) -> None:
+        """Best effort (see the module docstring): a full disk or read-only cache skips it, leaving no temporary."""
         path = self.unit_record_path(dataset, stage, shape)
         if self.read_unit_record(dataset, stage, shape) != record:
-            write_json_atomic(path, record)
+            try:
+                write_json_atomic(path, record)
+            except OSError as exc:
+                if not _harmless_loss(exc):
+                    raise
 
     def iter_store_dirs(self):
         """(stage, directory) for everything under stores/, complete or not."""
@@ -87,6 +191,45 @@ class Cache:
                 for entry in sorted(stage_dir.iterdir()):
                     yield stage_dir.name, entry
 
+    def clean_stale(self, dry_run: bool = False) -> list[Path]:
+        """Remove the temporaries of writers that are gone and return them: store temporaries (``.tmp-``,
+        ``.old-``) whose unit lock is free (a writer holds it while they exist; the lock is kept while removing, so
+        no writer starts on that unit meanwhile), and JSON temporaries whose pid is not alive. Best effort: what the
+        machine refuses to remove (a read-only cache) stays, and a lock that cannot be taken counts as held."""
+        removed = []
+        for _, path in list(self.iter_store_dirs()):
+            key, _, suffix = path.name.partition(".zarr")
+            if not suffix.startswith((".tmp-", ".old-")):
+                continue
+            lock = self.lock(key)
+            try:
+                lock.acquire(timeout=0)
+            except (Timeout, EnvironmentFault):
+                continue
+            try:
+                if os.path.lexists(path):
+                    removed.append(path)
+                    if not dry_run:
+                        shutil.rmtree(path, ignore_errors=True)
+            finally:
+                lock.release()
+        now = time.time()
+        units = self.root / "units"
+        temps = sorted(units.rglob(".*.json.tmp-*")) if units.is_dir() else []
+        temps += sorted(self.root.glob(".file-digests.json.tmp-*"))
+        for path in temps:
+            if _json_temp_stale(path, now):
+                removed.append(path)
+                if not dry_run:
+                    try:
+                        path.unlink()
+                    except FileNotFoundError:
+                        pass
+                    except OSError as exc:
+                        if not _harmless_loss(exc):
+                            raise
+        return removed
+
 
 class FileDigests:
     """sha256 of input files, remembered by (size, mtime_ns, inode) so an unchanged file is not re-read."""
@@ -97,16 +240,18 @@ class FileDigests:
         self._dirty = False
         try:
             with open(self.path, encoding="utf-8") as fh:
-                self._entries = json.load(fh)
+                loaded = json.load(fh)
         except (OSError, ValueError):
-            self._entries = {}
+            loaded = {}
+        if isinstance(loaded, dict):
+            self._entries = loaded
 
     def digest(self, path: Path) -> str:
         path = Path(path).resolve()
         st = path.stat()
         stamp = [st.st_size, st.st_mtime_ns, st.st_ino]
         entry = self._entries.get(str(path))
-        if entry is not None and entry[:3] == stamp:
+        if isinstance(entry, list) and len(entry) == 4 and entry[:3] == stamp:
             return entry[3]
         h = hashlib.sha256()
         with open(path, "rb") as fh:
@@ -117,15 +262,23 @@ class FileDigests:
         return h.hexdigest()
 
     def save(self) -> None:
+        """Merge this plan's digests into the memo file. Best effort (see the module docstring): on a full disk or
+        a read-only cache the memo stays as it was and the next plan hashes those files again."""
         if not self._dirty:
             return
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        with FileLock(str(self.path) + ".lock"):
-            try:
-                with open(self.path, encoding="utf-8") as fh:
-                    merged = json.load(fh)
-            except (OSError, ValueError):
-                merged = {}
-            merged.update(self._entries)
-            write_json_atomic(self.path, merged)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            with FileLock(str(self.path) + ".lock"):
+                try:
+                    with open(self.path, encoding="utf-8") as fh:
+                        merged = json.load(fh)
+                except (OSError, ValueError):
+                    merged = {}
+                if not isinstance(merged, dict):
+                    merged = {}
+                merged.update(self._entries)
+                write_json_atomic(self.path, merged)
+        except OSError as exc:
+            if not _harmless_loss(exc):
+                raise
         self._dirty = False

@@ -1,24 +1,49 @@
 """The command line: ``plan``, ``run``, ``status``, ``verify``, ``gc``, ``inspect`` (plus a domain's own commands).
 
-``main(argv) -> int``: 0 on success; 1 when a unit failed (the others finished) or a store is corrupt; 2 when the
-command cannot start (bad flag, unknown ``-p`` key, bad manifest, missing dataset). A handled error is one stderr line
-``normals: error: ...``; only unexpected errors print a traceback.
+``main(argv) -> int``. Every failure that reaches the user is one stderr line ``normals: error: PROBLEM`` naming
+the file (and line) or the unit, and a ``run`` prints one line ``failed UNIT: PROBLEM`` per failed unit. Tracebacks
+are for internal errors only: appended to ``<cache>/logs/errors.log`` (where the cache folder exists and is
+writable; the line says where) and printed under ``--debug`` (accepted by every subcommand) or ``NORMALS_DEBUG=1``.
+
+Exit codes, one per failure class of ``pipeline.errors``; a run whose units failed for several reasons exits with
+the most serious (input < environment < internal < interrupted):
+
+| exit | class        | meaning                                                                        |
+|------|--------------|--------------------------------------------------------------------------------|
+| 0    | ok           | everything asked for is complete (also when stdout is a closed pipe)           |
+| 1    | input        | a unit's input is malformed or a store is damaged; the other units finished    |
+| 2    | setup        | the command cannot start: bad flag, manifest, parameter or dataset             |
+| 3    | environment  | the machine refused: disk full, permission denied, read-only, file size limit  |
+| 4    | internal     | a bug of ours: the traceback is in the error log and shown with --debug        |
+| 130  | interrupted  | Ctrl-C or SIGTERM                                                              |
 """
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
+import os
 import sys
+import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 from pipeline.api import Workspace, default_cache_dir
-from pipeline.errors import InputError, SetupError, StoreError
+from pipeline.errors import EXIT_CODES, SetupError, classify, describe, worst
 from pipeline.graph import PlanItem
 from pipeline.stage import Pipeline
 
-EXIT_OK, EXIT_FAILED, EXIT_SETUP = 0, 1, 2
+EXIT_OK, EXIT_FAILED = EXIT_CODES["ok"], EXIT_CODES["input"]
+EXIT_MEANINGS = {
+    "ok": "everything asked for is complete",
+    "input": "a unit's input is malformed or a store is damaged (the other units finished)",
+    "setup": "the command cannot start: bad flag, manifest, parameter or dataset",
+    "environment": "the machine refused: disk full, permission denied, read-only cache, file size limit",
+    "internal": "a bug of ours: traceback in <cache>/logs/errors.log, printed with --debug",
+    "interrupted": "Ctrl-C or SIGTERM",
+}
+ERROR_LOG = Path("logs") / "errors.log"
 Command = tuple[str, str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace, Workspace], int]]
 
 
@@ -50,6 +75,9 @@ def _split(values: Sequence[str] | None) -> list[str]:
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
+    # SUPPRESS: a subcommand without --debug must not reset the top-level parser's value
+    parser.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="print the traceback of internal errors (or set NORMALS_DEBUG=1)")
     parser.add_argument("--cache", type=Path, default=None, help="cache folder (default $NORMALS_CACHE or .normals-cache)")
     parser.add_argument("--manifest", type=Path, action="append", default=[],
                         help="extra manifest merged over the shipped one (repeatable)")
@@ -114,16 +142,18 @@ def cmd_run(args: argparse.Namespace, ws: Workspace) -> int:
     for stage, counts in report.counts_by_stage().items():
         print(f"{stage}: " + ", ".join(f"{counts[s]} {s}" for s in ("computed", "reused", "failed", "skipped",
                                                                          "not run") if counts[s]))
-    problems = [r for r in report.results if r.status not in ("computed", "reused")]
-    if problems:
+    not_run = sum(r.status == "not run" for r in report.results)
+    if not_run:
+        print(f"{not_run} units not run: stopped after the first failure (--keep-going runs every unit that does not "
+              f"need a failed one)")
+    failures = report.failures
+    log = _log_tracebacks(ws.cache.root, [(f"{r.unit} (key {r.key})", r.traceback) for r in failures if r.traceback])
+    for r in failures:
         # plain prints: each failure stays one unwrapped line that a user can grep
-        print(f"{len(report.failures)} failed, {len(problems) - len(report.failures)} not computed:", file=sys.stderr)
-        for r in problems:
-            print(f"  {r.status} {r.unit}: {r.error}", file=sys.stderr)
-            if r.traceback:
-                print(r.traceback, file=sys.stderr)
-        return EXIT_FAILED
-    return EXIT_OK
+        print(f"failed {r.unit}: {r.error}" + (_traceback_note(log) if r.traceback else ""), file=sys.stderr)
+        if r.traceback and _debug(args):
+            print(r.traceback, file=sys.stderr, end="")
+    return EXIT_CODES[worst([r.kind or "internal" for r in failures])]  # a list: worst reads its argument per class
 
 
 def cmd_status(args: argparse.Namespace, ws: Workspace) -> int:
@@ -143,11 +173,16 @@ def cmd_status(args: argparse.Namespace, ws: Workspace) -> int:
 
 
 def cmd_verify(args: argparse.Namespace, ws: Workspace) -> int:
-    checked, corrupt = ws.verify()
-    for c in corrupt:
-        print(f"corrupt {c.stage} store: {c.error} (set aside as {c.path.name}; the next run recomputes it)")
-    print(f"verified {checked} stores: {checked - len(corrupt)} ok, {len(corrupt)} corrupt")
-    return EXIT_FAILED if corrupt else EXIT_OK
+    report = ws.verify()
+    for c in report.corrupt:
+        fate = (f"set aside as {c.path.name}; the next run recomputes it" if c.set_aside
+                else "left in place: the cache cannot be written")
+        print(f"corrupt {c.stage} store: {c.error} ({fate})")
+    for path in report.busy:
+        print(f"busy {path.parent.name} store {path.name}: a writer holds its lock; verify again once it is done")
+    ok = report.checked - len(report.corrupt)
+    print(f"verified {report.checked} stores: {ok} ok, {len(report.corrupt)} corrupt, {len(report.busy)} busy")
+    return EXIT_FAILED if report.corrupt else EXIT_OK
 
 
 def cmd_gc(args: argparse.Namespace, ws: Workspace) -> int:
@@ -183,7 +218,13 @@ def cmd_inspect(args: argparse.Namespace, ws: Workspace) -> int:
 
 
 def build_parser(prog: str, extra: Sequence[Command] = ()) -> argparse.ArgumentParser:
-    parser = _Parser(prog=prog, description="Cached, staged pipeline for point-cloud normal estimation.")
+    epilog = "exit codes:\n" + "".join(f"  {code:<4} {kind:<12} {EXIT_MEANINGS[kind]}\n"
+                                        for kind, code in EXIT_CODES.items())
+    parser = _Parser(prog=prog, description="Cached, staged pipeline for point-cloud normal estimation.",
+                     epilog=epilog + "A run whose units failed for several reasons exits with the most serious.",
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--debug", action="store_true", help="print the traceback of internal errors "
+                        "(or set NORMALS_DEBUG=1); accepted after any subcommand too")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("plan", help="show each unit's action (run/reuse) and why")
@@ -236,22 +277,65 @@ def build_parser(prog: str, extra: Sequence[Command] = ()) -> argparse.ArgumentP
     return parser
 
 
+def _debug(args: argparse.Namespace | None) -> bool:
+    return bool(getattr(args, "debug", False)) or os.environ.get("NORMALS_DEBUG", "") not in ("", "0")
+
+
+def _log_tracebacks(cache_root: Path, entries: list[tuple[str, str]]) -> Path | None:
+    """Append (title, traceback) entries to the cache's error log; its path, or None when there is nothing to log,
+    no cache folder (``estimate`` must not create one) or the folder refuses the write (a full or read-only disk)."""
+    if not entries or not cache_root.is_dir():
+        return None
+    path = cache_root / ERROR_LOG
+    stamp = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "a", encoding="utf-8") as fh:
+            fh.writelines(f"== {stamp} {title}\n{tb}\n" for title, tb in entries)
+    except OSError:
+        return None
+    return path
+
+
+def _traceback_note(log: Path | None) -> str:
+    return f" (traceback in {log}; --debug prints it)" if log is not None else " (--debug prints the traceback)"
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null, so that the interpreter's last flush into a closed pipe cannot fail again."""
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except (OSError, ValueError):  # a stdout without a file descriptor (captured by a test) has nothing to flush
+        pass
+
+
 def main(argv: Sequence[str] | None = None, *, pipeline: Pipeline, shipped_manifest: Path, prog: str = "normals",
          extra: Sequence[Command] = ()) -> int:
+    """The error boundary: whatever a command raises becomes one stderr line and the exit code of its class."""
+    if argv is None:  # started as a command: SIGTERM and a second Ctrl-C end it (in-process callers keep their own)
+        from pipeline.interrupts import install
+
+        install()
     argv = list(sys.argv[1:] if argv is None else argv)
+    args: argparse.Namespace | None = None
     try:
         args = build_parser(prog, extra).parse_args(argv)
         ws = Workspace(pipeline, [shipped_manifest, *args.manifest],
                        args.cache if args.cache is not None else default_cache_dir())
         return args.func(args, ws)
-    except SetupError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return EXIT_SETUP
-    except (StoreError, InputError) as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return EXIT_FAILED
+    except BrokenPipeError:  # output piped into `head` and closed early
+        _quiet_stdout()
+        return EXIT_OK
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:  # output piped into `head` and closed early
-        return EXIT_OK
+        return EXIT_CODES["interrupted"]
+    except Exception as exc:  # the boundary: every other failure, whatever its class, ends as one line
+        kind, line = classify(exc), describe(exc)
+        if kind == "internal":
+            tb = traceback.format_exc()
+            cache = getattr(args, "cache", None) or default_cache_dir()
+            line += _traceback_note(_log_tracebacks(Path(cache), [(f"{prog} {' '.join(argv)}", tb)]))
+        print(f"{prog}: error: {line}", file=sys.stderr)
+        if kind == "internal" and _debug(args):
+            print(tb, file=sys.stderr, end="")
+        return EXIT_CODES[kind]

@@ -61,8 +61,8 @@ def describe(exc: BaseException) -> str:
     text of anything else (an internal error)."""
     kind = classify(exc)
     if isinstance(exc, OSError) and kind == "environment":
-        where = exc.filename if exc.filename is not None else "?"
-        return f"{where}: {exc.strerror or exc}"
+        problem = exc.strerror or str(exc)
+        return f"{exc.filename}: {problem}" if exc.filename is not None else problem
     if isinstance(exc, MemoryError):
         return "out of memory"
     if kind == "internal":
@@ -73,5 +73,6 @@ def describe(exc: BaseException) -> str:
 
 def worst(kinds) -> str:
     """The most serious of failure classes ``kinds`` (``ok`` when there are none)."""
-    ranked = [k for k in SEVERITY if k in set(kinds)]
+    present = set(kinds)
+    ranked = [k for k in SEVERITY if k in present]
     return ranked[-1] if ranked else "ok"

@@ -238,8 +238,10 @@ def build_plan(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache, s
                     action, reasons = "run", [Reason("forced", "--force " + stage.name)]
                 elif cache.is_complete(stage.name, key):
                     action, reasons = "reuse", [Reason("cached", "complete store for this key")]
+                elif cache.is_incomplete(stage.name, key):
+                    action, reasons = "run", [Reason("corrupt", "incomplete store (no completion record)")]
                 elif cache.has_corrupt(stage.name, key):
-                    action, reasons = "run", [Reason("corrupt", "verify found the store damaged")]
+                    action, reasons = "run", [Reason("corrupt", "damaged store set aside (by verify or a reader)")]
                 else:
                     record = cache.read_unit_record(view.name, stage.name, shape)
                     action, reasons = "run", _reasons_for_run(provenance, record, unit, items, deps)

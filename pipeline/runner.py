@@ -3,10 +3,19 @@
 Each unit that must run is one task. A task takes the unit's lock, reuses a store another run completed meanwhile,
 or computes, publishes atomically and records the unit's provenance. Without ``keep_going`` the first failure stops
 the run; with it, a failure only skips the units downstream of it.
+
+Ctrl-C or SIGTERM (``pipeline.interrupts``) stops a run: no new unit starts, the threads scheduler's units stop at
+their next ``check_interrupted`` (the runner waits up to ``STOP_WAIT_S`` for them), the processes scheduler's
+workers are killed (and die by themselves if this process is killed), and KeyboardInterrupt reaches the caller.
+An interrupted unit publishes nothing: its store's temporary sibling is removed (or, after a kill, left under a
+name that never reads as complete). Local workers get max(1, cores // workers) torch intra-op threads unless the
+user set OMP_NUM_THREADS / MKL_NUM_THREADS.
 """
 from __future__ import annotations
 
+import os
 import shutil
+import threading
 import time
 import traceback
 from collections import Counter
@@ -19,8 +28,38 @@ from pipeline.context import Context
 from pipeline.datasets import DatasetView
 from pipeline.errors import SetupError, classify, describe
 from pipeline.graph import PlanItem
+from pipeline.interrupts import cancel, cores, handling_signals, init_worker_process, use_threads, worker_threads
 from pipeline.stage import Pipeline
 from pipeline.store import publish
+
+# after an interrupt, how long the threads scheduler waits for its running units to reach a check
+STOP_WAIT_S = 1.0
+
+
+class _Running:
+    """How many units this process is executing, so an interrupted run can wait for them to stop."""
+
+    def __init__(self) -> None:
+        self._count = 0
+        self._changed = threading.Condition()
+
+    def __enter__(self) -> None:
+        with self._changed:
+            self._count += 1
+
+    def __exit__(self, *exc) -> None:
+        with self._changed:
+            self._count -= 1
+            self._changed.notify_all()
+
+    def wait_idle(self, timeout: float) -> bool:
+        """True once no unit runs; False if some still do after ``timeout`` seconds."""
+        with self._changed:
+            return self._changed.wait_for(lambda: self._count == 0, timeout)
+
+
+RUNNING = _Running()
+
 
 @dataclass
 class UnitResult:
@@ -87,7 +126,7 @@ def execute_unit(task: UnitTask, dep_results: list[UnitResult]) -> UnitResult:
     error = tb = kind = None
     status = "failed"
     try:
-        with cache.lock(item.key):
+        with RUNNING, cache.lock(item.key):
             if not item.forced and cache.is_complete(stage.name, item.key):
                 status = "reused"
             else:
@@ -147,10 +186,15 @@ def run_plan(plan: list[PlanItem], views: dict[str, DatasetView], pipeline: Pipe
 
     if names:
         try:
-            if scheduler in ("sync", "threads", "processes"):
-                _run_local(graph, names, scheduler, workers, finished)
-            else:
-                _run_distributed(graph, names, scheduler, finished)
+            with handling_signals():
+                try:
+                    if scheduler in ("sync", "threads", "processes"):
+                        _run_local(graph, names, scheduler, workers, finished, cache)
+                    else:
+                        _run_distributed(graph, names, scheduler, finished)
+                except KeyboardInterrupt:
+                    cancel()  # whichever way it came (signal, a worker's check, the caller), every unit stops
+                    raise
         except UnitFailed as exc:
             finished(f"unit-{exc.result.key}-{exc.result.unit}", exc.result)
     by_name = {_task_name(item): item for item in plan if item.action == "run"}
@@ -160,20 +204,85 @@ def run_plan(plan: list[PlanItem], views: dict[str, DatasetView], pipeline: Pipe
     return report
 
 
-def _run_local(graph: dict, names: list[str], scheduler: str, workers: int | None, finished) -> None:
+def _run_local(graph: dict, names: list[str], scheduler: str, workers: int | None, finished, cache: Cache) -> None:
     import dask
-    import dask.multiprocessing
-    import dask.threaded
     from dask.callbacks import Callback
 
     def posttask(key, result, dsk, state, worker_id):
         if key in graph:
             finished(key, result)
 
-    get = {"sync": dask.get, "threads": dask.threaded.get, "processes": dask.multiprocessing.get}[scheduler]
-    kwargs = {} if scheduler == "sync" else {"num_workers": workers}
     with Callback(posttask=posttask):
-        get(graph, names, **kwargs)
+        if scheduler == "sync":
+            dask.get(graph, names)
+        elif scheduler == "threads":
+            _run_threads(graph, names, workers or cores())
+        else:
+            _run_processes(graph, names, workers or cores(), cache)
+
+
+def _run_threads(graph: dict, names: list[str], workers: int) -> None:
+    """dask's threaded scheduler on a pool of this run's own, so an interrupt can drop its queued units."""
+    import dask.threaded
+
+    threads = worker_threads(workers)
+    previous = use_threads(threads) if threads is not None else None
+    pool = dask.threaded.ContextAwareThreadPoolExecutor(workers)
+    try:
+        dask.threaded.get(graph, names, pool=pool)
+    except KeyboardInterrupt:
+        pool.shutdown(wait=False, cancel_futures=True)
+        # running units stop at their next check_interrupted; one that never checks is left behind
+        RUNNING.wait_idle(STOP_WAIT_S)
+        raise
+    except BaseException:
+        pool.shutdown(wait=True, cancel_futures=True)  # a failure: finish the running units, start no more
+        raise
+    else:
+        pool.shutdown(wait=True)
+    finally:
+        if previous is not None:
+            use_threads(previous)
+
+
+def _run_processes(graph: dict, names: list[str], workers: int, cache: Cache) -> None:
+    """dask's multiprocessing scheduler on a pool of this run's own: its workers die with this process, and an
+    interrupt kills them instead of waiting for their units."""
+    from concurrent.futures import ProcessPoolExecutor
+    from functools import partial
+
+    import dask.multiprocessing
+
+    # dask sets this itself for the pools it creates: task names must hash the same in every worker
+    if os.environ.get("PYTHONHASHSEED") in (None, "0"):
+        os.environ["PYTHONHASHSEED"] = "6640"
+    initializer = partial(dask.multiprocessing.initialize_worker_process,
+                          user_initializer=partial(init_worker_process, os.getpid(), worker_threads(workers)))
+    pool = ProcessPoolExecutor(workers, mp_context=dask.multiprocessing.get_context(), initializer=initializer)
+    try:
+        dask.multiprocessing.get(graph, names, pool=pool)
+    except KeyboardInterrupt:
+        _kill_workers(pool, cache)
+        raise
+    except BaseException:
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    else:
+        pool.shutdown(wait=True)
+
+
+def _kill_workers(pool, cache: Cache) -> None:
+    """SIGKILL a process pool's workers, drop its queue and remove the temporary stores the workers left."""
+    # ProcessPoolExecutor has no public way to stop running work; its worker table is the only handle on them
+    processes = list(pool._processes.values())
+    for process in processes:
+        process.kill()
+    for process in processes:
+        process.join(STOP_WAIT_S)
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        for tmp in (cache.root / "stores").glob(f"*/*.zarr.tmp-{process.pid}-*"):
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _run_distributed(graph: dict, names: list[str], address: str, finished) -> None:
@@ -189,6 +298,6 @@ def _run_distributed(graph: dict, names: list[str], address: str, finished) -> N
         try:
             for future in as_completed(futures):
                 finished(name_of[future.key], future.result())
-        except UnitFailed:
+        except (UnitFailed, KeyboardInterrupt):
             client.cancel(futures)
             raise

@@ -4,12 +4,21 @@ Layout of a complete store ``<key>.zarr/``: a zarr v3 group whose arrays are the
 ``_complete.json`` = {key, stage, arrays: {name: {sha256, dtype, shape}}, attrs}. The completion record is written
 last inside the temporary directory and the directory is then renamed, so a crash at any moment leaves either no
 ``<key>.zarr`` or a whole one. Readers open only a directory whose record names the key they ask for.
+
+A ``<key>.zarr`` without a valid record (its record deleted or damaged by hand) is incomplete: publish swaps it out
+like a forced replace. Replacing swaps the directories with one ``renameat2(RENAME_EXCHANGE)`` on Linux, so
+``<key>.zarr`` is never absent and a kill leaves at most a ``.tmp-`` sibling holding the old store; elsewhere it
+falls back to two renames through an ``.old-`` sibling. Every write of a store happens under its unit's lock, which
+is how cleanup tells a live writer's temporaries from a killed one's.
 """
 from __future__ import annotations
 
+import ctypes
+import errno
 import json
 import os
 import shutil
+import sys
 import uuid
 from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
@@ -17,8 +26,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from filelock import Timeout
 
-from pipeline.errors import StoreError
+from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault, StoreError
 from pipeline.keys import array_digest, canonical_json
 from pipeline.stage import Output
 
@@ -30,14 +40,24 @@ COMPRESSOR = {"cname": "lz4", "clevel": 5, "shuffle": "shuffle"}
 
 
 def write_json_atomic(path: Path, value: Any) -> None:
-    """Write JSON to ``path`` through a temporary sibling and a rename, so readers see old or new, never half."""
+    """Write JSON to ``path`` through a temporary sibling and a rename, so readers see old or new, never half.
+
+    The temporary's name carries the writer's pid (``.<name>.tmp-<pid>-<hex>``) so that cleanup can tell a killed
+    writer's leftover from a live one's; a failed write (a full disk) removes its temporary instead of leaving it."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex}")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(value, fh, sort_keys=True, indent=1, allow_nan=False)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex}")
+    try:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            json.dump(value, fh, sort_keys=True, indent=1, allow_nan=False)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
 
 
 def check_arrays(outputs: tuple[Output, ...], arrays: Mapping[str, np.ndarray], stage: str) -> None:
@@ -94,38 +114,95 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+_AT_FDCWD = -100
+_RENAME_EXCHANGE = 2
+
+
+def _load_renameat2():
+    """libc's ``renameat2`` where the platform has it (Linux, glibc 2.28+), else None."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+_renameat2 = _load_renameat2()
+
+
+def exchange(a: Path, b: Path) -> bool:
+    """Swap two existing paths in one atomic step; False where the kernel, libc or filesystem cannot."""
+    if _renameat2 is None:
+        return False
+    if _renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def _store_refused(final: Path, exc: OSError) -> EnvironmentFault:
+    what = ("disk full" if exc.errno in (errno.ENOSPC, errno.EDQUOT)
+            else "read-only cache" if exc.errno in (errno.EROFS, errno.EACCES, errno.EPERM) else "cannot write")
+    return EnvironmentFault(f"{final.parent}: {what} ({exc.strerror or exc}) while writing store {final.name}")
+
+
 def publish(final: Path, key: str, stage: str, outputs: tuple[Output, ...], arrays: Mapping[str, np.ndarray],
             attrs: Mapping[str, Any], replace: bool = False) -> bool:
-    """Write a complete store at ``final`` (``<key>.zarr``) atomically.
+    """Write a complete store at ``final`` (``<key>.zarr``) atomically; the caller holds the unit's lock.
 
     Returns True if this call published, False if a complete store for ``key`` was already there (a concurrent
-    writer won; its bytes are the same by construction). With ``replace`` an existing store is swapped out.
+    writer won; its bytes are the same by construction). With ``replace`` a complete store is swapped out; an
+    incomplete one (no valid completion record) always is. The machine refusing a write (disk full, read-only
+    folder) raises EnvironmentFault naming the folder, and nothing of the attempt is left behind.
     """
     check_arrays(outputs, arrays, stage)
     attrs_json = json.loads(canonical_json(dict(attrs)))
-    final.parent.mkdir(parents=True, exist_ok=True)
     tmp = final.with_name(f"{final.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:12]}")
     try:
+        final.parent.mkdir(parents=True, exist_ok=True)
         digests = _write_verified(tmp, outputs, arrays, attrs_json)
         record = {"key": key, "stage": stage, "attrs": attrs_json,
                   "arrays": {name: {"sha256": digests[name], "dtype": np.dtype(arrays[name].dtype).str,
                                     "shape": list(arrays[name].shape)} for name in sorted(arrays)}}
         write_json_atomic(tmp / RECORD, record)
-        if replace and final.exists():
-            trash = final.with_name(f"{final.name}.old-{uuid.uuid4().hex[:12]}")
-            os.rename(final, trash)
-            shutil.rmtree(trash, ignore_errors=True)
-        try:
-            os.rename(tmp, final)
-        except OSError:
-            if read_record(final, key) is not None:
-                return False
-            raise
+        if not _move_into_place(tmp, final, key, replace):
+            return False
         _fsync_dir(final.parent)
         return True
+    except OSError as exc:
+        if exc.errno in ENVIRONMENT_ERRNOS:
+            raise _store_refused(final, exc) from exc
+        raise
     finally:
-        if tmp.exists():
+        if os.path.lexists(tmp):
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _move_into_place(tmp: Path, final: Path, key: str, replace: bool) -> bool:
+    """Rename the sealed ``tmp`` to ``final``; if something is there, keep it (complete, no ``replace``: return
+    False) or swap it out and remove it."""
+    try:
+        os.rename(tmp, final)
+        return True
+    except OSError as exc:
+        if exc.errno not in (errno.ENOTEMPTY, errno.EEXIST, errno.ENOTDIR, errno.EISDIR):
+            raise
+    if not replace and read_record(final, key) is not None:
+        return False
+    if exchange(tmp, final):
+        # tmp now holds the old store; the caller's cleanup removes it (or, after a kill, the next run's)
+        return True
+    trash = final.with_name(f"{final.name}.old-{os.getpid()}-{uuid.uuid4().hex[:12]}")
+    os.rename(final, trash)
+    os.rename(tmp, final)
+    shutil.rmtree(trash, ignore_errors=True)
+    return True
 
 
 def _write_verified(tmp: Path, outputs: tuple[Output, ...], arrays: Mapping[str, np.ndarray],
@@ -161,7 +238,42 @@ def read_record(path: Path, key: str) -> dict | None:
             record = json.load(fh)
     except (OSError, ValueError):
         return None
-    return record if record.get("key") == key else None
+    return record if isinstance(record, dict) and record.get("key") == key else None
+
+
+def seal_of(path: Path, key: str) -> tuple[dict | None, int] | None:
+    """(the completion record naming ``key``, or None if there is none; the directory's inode) of the directory at
+    ``path``, or None if there is no directory. Both come through one directory handle, so they describe the same
+    directory even while a writer swaps another one into ``path``."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    try:
+        ino = os.fstat(fd).st_ino
+        try:
+            with open(RECORD, encoding="utf-8", opener=lambda name, flags: os.open(name, flags, dir_fd=fd)) as fh:
+                record = json.load(fh)
+        except (OSError, ValueError):
+            record = None
+        return (record if isinstance(record, dict) and record.get("key") == key else None), ino
+    finally:
+        os.close(fd)
+
+
+def set_aside(path: Path, key: str, seal: tuple[dict | None, int]) -> Path | None:
+    """Rename the damaged store at ``path`` to a ``.corrupt-`` sibling so nothing reads it and the next run
+    recomputes it, but only if it is still the directory ``seal`` describes (same inode and record): a store swapped
+    in since it was found damaged is another store. Returns the new path, or None if it is gone or another store.
+    The caller holds the unit's lock, so no writer swaps it between this check and the rename."""
+    if seal_of(path, key) != seal:
+        return None
+    target = path.with_name(f"{path.name}.corrupt-{uuid.uuid4().hex[:8]}")
+    try:
+        os.rename(path, target)
+    except FileNotFoundError:
+        return None
+    return target
 
 
 def _same_bytes(a: np.ndarray, b: np.ndarray) -> bool:
@@ -182,7 +294,8 @@ def _check_read_back(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
             raise StoreError(f"{path}: array {name!r} reads back different from what was written")
 
 
-def _verify_arrays(path: Path, record: dict) -> None:
+def verify_arrays(path: Path, record: dict) -> None:
+    """Re-read every array ``record`` names against its dtype, shape and checksum; StoreError if any differs."""
     import zarr
 
     try:
@@ -206,20 +319,22 @@ def verify_store(path: Path, key: str) -> None:
     record = read_record(path, key)
     if record is None:
         raise StoreError(f"{path}: no completion record for key {key[:12]}")
-    _verify_arrays(path, record)
+    verify_arrays(path, record)
 
 
 class StoreReader:
     """Read-only view of one complete store. ``reader[name]`` loads an array whole and checks its checksum, so a
-    damaged store is never silently used."""
+    damaged store is never silently used: a store of a cache found damaged is set aside as ``verify`` would, and
+    the StoreError says the next run recomputes it."""
 
     def __init__(self, path: Path, key: str):
-        record = read_record(path, key)
-        if record is None:
+        seal = seal_of(path, key)
+        if seal is None or seal[0] is None:
             raise StoreError(f"{path}: not a complete store for key {key[:12]}")
         self.path = path
         self.key = key
-        self.record = record
+        self.record = seal[0]
+        self._seal = seal
         self._cache: dict[str, np.ndarray] = {}
 
     @property
@@ -236,19 +351,60 @@ class StoreReader:
 
     def __getitem__(self, name: str) -> np.ndarray:
         if name not in self._cache:
-            import zarr
-
             if name not in self.record["arrays"]:
                 raise KeyError(f"store {self.path.name} has no array {name!r}; it has {sorted(self.record['arrays'])}")
-            try:
-                data = zarr.open_group(store=str(self.path), mode="r")[name][...]
-            except Exception as exc:
-                raise StoreError(f"{self.path}: array {name!r} unreadable ({type(exc).__name__}: {exc})") from exc
-            if array_digest(data) != self.record["arrays"][name]["sha256"]:
-                raise StoreError(f"{self.path}: array {name!r} does not match its recorded checksum")
-            data.setflags(write=False)
-            self._cache[name] = data
+            problem = self._load(name)
+            if problem is not None:
+                now = seal_of(self.path, self.key)
+                if now is not None and now[0] is not None and now != self._seal:
+                    # a forced rewrite swapped another complete store in while this one was read: read that one
+                    self.record, self._seal = now[0], now
+                    self._cache.clear()
+                    problem = self._load(name)
+                if problem is not None:
+                    raise self._damaged(problem)
         return self._cache[name]
+
+    def _load(self, name: str) -> str | None:
+        """Read ``name`` into the reader's cache; the problem in one line if it is unreadable or mismatched."""
+        import zarr
+
+        try:
+            data = zarr.open_group(store=str(self.path), mode="r")[name][...]
+        except Exception as exc:  # any decode failure of a damaged chunk or metadata file means damaged
+            return f"{self.path}: array {name!r} unreadable ({type(exc).__name__}: {exc})"
+        if array_digest(data) != self.record["arrays"][name]["sha256"]:
+            return f"{self.path}: array {name!r} does not match its recorded checksum"
+        data.setflags(write=False)
+        self._cache[name] = data
+        return None
+
+    def _damaged(self, problem: str) -> StoreError:
+        """Set this store aside (under its unit's lock, only if it is still the store that was read) and say so."""
+        from pipeline.cache import Cache  # imported here: the cache module builds on this one
+
+        cache = Cache.of_store(self.path)
+        if cache is None:
+            return StoreError(problem)
+        lock = cache.lock(self.key)
+        try:
+            lock.acquire(timeout=0)
+        except Timeout:
+            return StoreError(f"{problem}; another run is rewriting it: run again once that run has finished")
+        except EnvironmentFault:
+            return StoreError(f"{problem}; not set aside (the cache is not writable): `normals verify` on a "
+                              f"writable cache sets it aside")
+        try:
+            target = cache.quarantine(self.path.parent.name, self.key, self._seal)
+        except OSError as exc:
+            return StoreError(f"{problem}; not set aside ({exc.strerror or exc}): `normals verify` on a writable "
+                              f"cache does")
+        finally:
+            lock.release()
+        if target is None:
+            return StoreError(f"{problem}; it has been replaced since: run again")
+        return StoreError(f"{problem}; set aside as {target.name}, the next run recomputes it "
+                          f"(`normals verify` checks the other stores)")
 
     def zarr_array(self, name: str):
         """The zarr array itself, read-only, for row-block reads of data that outgrows memory (not checksummed)."""

@@ -106,7 +106,7 @@ def resolve_pcpnet_dir(entry: ManifestEntry) -> DatasetView:
     groups: dict[str, list[str]] = {"train": []}
     listed: dict[str, tuple[str, int]] = {}
     lists = [("train", name) for name in model.train] + [(f"test/{col}", name) for col, name in model.test.items()]
-    missing = [name for _, name in lists if not (root / name).is_file()]
+    missing = [name for _, name in lists if not (root / name).exists()]  # a folder: read_list_file says so
     if missing:
         raise SetupError(f"{entry.where}: dataset {entry.name!r} is incomplete: {root} has no "
                          f"{', '.join(missing)}" + (f"; {model.hint}" if model.hint else ""))

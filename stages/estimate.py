@@ -18,12 +18,13 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import InputError, SetupError
-from stages.cloud_io import read_cloud, write_normals
+from stages.cloud_io import OUTPUT_SUFFIXES, read_cloud, write_normals
 from stages.model_file import cloud_normals, load_model_file
 from stages.ops.baselines import jet_coefficient_count, jet_normals, pca_normals
 from stages.ops.knn import KnnIndex
 from stages.ops.neural_gf import NeuralGFConfig, orient_neural_gf
 from stages.ops.orient_mst import orient_mst
+from stages.ops.pca import cloud_degeneracy
 
 # Rows per block: measured 2000 / 5000 / 10000 on a 100k cloud at k = 112; small blocks keep the gathered
 # neighbourhoods in cache and let the threads' kNN and numpy phases overlap.
@@ -76,9 +77,21 @@ def cmd_estimate(args: argparse.Namespace, ws: Any) -> int:
 
     if (args.method == "model") != (args.checkpoint is not None):
         raise SetupError("--checkpoint FILE goes with --method model, and --method model needs it")
+    out = args.out or args.cloud.with_name(args.cloud.stem + ".normals.ply")
+    # checked before the work, so a bad --out does not cost the whole estimate
+    if out.is_dir():
+        raise SetupError(f"--out {out}: is a directory (expected a file name)")
+    if not out.parent.is_dir():
+        raise SetupError(f"--out {out}: folder {out.parent} does not exist")
+    if out.suffix.lower() not in OUTPUT_SUFFIXES:
+        raise SetupError(f"--out {out}: unknown output format {out.suffix!r} (use {', '.join(OUTPUT_SUFFIXES)})")
     model = load_model_file(args.checkpoint) if args.checkpoint else None
     points = read_cloud(args.cloud)
-    out = args.out or args.cloud.with_name(args.cloud.stem + ".normals.ply")
+    # Refused, not warned about: every normal of such a cloud would be arbitrary, and a written file of them reads
+    # as valid to whatever consumes it next.
+    degenerate = cloud_degeneracy(points)
+    if degenerate is not None:
+        raise InputError(f"{args.cloud}: {degenerate}: no plane fits it, so normals are undefined")
     err = Console(stderr=True)
     with Progress(console=err, disable=not err.is_terminal or len(points) <= BLOCK) as progress:
         task = progress.add_task(model.label if model else f"{args.method} k={args.k}", total=len(points))

@@ -7,20 +7,25 @@ points between the evaluation points carrying PCA normals (``mst_bridge_k``) so 
 cloud's spacing; ``evaluation`` uses the evaluation points alone, which a 5000-of-100k subset leaves too sparse. ``neural_gf``: a neural gradient field
 fitted to the whole cloud without GT normals; only the sign is taken from it, n = sign(n_field . n) n. Which
 unoriented rows get oriented: ``sources`` names rows of the baseline and predict stages by their labels' prefixes.
+The field is fitted on one torch thread for either profile (the fit's bits depend on the count), and with
+``neural_gf`` the torch build and device enter the key.
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Literal
 
 import numpy as np
 from pydantic import Field
 
 from pipeline.context import Context
+from pipeline.datasets import DatasetView
 from pipeline.stage import Dep, Output, Params, Result, Stage
 from stages.baseline import is_test_shape
 from stages.ops.neural_gf import NeuralGFConfig, fit_neural_gf, outward_normals
 from stages.estimate import estimate_normals
 from stages.ops.orient_mst import graph_neighbours, orient_mst, orient_through_cloud, sign_correct
+from stages.training.threads import torch_build
 
 NAME = "orient"
 VERSION = 1
@@ -53,6 +58,7 @@ def compute(ctx: Context, params: OrientParams) -> Result:
     field = None
     if "neural_gf" in params.methods:
         config = NeuralGFConfig.cpu() if params.neural_gf_profile == "cpu" else NeuralGFConfig.paper()
+        config = dataclasses.replace(config, threads=1)
         model = fit_neural_gf(source["points"], config, seed=params.seed)
         field = outward_normals(model, points)
     mst = _mst_orienter(source["points"], source["pidx"], params) if "mst" in params.methods else None
@@ -77,6 +83,11 @@ def _mst_orienter(cloud: np.ndarray, pidx: np.ndarray, params: OrientParams):
     return lambda normals: orient_through_cloud(cloud, pidx, normals, bridge, params.mst_k, neighbours=neighbours)
 
 
-STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=OrientParams,
+def key_extra(view: DatasetView, shape: str | None, params: OrientParams) -> dict | None:
+    """With ``neural_gf``: the torch build and device the field is fitted with (MST alone uses no torch)."""
+    return torch_build(uses_cuda=True) if "neural_gf" in params.methods else None
+
+
+STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=OrientParams, key_extra=key_extra,
               deps=(Dep("source"), Dep("baseline"), Dep("predict")), applies=is_test_shape,
               description="MST or neural-gradient-field orientation of unoriented rows")

@@ -13,7 +13,7 @@ from pydantic import Field
 from pipeline.context import Context
 from pipeline.errors import InputError
 from pipeline.stage import Dep, Output, Params, Result, Stage
-from stages.ops.pca import pca_frames
+from stages.ops.pca import cloud_degeneracy, pca_frames
 
 NAME = "pca_frames"
 VERSION = 2
@@ -33,9 +33,16 @@ def compute(ctx: Context, params: PcaFramesParams) -> Result:
     k = params.k or cached
     if k > cached:
         raise InputError(f"{ctx.shape}: pca_frames.k = {k} exceeds the cached knn.k = {cached}")
+    degenerate = cloud_degeneracy(points)
+    if degenerate is not None:
+        raise InputError(f"{ctx.shape}: {degenerate}: no patch has a plane, so no frame is defined")
     idx = knn["idx"][:, :k]
     radius = knn["kth"] if k == cached else np.linalg.norm(points[idx[:, -1]] - points[idx[:, 0]], axis=1)
     radius = radius.astype(np.float32)
+    flat = np.flatnonzero(~(radius > 0))
+    if flat.size:
+        raise InputError(f"{ctx.shape}: the {k} nearest neighbours of point {idx[flat[0], 0]} all sit at its position "
+                         f"(duplicate points; {flat.size} such queries): its patch has no radius")
     return Result({"frames": pca_frames(points, idx, radius), "radius": radius}, {"k": k})
 
 

@@ -18,6 +18,7 @@ from pipeline.context import Context
 from pipeline.datasets import DatasetView
 from pipeline.errors import InputError
 from pipeline.stage import Output, Params, Result, Stage
+from stages.cloud_io import check_declared_counts
 from stages.naming import parse_shape_name
 from stages.pcpnet_io import check_unit_normals, parse_float_table, parse_pidx
 
@@ -53,18 +54,21 @@ def _files(view: DatasetView, shape: str | None, params: SourceParams) -> list[P
 
 
 def _generator_settings(view: DatasetView, shape: str | None, params: SourceParams) -> dict | None:
-    """What decides a generated cloud besides its name: origin, N, P, seed and the generator's code version."""
-    from stages.synth import GENERATOR_VERSION
+    """What decides a generated cloud besides its name: origin, N, P, seed, the generator's code version and the
+    versions of the libraries that shape its geometry."""
+    from stages.synth import generator_identity
 
     meta = view.meta[shape]
     if meta["kind"] == "pcpnet_dir":
         return None
     origin, _ = _origin(meta)
     return {"origin": origin if origin == "file" else meta["source"], "points": meta["points"], "pidx": meta["pidx"],
-            "seed": meta["seed"], "generator": GENERATOR_VERSION}
+            "seed": meta["seed"], "generator": generator_identity()}
 
 
 def _read(path: Path, meta: dict) -> bytes:
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory (expected a file)")
     if not path.is_file():
         list_name, line = meta["listed_in"]
         raise InputError(f"{list_name}:{line}: names shape {path.stem!r} but {path} is missing")
@@ -91,6 +95,7 @@ def _generate(shape: str, meta: dict) -> tuple[np.ndarray, np.ndarray, np.ndarra
 
     origin, where = _origin(meta)
     if origin == "file":
+        check_declared_counts(Path(where))
         try:
             source = load_mesh(where)
         except ValueError as exc:

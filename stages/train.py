@@ -8,6 +8,10 @@ The profile picks the setting: ``paper`` (700 / 1200 points, batch 145, 800 epoc
 about an hour on 2 cores) or ``quick`` (minutes). The patches use the first K cached neighbours and the frames of
 ``pca_frames`` at that K, the global samples the first R of the cached eq. 1 draws (the draw order is sequential, so a
 prefix is itself a weighted draw without replacement). Checkpoints live in the unit's workdir, so a killed run resumes.
+
+The bytes depend on torch's intra-op thread count, so the stage fixes it (``threads``, default 1: one thread per
+training degrades gracefully on a shared machine, reports/benchmarks/threads.md) instead of taking the
+environment's; what cannot be fixed (torch version, device, CPU kernels) is part of the key (``key_extra``).
 """
 from __future__ import annotations
 
@@ -23,11 +27,13 @@ from pipeline.errors import InputError
 from pipeline.stage import Dep, Output, Params, Result, Stage
 from stages.ops.patches import ShapeArrays
 from stages.training.stream import TrainingShape
+from stages.training.threads import torch_build
 from stages.train_report import inspect_training
 from stages.training.trainer import PROFILES, REPRODUCIBLE_COLUMNS, TrainConfig, config_json, flatten_state, train
 
 NAME = "train"
-VERSION = 1
+# 2: weights no longer depend on the environment's thread count (fixed ``threads``), torch build in the key
+VERSION = 2
 
 
 class TrainParams(Params):
@@ -37,6 +43,7 @@ class TrainParams(Params):
     epochs: int | None = Field(None, ge=1, description="override the profile's epochs")
     seed: int = Field(2022, ge=0)
     workers: int = Field(0, ge=0, description="DataLoader workers (batches are the same for any count)")
+    threads: int = Field(1, ge=1, description="torch intra-op threads; the weights depend on it, so it is fixed")
     global_branch: bool = True
     qstn: bool = True
     lambda_z: float | None = Field(None, ge=0, description="override the z-loss weight (0: Table 4 without z-loss)")
@@ -69,7 +76,7 @@ def train_config(params: TrainParams) -> TrainConfig:
     loss = dataclasses.replace(base.loss, consistency=params.consistency,
                                **({} if params.lambda_z is None else {"lambda_z": params.lambda_z}))
     return dataclasses.replace(base, network=network, loss=loss, epochs=params.epochs or base.epochs,
-                               seed=params.seed, workers=params.workers)
+                               seed=params.seed, workers=params.workers, threads=params.threads)
 
 
 def load_training_shape(ctx: Context, shape: str, config: TrainConfig, params: TrainParams) -> TrainingShape:
@@ -110,5 +117,11 @@ def compute(ctx: Context, params: TrainParams) -> Result:
 
 _DEPS = tuple(Dep(name, shapes=training_shapes)
               for name in ("source", "queries", "knn", "global_sampling", "pca_frames", "twin_match", "confidence"))
+def key_extra(view: DatasetView, shape: str | None, params: TrainParams) -> dict:
+    """The torch build and device the weights come from (the trainer uses CUDA when torch sees a device)."""
+    return torch_build(uses_cuda=True)
+
+
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=TrainParams, deps=_DEPS, scope="global",
-              inspector=inspect_training, description="the two-branch network trained with confidence weights")
+              key_extra=key_extra, inspector=inspect_training,
+              description="the two-branch network trained with confidence weights")

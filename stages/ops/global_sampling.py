@@ -29,6 +29,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from pipeline.interrupts import check_interrupted
 from stages.ops._checks import check_points
 
 # Queries per vectorised block of distances and weights: two (block, N) float64 arrays, 13 MB each at block = 16
@@ -97,6 +98,7 @@ def global_sample(
     coords = np.asarray(points, dtype=np.float64).T.copy()
 
     def fill_block(start: int) -> None:
+        check_interrupted()  # an interrupted run stops within one block instead of finishing the cloud
         rows = slice(start, start + block)
         ids = queries[rows]
         dist = _distances(coords, coords[:, ids])

@@ -23,6 +23,7 @@ half cosine to 0 at ``iterations``.
 
 Randomness (initialisation, query noise, batch sampling) comes only from ``seed``: on CPU a fit is reproducible
 bit for bit in one environment (same torch build and thread count). On CUDA kernels may not be deterministic.
+Fitting and evaluation check ``pipeline.interrupts.check_interrupted`` every iteration and block.
 """
 from __future__ import annotations
 
@@ -36,6 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pipeline.interrupts import check_interrupted
 from stages.ops._checks import check_float_rows, check_points
 from stages.ops.knn import KnnIndex
 from stages.ops.orient_mst import sign_correct
@@ -86,7 +88,8 @@ class NeuralGFConfig:
     inference_block: points per forward pass when evaluating normals, int >= 1, default 200000.
     device: "auto" (CUDA when available, else CPU), "cpu" or "cuda"; default "auto".
     threads: torch's CPU intra-op threads while fitting and evaluating, int >= 1, or None (default) to keep torch's
-        setting. It is set for the call and restored after (process-wide, so not for concurrent fits in threads).
+        setting. It is set for the call and restored after, for the calling thread (torch's OpenMP backend keeps
+        the count per thread once that thread has run torch code, so concurrent fits in threads keep theirs).
     """
 
     hidden_layers: int = field(default=8, metadata=_int_in(2))
@@ -204,6 +207,7 @@ def gradient_normals(model: NeuralGFModel, points: np.ndarray) -> np.ndarray:
     # ones.
     with _torch_threads(model.config.threads), torch.enable_grad():
         for start in range(0, cloud.shape[0], block):
+            check_interrupted()
             x = torch.from_numpy(cloud[start:start + block]).to(model.device).requires_grad_(True)
             f0, g0 = _value_and_direction(model.network, x, create_graph=False)
             x1 = (x - f0 * g0).detach().requires_grad_(True)
@@ -337,6 +341,7 @@ def _train(
     optimiser = torch.optim.Adam(network.parameters(), lr=config.lr)
     losses = torch.empty(config.iterations, device=device)
     for step in range(1, config.iterations + 1):
+        check_interrupted()
         for group in optimiser.param_groups:
             group["lr"] = _learning_rate(step, config)
         pick_q = torch.from_numpy(rng.choice(queries.shape[0], n_queries, replace=False)).to(device)

@@ -22,8 +22,26 @@ from __future__ import annotations
 
 import numpy as np
 
+from stages.ops._checks import check_points
+
 # Patches per block: the float64 gather of a block is block * k * 24 bytes, 34 MB at k = 700.
 DEFAULT_BLOCK = 2048
+# A cloud whose second principal spread (standard deviation) is below this fraction of its first lies on one line to
+# float32 precision: a unit line written with 6 decimals strays about 3e-7 from it. No plane fits it anywhere.
+LINE_SPREAD = 1e-5
+
+
+def cloud_degeneracy(points: np.ndarray) -> str | None:
+    """Why no normal is defined anywhere on points (N, 3) float: ``all N points are identical`` or ``all N points
+    lie on one line``; None when the cloud spans a plane or more. Cheap: one 3x3 covariance."""
+    points = check_points(points)
+    if np.ptp(points, axis=0).max() == 0:
+        return f"all {len(points)} points are identical"
+    centred = points.astype(np.float64) - points.mean(axis=0)
+    spread = np.sqrt(np.clip(np.linalg.eigvalsh(centred.T @ centred), 0, None))  # ascending
+    if spread[1] <= LINE_SPREAD * spread[2]:
+        return f"all {len(points)} points lie on one line"
+    return None
 
 
 def pca_frames(points: np.ndarray, idx: np.ndarray, radius: np.ndarray, *, block: int = DEFAULT_BLOCK) -> np.ndarray:

@@ -4,7 +4,10 @@
 ``stages.training.stream`` and returns (model, log). Everything random is seeded: the epoch plans by the sampler,
 torch's initialisation by ``config.seed``. The checkpoint (``workdir/checkpoint.pt``, replaced atomically at the end
 of each epoch) holds the model, optimiser, schedule and sampler states and the log so far, so a run killed at any
-point resumes from its last finished epoch and, on CPU, continues bit-identically.
+point resumes from its last finished epoch and, on CPU, continues bit-identically. The run uses
+``config.threads`` torch intra-op threads whatever the environment says, because the count changes the bytes.
+Each step first checks ``pipeline.interrupts.check_interrupted``, so an interrupted run stops within one step (the
+checkpoint of the last finished epoch stays).
 
 Log rows (``LOG_COLUMNS``): epoch, step, lr, loss, the five loss terms, patches_per_s, data_wait_s, step_s, where
 data_wait_s is the time the step waited for its batch.
@@ -20,9 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.interrupts import check_interrupted
 from stages.model.losses import TERMS, LossConfig
 from stages.model.network import NetworkConfig
 from stages.training.stream import EpochSampler, PlannedBatches, TrainingShape
+from stages.training.threads import fixed_threads
 
 LOG_COLUMNS = ("epoch", "step", "lr", "loss", *TERMS, "patches_per_s", "data_wait_s", "step_s")
 # the columns a rerun reproduces exactly; the timings are not
@@ -33,7 +38,8 @@ REPRODUCIBLE_COLUMNS = LOG_COLUMNS[:4 + len(TERMS)]
 class TrainConfig:
     """Everything that decides a trained model (method.md §4). milestones: epochs after which the LR is multiplied
     by ``gamma`` (not below ``lr_floor``); samples_per_shape: patches per shape per epoch (the epoch draws
-    samples_per_shape x shapes samples uniformly without replacement from all shapes' queries, §2.2)."""
+    samples_per_shape x shapes samples uniformly without replacement from all shapes' queries, §2.2); threads:
+    torch intra-op threads on CPU (the reductions of a step split by it, so it decides the bits)."""
 
     network: NetworkConfig = field(default_factory=NetworkConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -46,6 +52,7 @@ class TrainConfig:
     lr_floor: float = 1e-6
     seed: int = 2022
     workers: int = 0
+    threads: int = 1
 
 
 # Measured here (2 CPU cores): the cpu network takes 0.50 s per batch of 64 (127 patches/s), so 50 epochs of
@@ -98,6 +105,11 @@ def _append_csv(path: Path, rows: list[list[float]]) -> None:
 def train(shapes: Sequence[TrainingShape], config: TrainConfig, workdir: Path, log_csv: Path | None = None):
     """Train on ``shapes``; returns (model in eval mode on the CPU, log (S, len(LOG_COLUMNS)) float64). Each
     finished epoch's rows are appended to ``log_csv`` (with header), so a long run can be watched."""
+    with fixed_threads(config.threads):
+        return _train(shapes, config, workdir, log_csv)
+
+
+def _train(shapes: Sequence[TrainingShape], config: TrainConfig, workdir: Path, log_csv: Path | None):
     import torch
 
     from stages.model.losses import LossTargets, total_loss
@@ -130,6 +142,7 @@ def train(shapes: Sequence[TrainingShape], config: TrainConfig, workdir: Path, l
                                              num_workers=config.workers, persistent_workers=False)
         waited = time.perf_counter()
         for step, batch in enumerate(loader):
+            check_interrupted()
             began = time.perf_counter()
             batch = {k: v.to(device) for k, v in batch.items()}
             outputs = model(batch["patch"], batch["global_sample"] if config.network.global_branch else None)

@@ -53,7 +53,7 @@ def test_sigkill_during_a_store_write_leaves_no_complete_store(tmp_path, point):
     ws = toy_workspace(tmp_path, shapes={"a": 40})
     params = {"gen": {"rows": 8}}
     assert complete_store_dirs(ws.cache.root, "gen") == []
-    assert store_dirs(ws.cache.root, "gen"), "the killed writer left its temporary folder (gc removes it)"
+    assert store_dirs(ws.cache.root, "gen"), "the killed writer left its temporary folder (the next run removes it)"
     gen_item = next(i for i in ws.plan(params=params) if i.unit.stage == "gen")
     assert gen_item.action == "run"
     assert ws.run(scheduler="sync", params=params).ok
@@ -63,9 +63,8 @@ def test_sigkill_during_a_store_write_leaves_no_complete_store(tmp_path, point):
         ours = {p.name: file_bytes(p) for p in complete_store_dirs(ws.cache.root, stage)}
         theirs = {p.name: file_bytes(p) for p in complete_store_dirs(ref.cache.root, stage)}
         assert ours == theirs and len(ours) == 1
-    removed = ws.gc(params=params)
-    assert removed and all(".tmp-" in p.name for p in removed)
-    assert all(p.name.endswith(".zarr") for p in store_dirs(ws.cache.root, "gen"))
+    assert [p.name for p in store_dirs(ws.cache.root, "gen")] == [gen_item.key + ".zarr"]  # the run's cleanup
+    assert ws.gc(params=params) == []
 
 
 def test_two_runs_started_together_both_succeed_and_compute_each_unit_once(tmp_path):
@@ -93,14 +92,16 @@ def test_byte_flipped_chunk_is_reported_by_verify_and_recomputed(tmp_path):
     data[len(data) // 2] ^= 0xFF
     chunk.write_bytes(bytes(data))
     expected = {p.name: file_bytes(p) for p in complete_store_dirs(toy_workspace(tmp_path / "ref").cache.root, "gen")}
-    checked, corrupt = ws.verify()
+    report = ws.verify()
+    checked, corrupt = report.checked, report.corrupt
     assert checked == 7 and len(corrupt) == 1 and corrupt[0].stage == "gen"
     assert store.name[:-5] in corrupt[0].path.name
     plan = {str(i.unit): i for i in ws.plan()}
     flipped = [u for u, i in plan.items() if i.action == "run"]
     assert len(flipped) == 1 and plan[flipped[0]].reasons[0].kind == "corrupt"
     assert ws.run(scheduler="sync").ok
-    assert ws.verify() == (7, [])
+    after = ws.verify()
+    assert (after.checked, after.corrupt) == (7, [])
     toy_workspace(tmp_path / "ref").run(scheduler="sync")
     ref = {p.name: file_bytes(p) for p in complete_store_dirs((tmp_path / "ref" / "cache"), "gen")}
     assert {p.name: file_bytes(p) for p in complete_store_dirs(ws.cache.root, "gen")} == ref

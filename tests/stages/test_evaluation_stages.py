@@ -180,7 +180,8 @@ def test_pcd_ascii_and_binary_are_read(tmp_path):
     (tmp_path / "b.pcd").write_bytes((head + "DATA binary\n").encode() + records.tobytes())
     assert np.array_equal(read_cloud(tmp_path / "b.pcd"), points)
     (tmp_path / "c.pcd").write_bytes((head + "DATA binary\n").encode() + records.tobytes()[:20])
-    with pytest.raises(Exception, match="fewer than the 4 points"):
+    with pytest.raises(Exception, match=r"c\.pcd: PCD header announces 4 points, the binary data holds 1 and 4 bytes "
+                                        r"more \(16 bytes each\)$"):
         read_cloud(tmp_path / "c.pcd")
 
 
@@ -189,9 +190,10 @@ def test_estimate_errors_are_one_line(tmp_path, capsys):
     assert main(["estimate", str(tmp_path / "junk.ply")]) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith("normals: error: ") and "junk.ply" in err and "\n" not in err
-    write_normals(tmp_path / "few.xyz", np.zeros((2, 3)), np.zeros((2, 3)))
+    write_normals(tmp_path / "few.xyz", np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0]]),
+                  np.zeros((5, 3)))
     assert main(["estimate", str(tmp_path / "few.xyz"), "--k", "10"]) == 1
-    assert "k must be in [3, N=2] for pca; got 10" in capsys.readouterr().err
+    assert "k must be in [3, N=5] for pca; got 10" in capsys.readouterr().err
 
 
 def test_inspect_train_summarises_the_log_and_draws_the_curve(tiny, capsys):

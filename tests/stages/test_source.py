@@ -122,7 +122,7 @@ def test_bad_input_corpus_gives_precise_errors_and_commits_nothing(tmp_path, cap
                  "--only", "source"])
     out, err = capsys.readouterr()
     assert code == 1
-    lines = {line.split(": ", 1)[0].split("/")[-1]: line for line in err.splitlines() if line.startswith("  failed ")}
+    lines = {line.split(": ", 1)[0].split("/")[-1]: line for line in err.splitlines() if line.startswith("failed ")}
     expected = {name: regex for name, (_, _, regex) in CORPUS.items()}
     expected["missing100k"] = r"train\.txt:\d+: names shape 'missing100k' but .*missing100k\.xyz is missing"
     expected["checksum100k"] = r"checksum100k\.xyz: checksum mismatch \(manifest 000000000000…, file [0-9a-f]{12}…\)"

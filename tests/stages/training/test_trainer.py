@@ -76,3 +76,18 @@ def test_state_flattens_and_loads_back_exactly():
     load_state(other, weights, layout)
     for a, b in zip(model.state_dict().values(), other.state_dict().values()):
         assert torch.equal(a, b)
+
+
+def test_an_interrupted_run_stops_before_its_next_step_and_keeps_the_last_checkpoint(tmp_path):
+    from pipeline import interrupts
+
+    shapes = [_training_shape(300, 64, 64, q=24)]
+    train(shapes, _quick(1), tmp_path)
+    checkpoint = (tmp_path / "checkpoint.pt").read_bytes()
+    interrupts.CANCELLED.set()
+    try:
+        with pytest.raises(interrupts.Interrupted):
+            train(shapes, _quick(3), tmp_path)
+    finally:
+        interrupts.CANCELLED.clear()
+    assert (tmp_path / "checkpoint.pt").read_bytes() == checkpoint
