@@ -37,27 +37,12 @@ def _worker(threads: int, workdir: str) -> None:
     """Train STEPS steps with ``threads`` intra-op threads; print {"s_per_step": ...} as JSON."""
     import numpy as np
 
-    from stages.ops.patches import ShapeArrays
-    from stages.ops.pca import pca_frames
     from stages.training.stream import TrainingShape
     from stages.training.trainer import LOG_COLUMNS, PROFILES, train
+    from tests.tiny import noisy_sphere_training_shape
 
-    def sphere(seed: int, n: int = 2000, q: int = 200, k: int = 64, r: int = 64) -> TrainingShape:
-        rng = np.random.default_rng(seed)
-        points = rng.normal(size=(n, 3))
-        points /= np.linalg.norm(points, axis=1, keepdims=True)
-        normals = points.astype(np.float32)
-        points = (points + rng.normal(scale=0.01, size=points.shape)).astype(np.float32)
-        ids = rng.choice(n, q, replace=False).astype(np.int32)
-        dist = np.linalg.norm(points[ids][:, None] - points[None], axis=2)
-        knn = np.argsort(dist, axis=1)[:, :k].astype(np.int32)
-        radius = np.take_along_axis(dist, knn[:, -1:], axis=1)[:, 0].astype(np.float32)
-        draws = np.stack([rng.choice(n, r, replace=False) for _ in range(q)])[None].astype(np.int32)
-        arrays = ShapeArrays(points, normals, ids, knn, radius, pca_frames(points, knn, radius), draws,
-                             dist.max(axis=1).astype(np.float32))
-        return TrainingShape(arrays, np.ones(q, np.float32))
-
-    shapes = [sphere(s) for s in range(4)]
+    shapes = [TrainingShape(shape.arrays, np.ones(200, np.float32))
+              for shape in (noisy_sphere_training_shape(2000, 64, 64, q=200, seed=s) for s in range(4))]
     base = PROFILES["quick"]
     config = dataclasses.replace(base, epochs=1, samples_per_shape=STEPS * base.batch_size // len(shapes),
                                  threads=threads)

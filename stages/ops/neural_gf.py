@@ -28,8 +28,6 @@ Fitting and evaluation check ``pipeline.interrupts.check_interrupted`` every ite
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -41,6 +39,7 @@ from pipeline.interrupts import check_interrupted
 from stages.ops._checks import check_float_rows, check_points
 from stages.ops.knn import KnnIndex
 from stages.ops.orient_mst import sign_correct
+from stages.training.threads import fixed_threads
 
 __all__ = ["PAPER_SEED", "NeuralGFConfig", "NeuralGFModel", "fit_neural_gf", "gradient_normals", "outward_normals",
            "orient_neural_gf"]
@@ -181,7 +180,7 @@ def fit_neural_gf(points: np.ndarray, config: NeuralGFConfig, seed: int = PAPER_
         raise ValueError("points must span a non-zero extent; every point is the same")
     device = _device(config.device)
     cloud = ((points - centre) / scale).astype(np.float32)
-    with _torch_threads(config.threads):
+    with fixed_threads(config.threads):
         network, losses = _train(cloud, config, int(seed), device)
     return NeuralGFModel(network, centre, scale, losses, config)
 
@@ -205,7 +204,7 @@ def gradient_normals(model: NeuralGFModel, points: np.ndarray) -> np.ndarray:
     block = model.config.inference_block
     # Each point's normal depends on that point alone, so fixed blocks give the same result as NeuralGF's shuffled
     # ones.
-    with _torch_threads(model.config.threads), torch.enable_grad():
+    with fixed_threads(model.config.threads), torch.enable_grad():
         for start in range(0, cloud.shape[0], block):
             check_interrupted()
             x = torch.from_numpy(cloud[start:start + block]).to(model.device).requires_grad_(True)
@@ -353,20 +352,6 @@ def _train(
         # Kept on the device: a .item() per step would synchronise a GPU every iteration.
         losses[step - 1] = loss.detach()
     return network.eval(), losses.cpu().numpy().astype(np.float32)
-
-
-@contextmanager
-def _torch_threads(threads: int | None) -> Iterator[None]:
-    """Run the block with torch.set_num_threads(threads), restoring the previous count; None changes nothing."""
-    if threads is None:
-        yield
-        return
-    previous = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
 
 
 def _make_queries(

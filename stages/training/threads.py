@@ -11,12 +11,16 @@ from contextlib import contextmanager
 
 
 @contextmanager
-def fixed_threads(threads: int) -> Iterator[None]:
-    """Run the block with ``threads`` torch intra-op threads in the calling thread, then restore the count.
+def fixed_threads(threads: int | None) -> Iterator[None]:
+    """Run the block with ``threads`` torch intra-op threads in the calling thread, then restore the count; None
+    leaves the count as it is.
 
     With torch's OpenMP backend the count is per calling thread once that thread has run its lazy initialisation
     (which ``get_num_threads`` triggers), so a unit in one dask worker thread does not change another's.
     """
+    if threads is None:
+        yield
+        return
     import torch
 
     previous = torch.get_num_threads()

@@ -5,27 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from stages.ops.patches import ShapeArrays
-from stages.ops.pca import pca_frames
-from stages.training.stream import TrainingShape
 from stages.training.trainer import LOG_COLUMNS, PROFILES, build_model, flatten_state, load_state, train
-
-
-def _training_shape(n, k, r, q=8, seed=0):
-    """A noisy sphere's arrays: q queries, their k nearest neighbours, one global draw of r points."""
-    rng = np.random.default_rng(seed)
-    points = rng.normal(size=(n, 3))
-    points /= np.linalg.norm(points, axis=1, keepdims=True)
-    normals = points.astype(np.float32)
-    points = (points + rng.normal(scale=0.01, size=points.shape)).astype(np.float32)
-    ids = rng.choice(n, q, replace=False).astype(np.int32)
-    dist = np.linalg.norm(points[ids][:, None] - points[None], axis=2)
-    knn = np.argsort(dist, axis=1)[:, :k].astype(np.int32)
-    radius = np.take_along_axis(dist, knn[:, -1:], axis=1)[:, 0].astype(np.float32)
-    draws = np.stack([rng.choice(n, r, replace=False) for _ in range(q)])[None].astype(np.int32)
-    arrays = ShapeArrays(points, normals, ids, knn, radius, pca_frames(points, knn, radius), draws,
-                         dist.max(axis=1).astype(np.float32))
-    return TrainingShape(arrays, rng.random(q).astype(np.float32))
+from tests.tiny import noisy_sphere_training_shape as _training_shape
 
 
 def test_one_paper_profile_step_on_cpu(tmp_path):
