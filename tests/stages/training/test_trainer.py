@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from stages.training.stream import TrainingShape
 from stages.training.trainer import LOG_COLUMNS, PROFILES, build_model, flatten_state, load_state, train
 from tests.tiny import noisy_sphere_training_shape as _training_shape
 
