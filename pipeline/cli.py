@@ -153,7 +153,7 @@ def cmd_run(args: argparse.Namespace, ws: Workspace) -> int:
         print(f"failed {r.unit}: {r.error}" + (_traceback_note(log) if r.traceback else ""), file=sys.stderr)
         if r.traceback and _debug(args):
             print(r.traceback, file=sys.stderr, end="")
-    return EXIT_CODES[worst([r.kind or "internal" for r in failures])]  # a list: worst reads its argument per class
+    return EXIT_CODES[worst(r.kind or "internal" for r in failures)]
 
 
 def cmd_status(args: argparse.Namespace, ws: Workspace) -> int:

@@ -18,7 +18,7 @@ from pipeline.context import Context
 from pipeline.datasets import DatasetView
 from pipeline.errors import InputError
 from pipeline.stage import Output, Params, Result, Stage
-from stages.cloud_io import check_declared_counts
+from stages.cloud_formats import check_declared_counts
 from stages.naming import parse_shape_name
 from stages.pcpnet_io import check_unit_normals, parse_float_table, parse_pidx
 
