@@ -65,7 +65,7 @@ class Runner:
         self.work = work
         self.code = code
         self.env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(code)}
-        self.base = [sys.executable, "-m", "stages.app"]
+        self.base = [sys.executable, "-m", "stages.command"]
 
     def run_args(self, cache: Path, force: str | None = None) -> list[str]:
         cmd = [*self.base, "run", "--cache", str(cache), "--dataset", self.args.dataset, "--no-progress"]

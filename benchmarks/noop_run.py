@@ -63,7 +63,7 @@ def main_bench() -> None:
         noop = min(timed_run(common) for _ in range(3))
         # the same no-op as a user types it: a fresh interpreter, imports included
         start = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "stages.app", *common], cwd=REPO, check=True, capture_output=True)
+        subprocess.run([sys.executable, "-m", "stages.command", *common], cwd=REPO, check=True, capture_output=True)
         noop_cli = time.perf_counter() - start
     result = {"command": "python benchmarks/noop_run.py " + " ".join(sys.argv[1:]), "shapes": args.shapes,
               "points_per_shape": args.points, "first_run_s": round(first, 3), "noop_run_s": round(noop, 3),

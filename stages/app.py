@@ -32,8 +32,3 @@ def main(argv: list[str] | None = None) -> int:
                        extra=(*export.COMMANDS, *report.COMMANDS, *experiments.COMMANDS, *estimate.COMMANDS,
                               *model_file.COMMANDS, *poisson.COMMANDS))
 
-
-if __name__ == "__main__":
-    import sys
-
-    sys.exit(main())

@@ -1,0 +1,23 @@
+"""The ``normals`` command's entry point: it takes over Ctrl-C and SIGTERM before the application's imports (numpy,
+torch, zarr, dask: about 2.7 s on 2 cores), so a signal at any moment ends the command with exit 130 and one line
+instead of an import traceback."""
+from __future__ import annotations
+
+import sys
+
+
+def main() -> int:
+    from pipeline.interrupts import EXIT_CODE, install
+
+    install()
+    try:
+        from stages.app import main as app_main
+
+        return app_main()
+    except KeyboardInterrupt:  # a signal during the imports, before the CLI's own error boundary exists
+        print("normals: interrupted", file=sys.stderr)
+        return EXIT_CODE
+
+
+if __name__ == "__main__":
+    sys.exit(main())
