@@ -3,6 +3,7 @@ torch, zarr, dask: about 2.7 s on 2 cores), so a signal at any moment ends the c
 instead of an import traceback."""
 from __future__ import annotations
 
+import os
 import sys
 
 
@@ -16,7 +17,11 @@ def main() -> int:
         return app_main()
     except KeyboardInterrupt:  # a signal during the imports, before the CLI's own error boundary exists
         print("normals: interrupted", file=sys.stderr)
-        return EXIT_CODE
+        sys.stderr.flush()
+        # Returning is not enough: after a KeyboardInterrupt inside these imports CPython sometimes exits by
+        # re-raising SIGINT (status -2 in 3 of 8 runs of tests/stages/test_command.py although 130 was returned).
+        # Nothing has been written yet, so nothing is lost by skipping the interpreter's shutdown.
+        os._exit(EXIT_CODE)
 
 
 if __name__ == "__main__":
