@@ -7,7 +7,7 @@ A rounded box is the Minkowski sum of the axis box [-L/2, L/2] (L = full side le
 flat faces (the box faces pushed out by r), twelve quarter-cylinders of radius r along the box edges and eight sphere
 octants at the corners. At every point the outward normal is exactly (p - clip(p, -L/2, L/2)) / r.
 
-Construction, as in ``sample_analytic.m`` (PROTOCOL_NOTES.md names it ``roundedcube``): one uniform draw per point
+Construction, as in ``sample_analytic.m`` (``roundedcube``, docs/protocol.md §2): one uniform draw per point
 picks a piece with probability proportional to its area (corner sphere 4 pi r^2 in all; cylinders around axis a,
 2 pi r L_a each group; face pairs 2 L_a L_b each); a corner point is r v + sign(v) L/2 for v uniform on the unit
 sphere; an edge point has its axial coordinate uniform in [-L_a/2, L_a/2] and an angle t uniform in [0, 2 pi); a face

@@ -5,7 +5,7 @@
 
 face_ids[i] = f means point i lies on triangle faces[f] and normals[i] is that triangle's unit normal.
 
-The protocol (PROTOCOL_NOTES.md, ``sample_mesh.m``): a face is drawn with probability proportional to its area times
+The protocol (docs/protocol.md §1, ``sample_mesh.m``): a face is drawn with probability proportional to its area times
 its density weight; the point is placed with uniform barycentric coordinates by the square-root trick,
 p = (1 - sqrt(u)) a + sqrt(u)(1 - v) b + sqrt(u) v c for u, v uniform in [0, 1); the ground-truth normal is the
 normalised face normal cross(b - a, c - a), constant over the triangle (not interpolated), so it is outward exactly

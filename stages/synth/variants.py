@@ -5,7 +5,7 @@
     striped_face_weights(face_centroids (F,3), bbmin (3,), bbmax (3,))  -> (F,) f64   (_ddist_minmax_layers)
     pidx(n_points, count=5000, *, rng)                             -> (count,) i64
 
-The laws are those of PROTOCOL_NOTES.md, i.e. of ``sample_mesh.m`` and of the released files:
+The laws are those of docs/protocol.md §3, i.e. of ``sample_mesh.m`` and of the released files:
 
 * Noise: every coordinate gets an independent offset (u - 1/2) * s * Lmax, u uniform in [0, 1), where Lmax is the
   longest side of the clean cloud's bounding box. The generator's active branch draws Gaussian noise instead, but the
