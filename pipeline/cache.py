@@ -23,7 +23,6 @@ run with nothing to compute still work.
 """
 from __future__ import annotations
 
-import errno
 import hashlib
 import json
 import os
@@ -34,7 +33,7 @@ from typing import Any
 
 from filelock import FileLock, Timeout
 
-from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault
+from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault, refused_because
 from pipeline.store import read_record, seal_of, set_aside, write_json_atomic
 
 GLOBAL_SHAPE = "_global"
@@ -45,14 +44,8 @@ STALE_JSON_SECONDS = 3600.0
 
 def refusal(folder: Path, exc: OSError) -> EnvironmentFault:
     """The one line for the machine refusing a write under ``folder``."""
-    if exc.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
-        what = "read-only cache"
-    elif exc.errno in (errno.ENOSPC, errno.EDQUOT):
-        what = "disk full"
-    else:
-        what = "cannot write"
-    return EnvironmentFault(f"{folder}: {what} ({exc.strerror or exc}); computing needs a writable cache with free "
-                            f"space (--cache DIR), while plan, status and inspect only read")
+    return EnvironmentFault(f"{folder}: {refused_because(exc)} ({exc.strerror or exc}); computing needs a writable "
+                            f"cache with free space (--cache DIR), while plan, status and inspect only read")
 
 
 class UnitLock:

@@ -5,17 +5,9 @@ the file (and line) or the unit, and a ``run`` prints one line ``failed UNIT: PR
 are for internal errors only: appended to ``<cache>/logs/errors.log`` (where the cache folder exists and is
 writable; the line says where) and printed under ``--debug`` (accepted by every subcommand) or ``NORMALS_DEBUG=1``.
 
-Exit codes, one per failure class of ``pipeline.errors``; a run whose units failed for several reasons exits with
-the most serious (input < environment < internal < interrupted):
-
-| exit | class        | meaning                                                                        |
-|------|--------------|--------------------------------------------------------------------------------|
-| 0    | ok           | everything asked for is complete (also when stdout is a closed pipe)           |
-| 1    | input        | a unit's input is malformed or a store is damaged; the other units finished    |
-| 2    | setup        | the command cannot start: bad flag, manifest, parameter or dataset             |
-| 3    | environment  | the machine refused: disk full, permission denied, read-only, file size limit  |
-| 4    | internal     | a bug of ours: the traceback is in the error log and shown with --debug        |
-| 130  | interrupted  | Ctrl-C or SIGTERM                                                              |
+Exit codes: one per failure class of ``pipeline.errors`` (``EXIT_CODES``, ``EXIT_MEANINGS``; the ``--help`` epilog
+lists them). A run whose units failed for several reasons exits with the most serious (input < environment <
+internal < interrupted); a closed stdout pipe still exits 0.
 """
 from __future__ import annotations
 
@@ -30,19 +22,11 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.api import Workspace, default_cache_dir
-from pipeline.errors import EXIT_CODES, SetupError, classify, describe, worst
+from pipeline.errors import EXIT_CODES, EXIT_MEANINGS, SetupError, classify, describe, worst
 from pipeline.graph import PlanItem
 from pipeline.stage import Pipeline
 
 EXIT_OK, EXIT_FAILED = EXIT_CODES["ok"], EXIT_CODES["input"]
-EXIT_MEANINGS = {
-    "ok": "everything asked for is complete",
-    "input": "a unit's input is malformed or a store is damaged (the other units finished)",
-    "setup": "the command cannot start: bad flag, manifest, parameter or dataset",
-    "environment": "the machine refused: disk full, permission denied, read-only cache, file size limit",
-    "internal": "a bug of ours: traceback in <cache>/logs/errors.log, printed with --debug",
-    "interrupted": "Ctrl-C or SIGTERM",
-}
 ERROR_LOG = Path("logs") / "errors.log"
 Command = tuple[str, str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace, Workspace], int]]
 

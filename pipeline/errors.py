@@ -1,19 +1,21 @@
 """Error families and the exit code of each, shared by the runner and the CLI.
 
-| class         | exit | what it means                                                                        |
-|---------------|------|--------------------------------------------------------------------------------------|
-| ok            | 0    | everything asked for is complete                                                     |
-| input         | 1    | a unit's input is malformed or a store is damaged; the other units finished          |
-| setup         | 2    | the command cannot start: a bad flag, manifest, parameter or dataset                 |
-| environment   | 3    | the machine refused: disk full, permission denied, read-only cache, file size limit  |
-| internal      | 4    | a bug of ours: the one-line message says so, the traceback is behind ``--debug``     |
-| interrupted   | 130  | Ctrl-C or SIGTERM: nothing half-written is left that reads as complete               |
+``EXIT_CODES`` gives each class its exit code and ``EXIT_MEANINGS`` its one-line meaning (``normals --help``
+prints them as a table).
 """
 from __future__ import annotations
 
 import errno
 
 EXIT_CODES = {"ok": 0, "input": 1, "setup": 2, "environment": 3, "internal": 4, "interrupted": 130}
+EXIT_MEANINGS = {
+    "ok": "everything asked for is complete",
+    "input": "a unit's input is malformed or a store is damaged (the other units finished)",
+    "setup": "the command cannot start: bad flag, manifest, parameter or dataset",
+    "environment": "the machine refused: disk full, permission denied, read-only cache, file size limit",
+    "internal": "a bug of ours: traceback in <cache>/logs/errors.log, printed with --debug",
+    "interrupted": "Ctrl-C or SIGTERM; nothing half-written is left that reads as complete",
+}
 # when units fail for several reasons, the run exits with the most serious class
 SEVERITY = ("input", "environment", "internal", "interrupted")
 
@@ -37,6 +39,15 @@ class EnvironmentFault(Exception):
 
 ENVIRONMENT_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG,
                                 errno.EMFILE, errno.ENFILE, errno.ENOMEM})
+
+
+def refused_because(exc: OSError) -> str:
+    """What the machine's refusal ``exc`` means for a cache: ``read-only cache``, ``disk full`` or ``cannot write``."""
+    if exc.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+        return "read-only cache"
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return "disk full"
+    return "cannot write"
 
 
 def classify(exc: BaseException) -> str:

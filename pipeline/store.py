@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from filelock import Timeout
 
-from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault, StoreError
+from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault, StoreError, refused_because
 from pipeline.keys import array_digest, canonical_json
 from pipeline.stage import Output
 
@@ -147,9 +147,8 @@ def exchange(a: Path, b: Path) -> bool:
 
 
 def _store_refused(final: Path, exc: OSError) -> EnvironmentFault:
-    what = ("disk full" if exc.errno in (errno.ENOSPC, errno.EDQUOT)
-            else "read-only cache" if exc.errno in (errno.EROFS, errno.EACCES, errno.EPERM) else "cannot write")
-    return EnvironmentFault(f"{final.parent}: {what} ({exc.strerror or exc}) while writing store {final.name}")
+    return EnvironmentFault(f"{final.parent}: {refused_because(exc)} ({exc.strerror or exc}) while writing store "
+                            f"{final.name}")
 
 
 def publish(final: Path, key: str, stage: str, outputs: tuple[Output, ...], arrays: Mapping[str, np.ndarray],
