@@ -1,4 +1,4 @@
-"""Benchmark: ``normals estimate --method pca --k 112`` (``stages.estimate.estimate_normals``) on a 100k cloud
+"""Benchmark: ``normals estimate --method pca --k 112`` (``stages.commands.estimate.estimate_normals``) on a 100k cloud
 against Open3D's ``estimate_normals(KDTreeSearchParamKNN(112))`` on the same points, in one process: time ratio
 and agreement in degrees (unoriented). Also timed: the bare scipy cKDTree kNN of every point (build and query,
 ``workers=-1``) that ours is built on, a floor for any estimator over that kNN. Without Open3D, the reference is
@@ -24,7 +24,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from benchmarks._report import write_result  # noqa: E402
-from stages.estimate import estimate_normals  # noqa: E402
+from stages.ops.estimate import estimate_normals  # noqa: E402
 
 SHARED = REPO.parent / "shared" / "data" / "pcpnet" / "armadillo100k.xyz"
 K = 112
@@ -32,7 +32,7 @@ K = 112
 
 def load_points() -> tuple[str, np.ndarray]:
     if SHARED.is_file():
-        from stages.cloud_io import read_cloud
+        from stages.formats.cloud_io import read_cloud
 
         return SHARED.name, read_cloud(SHARED)
     from stages.synth.generate import generate_cloud

@@ -1,6 +1,6 @@
 """Benchmark: .xyz ingest throughput of our reader vs numpy.loadtxt and pandas.read_csv on the same file.
 
-Our reader is ``stages.pcpnet_io.parse_float_table`` (pandas' C parser plus strict checks). The file is the real
+Our reader is ``stages.formats.pcpnet_io.parse_float_table`` (pandas' C parser plus strict checks). The file is the real
 ../shared/data/pcpnet/armadillo100k.xyz when present, else a generated 100k-point file. Best of 5 for each, one
 process. Writes reports/benchmarks/ingest.json.
 
@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from benchmarks._report import write_result  # noqa: E402
-from stages.pcpnet_io import parse_float_table  # noqa: E402
+from stages.formats.pcpnet_io import parse_float_table  # noqa: E402
 
 SHARED = REPO.parent / "shared" / "data" / "pcpnet" / "armadillo100k.xyz"
 

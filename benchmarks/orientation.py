@@ -9,7 +9,7 @@ normals at k = 112 are computed first (not timed). Then, timed in this process:
     rows on which both agree;
   - ``NeuralGFConfig.cpu()``: fit and evaluation once each, then sign correction of the PCA normals.
 Accuracy is the fraction of points whose oriented normal agrees with the GT normal (angle < 90 degrees) after the
-SHS global flip, with the oriented RMSE (method.md §1.2) over all N points. Writes
+SHS global flip, with the oriented RMSE (docs/method.md §1.2) over all N points. Writes
 reports/benchmarks/orientation.json. The machine's cores are shared, so the load average is recorded with each run.
 """
 from __future__ import annotations
@@ -27,7 +27,7 @@ from benchmarks._report import write_result
 from stages.ops.baselines import pca_normals
 from stages.ops.knn import KnnIndex
 from stages.ops.metrics import oriented_angles, rmse
-from stages.ops.neural_gf import NeuralGFConfig, fit_neural_gf, outward_normals
+from stages.training.neural_field import NeuralGFConfig, fit_neural_gf, outward_normals
 from stages.ops.orient_mst import orient_mst, sign_correct
 from stages.synth.generate import generate_cloud
 from tests.stages.ops.test_orient_mst import _hoppe_loop
@@ -96,7 +96,7 @@ def main() -> None:
         "command": "python -m benchmarks.orientation",
         "clouds": f"generate_cloud(shape, shape + '100k', n={N}, seed=0); GT = the generator's clean normals",
         "input_normals": f"pca_normals at k = {PCA_K} (untimed), unoriented",
-        "accuracy": "fraction of the N points with oriented angle < 90 deg after the SHS global flip (method.md §1.2)",
+        "accuracy": "fraction of the N points with oriented angle < 90 deg after the SHS global flip (docs/method.md §1.2)",
         "neural_gf_config": {f: getattr(config, f) for f in config.__dataclass_fields__},
         "rows": rows,
         "machine": {

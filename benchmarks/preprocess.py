@@ -34,7 +34,7 @@ sys.path.insert(0, str(REPO))
 
 from benchmarks._report import write_result  # noqa: E402
 from stages.app import PIPELINE, workspace  # noqa: E402
-from stages.export import write_pcpnet_files  # noqa: E402
+from stages.commands.export import write_pcpnet_files  # noqa: E402
 from stages.synth.generate import generate_cloud  # noqa: E402
 
 TEST, TRAIN = "torus100k", "torus100k_noise_white_5.00e-02"
@@ -50,7 +50,7 @@ base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 report = ws.run(plan=plan, scheduler="sync")
 assert report.ok, [r.error for r in report.results]
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-print(json.dumps({"units": {r.unit.shape: r.seconds for r in report.results if r.status == "computed"},
+print(json.dumps({"units": {r.unit.member: r.seconds for r in report.results if r.status == "computed"},
                   "peak_rss_mb": (peak - base) / 1024}))
 """
 
@@ -74,7 +74,7 @@ def stored_mb(cache: Path, stage: str) -> float:
 
 def knn_plan(ws, shape: str) -> list:
     """The plan of the knn unit of one bench shape alone (its upstream units are complete)."""
-    return [i for i in ws.plan(["bench"], only=["knn"]) if i.unit.stage == "knn" and i.unit.shape == shape]
+    return [i for i in ws.plan(["bench"], only=["knn"]) if i.unit.stage == "knn" and i.unit.member == shape]
 
 
 def knn_ratio(cache: Path, manifest: Path) -> dict:

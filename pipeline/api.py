@@ -117,17 +117,17 @@ class Workspace:
         view = self.view(self.dataset_names([dataset] if dataset else None)[0])
         return [Unit(stage, view.name, s) for s in stage_units(self.pipeline.stage(stage), view)]
 
-    def open(self, stage: str, dataset: str | None = None, shape: str | None = None,
+    def open(self, stage: str, dataset: str | None = None, member: str | None = None,
              params: Mapping[str, Mapping[str, Any]] | None = None) -> StoreReader:
         """The complete store of a unit for the current parameters; StoreError if it is not computed."""
         dataset = self.dataset_names([dataset] if dataset else None)[0]
         plan = self.plan([dataset], only=[stage], params=params)
-        unit = Unit(stage, dataset, shape)
+        unit = Unit(stage, dataset, member)
         item = next((i for i in plan if i.unit == unit), None)
         if item is None:
-            shapes = [i.unit.shape for i in plan if i.unit.stage == stage]
-            raise SetupError(f"stage {stage!r} has no unit for shape {shape!r} in {dataset!r}"
-                             f" (shapes: {', '.join(map(str, shapes[:8]))}{'…' if len(shapes) > 8 else ''})")
+            members = [i.unit.member for i in plan if i.unit.stage == stage]
+            raise SetupError(f"stage {stage!r} has no unit for member {member!r} in {dataset!r}"
+                             f" (members: {', '.join(map(str, members[:8]))}{'…' if len(members) > 8 else ''})")
         if item.action != "reuse":
             raise StoreError(f"{unit} is not computed for the current parameters ({item.reasons[0].detail}); "
                              f"run `normals run --dataset {dataset} --only {stage}`")

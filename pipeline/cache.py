@@ -5,7 +5,7 @@
 <root>/stores/<stage>/<key>.zarr.tmp-*      writes in progress, or left by a killed writer
 <root>/stores/<stage>/<key>.zarr.old-*      a replaced store being removed (where no atomic exchange exists)
 <root>/stores/<stage>/<key>.zarr.corrupt-*  stores found damaged, kept aside for a look (gc removes them)
-<root>/units/<dataset>/<stage>/<shape>.json the provenance last published for a unit (explains plan reasons)
+<root>/units/<dataset>/<stage>/<member>.json the provenance last published for a unit (explains plan reasons)
 <root>/locks/<key>.lock                     one lock per unit key
 <root>/work/<stage>/<key>/                  a unit's resumable working files until its store is published
 <root>/logs/<stage>/<key>/                  a unit's unreproducible by-products (timing logs), kept with the unit
@@ -36,7 +36,7 @@ from filelock import FileLock, Timeout
 from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault, refused_because
 from pipeline.store import read_record, seal_of, set_aside, write_json_atomic
 
-GLOBAL_SHAPE = "_global"
+GLOBAL_MEMBER = "_global"
 # A JSON temporary whose pid is alive here is kept unless it is this old: then its pid was reused, or it was written
 # from another machine sharing the cache (an atomic JSON write takes milliseconds, and losing one is harmless).
 STALE_JSON_SECONDS = 3600.0
@@ -120,8 +120,8 @@ class Cache:
     def logdir(self, stage: str, key: str) -> Path:
         return self.root / "logs" / stage / key
 
-    def unit_record_path(self, dataset: str, stage: str, shape: str | None) -> Path:
-        return self.root / "units" / dataset / stage / f"{shape or GLOBAL_SHAPE}.json"
+    def unit_record_path(self, dataset: str, stage: str, member: str | None) -> Path:
+        return self.root / "units" / dataset / stage / f"{member or GLOBAL_MEMBER}.json"
 
     @classmethod
     def of_store(cls, path: Path) -> "Cache | None":
@@ -157,17 +157,17 @@ class Cache:
         seal = seal if seal is not None else seal_of(path, key)
         return set_aside(path, key, seal) if seal is not None else None
 
-    def read_unit_record(self, dataset: str, stage: str, shape: str | None) -> dict | None:
+    def read_unit_record(self, dataset: str, stage: str, member: str | None) -> dict | None:
         try:
-            with open(self.unit_record_path(dataset, stage, shape), encoding="utf-8") as fh:
+            with open(self.unit_record_path(dataset, stage, member), encoding="utf-8") as fh:
                 return json.load(fh)
         except (OSError, ValueError):
             return None
 
-    def write_unit_record(self, dataset: str, stage: str, shape: str | None, record: dict[str, Any]) -> None:
+    def write_unit_record(self, dataset: str, stage: str, member: str | None, record: dict[str, Any]) -> None:
         """Best effort (see the module docstring): a full disk or read-only cache skips it, leaving no temporary."""
-        path = self.unit_record_path(dataset, stage, shape)
-        if self.read_unit_record(dataset, stage, shape) != record:
+        path = self.unit_record_path(dataset, stage, member)
+        if self.read_unit_record(dataset, stage, member) != record:
             try:
                 write_json_atomic(path, record)
             except OSError as exc:

@@ -182,9 +182,9 @@ def cmd_inspect(args: argparse.Namespace, ws: Workspace) -> int:
         raise SetupError(f"unknown stage {args.stage!r} (stages: {', '.join(ws.pipeline.stage_names)})")
     inspector = ws.pipeline.stage(args.stage).inspector
     if inspector is not None and not args.store:
-        print(inspector(ws, dataset=args.dataset, shape=args.shape, params=parse_overrides(args.params), out=args.out))
+        print(inspector(ws, dataset=args.dataset, member=args.member, params=parse_overrides(args.params), out=args.out))
         return EXIT_OK
-    store = ws.open(args.stage, args.dataset, args.shape, params=parse_overrides(args.params))
+    store = ws.open(args.stage, args.dataset, args.member, params=parse_overrides(args.params))
     info = {"stage": args.stage, "key": store.key, "path": str(store.path),
             "arrays": {name: {"shape": rec["shape"], "dtype": rec["dtype"],
                               "chunks": list(store.zarr_array(name).chunks), "sha256": rec["sha256"]}
@@ -246,7 +246,7 @@ def build_parser(prog: str, extra: Sequence[Command] = ()) -> argparse.ArgumentP
     _common(p)
     p.add_argument("stage")
     p.add_argument("--dataset")
-    p.add_argument("--shape")
+    p.add_argument("--member", "--shape", dest="member", help="the dataset member (a shape) of a per-member stage")
     p.add_argument("-p", dest="params", action="append", default=[], metavar="STAGE.PARAM=VALUE")
     p.add_argument("--json", action="store_true")
     p.add_argument("--store", action="store_true", help="list the store even where the stage has its own report")

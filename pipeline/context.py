@@ -5,7 +5,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline.cache import GLOBAL_SHAPE, Cache
+from pipeline.cache import GLOBAL_MEMBER, Cache
 from pipeline.datasets import DatasetView
 from pipeline.store import StoreReader
 
@@ -15,7 +15,7 @@ class Context:
     """The handle a stage computes through; it hides where stores live and how they are keyed."""
 
     dataset: DatasetView
-    shape: str | None
+    member: str | None
     params: Any
     _cache_root: Path
     _deps: dict[str, dict[str, tuple[Any, str]]]
@@ -29,24 +29,24 @@ class Context:
         path.mkdir(parents=True, exist_ok=True)
         return path
 
-    def load(self, alias: str, shape: str | None = None) -> StoreReader:
-        """The upstream store known as ``alias``; ``shape`` picks one when the dependency spans several shapes."""
-        by_shape = self._dep(alias)
-        if shape is None:
-            if len(by_shape) != 1:
-                raise KeyError(f"dependency {alias!r} spans {len(by_shape)} shapes; name one")
-            (unit, key), = by_shape.values()
+    def load(self, alias: str, member: str | None = None) -> StoreReader:
+        """The upstream store known as ``alias``; ``member`` picks one when the dependency spans several members."""
+        by_member = self._dep(alias)
+        if member is None:
+            if len(by_member) != 1:
+                raise KeyError(f"dependency {alias!r} spans {len(by_member)} members; name one")
+            (unit, key), = by_member.values()
         else:
-            if shape not in by_shape:
-                raise KeyError(f"dependency {alias!r} has no shape {shape!r}")
-            unit, key = by_shape[shape]
+            if member not in by_member:
+                raise KeyError(f"dependency {alias!r} has no member {member!r}")
+            unit, key = by_member[member]
         return StoreReader(Cache(self._cache_root).store_path(unit.stage, key), key)
 
     def load_all(self, alias: str) -> dict[str, StoreReader]:
-        """shape -> store of every shape the dependency ``alias`` spans."""
+        """member -> store of every member the dependency ``alias`` spans."""
         cache = Cache(self._cache_root)
-        return {shape if shape != GLOBAL_SHAPE else None: StoreReader(cache.store_path(unit.stage, key), key)
-                for shape, (unit, key) in self._dep(alias).items()}
+        return {member if member != GLOBAL_MEMBER else None: StoreReader(cache.store_path(unit.stage, key), key)
+                for member, (unit, key) in self._dep(alias).items()}
 
     def logdir(self) -> Path:
         """A folder for this unit's by-products that are not results and need not be reproducible (logs with
@@ -55,8 +55,8 @@ class Context:
         path.mkdir(parents=True, exist_ok=True)
         return path
 
-    def dep_shapes(self, alias: str) -> list[str]:
-        """The shapes the dependency ``alias`` spans, in plan order."""
+    def dep_members(self, alias: str) -> list[str]:
+        """The members the dependency ``alias`` spans, in plan order."""
         return list(self._dep(alias))
 
     def _dep(self, alias: str) -> dict[str, tuple[Any, str]]:

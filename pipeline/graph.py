@@ -1,4 +1,4 @@
-"""Units (stage x shape, or one global unit per dataset), their dependencies, selection and the plan.
+"""Units (stage x member, or one global unit per dataset), their dependencies, selection and the plan.
 
 A unit's key is computed from its inputs (params, code version, upstream keys, input-file checksums), never from
 its outputs, so the whole plan is known before anything runs. Each plan item says run or reuse and why; reasons are
@@ -14,7 +14,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from pipeline.cache import GLOBAL_SHAPE, Cache, FileDigests
+from pipeline.cache import GLOBAL_MEMBER, Cache, FileDigests
 from pipeline.datasets import DatasetView
 from pipeline.errors import SetupError
 from pipeline.keys import key_of, normalise
@@ -25,14 +25,14 @@ REASON_KINDS = ("missing", "params", "version", "upstream", "input", "forced", "
 
 @dataclass(frozen=True, order=True)
 class Unit:
-    """One unit of work: a stage on one shape of a dataset, or a global stage on a whole dataset (shape None)."""
+    """One unit of work: a stage on one member of a dataset, or a global stage on a whole dataset (member None)."""
 
     stage: str
     dataset: str
-    shape: str | None = None
+    member: str | None = None
 
     def __str__(self) -> str:
-        return f"{self.stage}:{self.dataset}" + (f"/{self.shape}" if self.shape is not None else "")
+        return f"{self.stage}:{self.dataset}" + (f"/{self.member}" if self.member is not None else "")
 
 
 @dataclass(frozen=True)
@@ -45,7 +45,7 @@ class Reason:
 
 @dataclass
 class PlanItem:
-    """A unit with its key, action and reasons. ``deps``: alias -> {shape or '_global': (unit, key)}."""
+    """A unit with its key, action and reasons. ``deps``: alias -> {member or '_global': (unit, key)}."""
 
     unit: Unit
     key: str
@@ -60,7 +60,7 @@ class PlanItem:
         return any(r.kind == "forced" for r in self.reasons)
 
     def to_json(self) -> dict[str, Any]:
-        return {"stage": self.unit.stage, "dataset": self.unit.dataset, "shape": self.unit.shape,
+        return {"stage": self.unit.stage, "dataset": self.unit.dataset, "member": self.unit.member,
                 "unit": str(self.unit), "key": self.key, "action": self.action, "reason": self.reasons[0].kind,
                 "reasons": [{"kind": r.kind, "detail": r.detail} for r in self.reasons]}
 
@@ -138,10 +138,10 @@ def merge_params(base: Mapping[str, Mapping[str, Any]], over: Mapping[str, Mappi
 
 
 def stage_units(stage: Stage, view: DatasetView) -> list[str | None]:
-    """The shapes of ``view`` that ``stage`` makes a unit for ([None] for a global stage)."""
+    """The members of ``view`` that ``stage`` makes a unit for ([None] for a global stage)."""
     if stage.scope == "global":
         return [None]
-    return [s for s in view.shapes if stage.applies is None or stage.applies(view, s)]
+    return [s for s in view.members if stage.applies is None or stage.applies(view, s)]
 
 
 def _param_changes(stage: str, old: Mapping, new: Mapping) -> list[str]:
@@ -169,9 +169,9 @@ def _reasons_for_run(item_prov: dict, record: dict | None, unit: Unit, upstream_
         reasons.append(Reason("input", "input changed: " + (", ".join(changed) if changed else "dataset entry")))
     if old.get("deps") != item_prov["deps"]:
         details = []
-        for alias, by_shape in deps.items():
-            for shape, (dep_unit, dep_key) in by_shape.items():
-                if (old.get("deps", {}).get(alias) or {}).get(shape) == dep_key:
+        for alias, by_member in deps.items():
+            for member, (dep_unit, dep_key) in by_member.items():
+                if (old.get("deps", {}).get(alias) or {}).get(member) == dep_key:
                     continue
                 dep_item = upstream_items.get(dep_unit)
                 root = "; ".join(r.detail for r in dep_item.reasons) if dep_item and dep_item.action == "run" else "key changed"
@@ -195,30 +195,30 @@ def build_plan(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache, s
         for stage in stages:
             stage_params = params[stage.name]
             params_json = normalise(stage_params)
-            for shape in units_of[stage.name]:
-                unit = Unit(stage.name, view.name, shape)
+            for member in units_of[stage.name]:
+                unit = Unit(stage.name, view.name, member)
                 deps: dict[str, dict[str, tuple[Unit, str]]] = {}
                 for dep in stage.deps:
                     dep_stage = pipeline.stage(dep.stage)
-                    if dep.shapes is not None:
-                        dep_shapes = list(dep.shapes(view, shape))
+                    if dep.members is not None:
+                        dep_members = list(dep.members(view, member))
                     elif dep_stage.scope == "global":
-                        dep_shapes = [None]
-                    elif stage.scope == "shape":
-                        dep_shapes = [shape]
+                        dep_members = [None]
+                    elif stage.scope == "member":
+                        dep_members = [member]
                     else:
-                        dep_shapes = sorted(units_of[dep.stage])
+                        dep_members = sorted(units_of[dep.stage])
                     entry = {}
-                    for dep_shape in dep_shapes:
-                        if dep_shape not in units_of[dep.stage]:
-                            raise SetupError(f"{unit} needs {Unit(dep.stage, view.name, dep_shape)}, "
+                    for dep_member in dep_members:
+                        if dep_member not in units_of[dep.stage]:
+                            raise SetupError(f"{unit} needs {Unit(dep.stage, view.name, dep_member)}, "
                                              f"which dataset {view.name!r} does not have")
-                        dep_unit = Unit(dep.stage, view.name, dep_shape)
-                        entry[dep_shape or GLOBAL_SHAPE] = (dep_unit, items[dep_unit].key)
+                        dep_unit = Unit(dep.stage, view.name, dep_member)
+                        entry[dep_member or GLOBAL_MEMBER] = (dep_unit, items[dep_unit].key)
                     deps[dep.name] = entry
                 inputs: dict[str, str] = {}
                 if stage.input_files is not None:
-                    files = stage.input_files(view, shape, stage_params)
+                    files = stage.input_files(view, member, stage_params)
                     labelled = files.items() if isinstance(files, Mapping) else ((p.name, p) for p in files)
                     for label, path in labelled:
                         if label in inputs:
@@ -228,10 +228,11 @@ def build_plan(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache, s
                         except OSError as exc:
                             raise SetupError(f"{path}: cannot read ({exc.strerror or exc})") from None
                 provenance = {
-                    "stage": stage.name, "version": stage.version, "params": params_json, "shape": shape,
-                    "deps": {alias: {s: k for s, (_, k) in by_shape.items()} for alias, by_shape in deps.items()},
+                    "stage": stage.name, "version": stage.version, "params": params_json,
+                    "shape": member,  # the field kept its first name: renaming it would change every key
+                    "deps": {alias: {s: k for s, (_, k) in by_member.items()} for alias, by_member in deps.items()},
                     "inputs": inputs,
-                    "extra": normalise(stage.key_extra(view, shape, stage_params)) if stage.key_extra else None,
+                    "extra": normalise(stage.key_extra(view, member, stage_params)) if stage.key_extra else None,
                 }
                 key = key_of(provenance)
                 if stage.name in selection.force:
@@ -243,7 +244,7 @@ def build_plan(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache, s
                 elif cache.has_corrupt(stage.name, key):
                     action, reasons = "run", [Reason("corrupt", "damaged store set aside (by verify or a reader)")]
                 else:
-                    record = cache.read_unit_record(view.name, stage.name, shape)
+                    record = cache.read_unit_record(view.name, stage.name, member)
                     action, reasons = "run", _reasons_for_run(provenance, record, unit, items, deps)
                 items[unit] = PlanItem(unit, key, action, tuple(reasons), stage_params, deps, provenance)
     digests.save()
@@ -263,5 +264,5 @@ def _restrict_to_targets(plan: list[PlanItem], only: frozenset[str]) -> list[Pla
         if unit in keep:
             continue
         keep.add(unit)
-        stack.extend(dep_unit for by_shape in by_unit[unit].deps.values() for dep_unit, _ in by_shape.values())
+        stack.extend(dep_unit for by_member in by_unit[unit].deps.values() for dep_unit, _ in by_member.values())
     return [item for item in plan if item.unit in keep]

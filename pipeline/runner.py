@@ -130,13 +130,13 @@ def execute_unit(task: UnitTask, dep_results: list[UnitResult]) -> UnitResult:
             if not item.forced and cache.is_complete(stage.name, item.key):
                 status = "reused"
             else:
-                ctx = Context(task.view, item.unit.shape, item.params, cache.root, item.deps, stage.name, item.key)
+                ctx = Context(task.view, item.unit.member, item.params, cache.root, item.deps, stage.name, item.key)
                 result = stage.compute(ctx, item.params)
                 publish(cache.store_path(stage.name, item.key), item.key, stage.name, stage.outputs,
                         result.arrays, result.attrs, replace=item.forced)
                 shutil.rmtree(cache.workdir(stage.name, item.key), ignore_errors=True)
                 status = "computed"
-            cache.write_unit_record(item.unit.dataset, stage.name, item.unit.shape,
+            cache.write_unit_record(item.unit.dataset, stage.name, item.unit.member,
                                     {"key": item.key, "provenance": item.provenance})
     except Exception as exc:  # one unit's failure, whatever its class, must not hide the others' results
         kind, error = classify(exc), describe(exc)
@@ -159,7 +159,7 @@ def build_graph(plan: list[PlanItem], views: dict[str, DatasetView], pipeline: P
     to_run = {item.unit: item for item in plan if item.action == "run"}
     graph: dict[str, Any] = {}
     for item in to_run.values():
-        dep_names = sorted({_task_name(to_run[u]) for by_shape in item.deps.values() for u, _ in by_shape.values()
+        dep_names = sorted({_task_name(to_run[u]) for by_member in item.deps.values() for u, _ in by_member.values()
                             if u in to_run})
         task = UnitTask(item, views[item.unit.dataset], pipeline, cache.root, keep_going)
         graph[_task_name(item)] = (execute_unit, task, dep_names)
@@ -173,7 +173,7 @@ def run_plan(plan: list[PlanItem], views: dict[str, DatasetView], pipeline: Pipe
     report = RunReport()
     for item in plan:
         if item.action == "reuse":
-            cache.write_unit_record(item.unit.dataset, item.unit.stage, item.unit.shape,
+            cache.write_unit_record(item.unit.dataset, item.unit.stage, item.unit.member,
                                     {"key": item.key, "provenance": item.provenance})
             report.results.append(UnitResult(item.unit, item.key, "reused"))
     graph, names = build_graph(plan, views, pipeline, cache, keep_going)

@@ -55,18 +55,18 @@ class Result:
     attrs: Mapping[str, Any] = field(default_factory=dict)
 
 
-ShapeSelector = Callable[["DatasetView", str | None], Sequence[str]]
+MemberSelector = Callable[["DatasetView", str | None], Sequence[str]]
 
 
 @dataclass(frozen=True)
 class Dep:
-    """An upstream stage. ``shapes`` maps (dataset, this unit's shape) to the upstream shapes it reads; by default
-    the same shape for a per-shape stage, every unit of the upstream stage for a global one. ``alias`` is the name
+    """An upstream stage. ``members`` maps (dataset, this unit's member) to the upstream members it reads; by default
+    the same member for a per-member stage, every unit of the upstream stage for a global one. ``alias`` is the name
     ``ctx.load`` knows it by (default: the stage name)."""
 
     stage: str
     alias: str | None = None
-    shapes: ShapeSelector | None = None
+    members: MemberSelector | None = None
 
     @property
     def name(self) -> str:
@@ -77,14 +77,14 @@ class Dep:
 class Stage:
     """A declared stage.
 
-    scope: ``shape`` (one unit per shape the stage applies to) or ``global`` (one unit per dataset).
-    applies: which shapes of a dataset get a unit (per-shape stages; default all).
+    scope: ``member`` (one unit per member the stage applies to) or ``global`` (one unit per dataset).
+    applies: which members of a dataset get a unit (per-member stages; default all).
     input_files: files whose content decides the result (their checksums enter the key), e.g. a source's text files:
         a sequence of paths, keyed by file name, or a mapping label -> path where names can repeat. Labels, not
         paths, enter the key, so moving a dataset folder keeps its cache.
-    key_extra: other JSON that decides the result, e.g. a shape's manifest entry.
+    key_extra: other JSON that decides the result, e.g. a member's manifest entry.
     inspector: what ``inspect STAGE`` shows instead of the store listing: called as
-        ``inspector(workspace, dataset=..., shape=... or None, params=..., out=folder or None)``, returns the text to
+        ``inspector(workspace, dataset=..., member=... or None, params=..., out=folder or None)``, returns the text to
         print (it may write files, e.g. tables and figures, and say where).
     """
 
@@ -94,7 +94,7 @@ class Stage:
     outputs: tuple[Output, ...]
     params: type[Params] = NoParams
     deps: tuple[Dep, ...] = ()
-    scope: Literal["shape", "global"] = "shape"
+    scope: Literal["member", "global"] = "member"
     applies: Callable[["DatasetView", str], bool] | None = None
     input_files: Callable[["DatasetView", str | None, Any], Sequence[Path] | Mapping[str, Path]] | None = None
     key_extra: Callable[["DatasetView", str | None, Any], Any] | None = None

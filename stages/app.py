@@ -1,20 +1,29 @@
-"""The ``normals`` application: this domain's stages and dataset kinds bound to the engine's CLI and API."""
+"""The ``normals`` application: this domain's stages and dataset kinds bound to the engine's CLI and API.
+
+The only module that sees every package: the stages (``stages.dag``), the commands and inspectors that orchestrate
+them (``stages.commands``), and the dataset kinds. Inspectors are attached here, so no stage imports a command.
+"""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from pipeline.api import Workspace
 from pipeline.stage import Pipeline
-from stages import (baseline, confidence, estimate, evaluate, experiments, export, global_sampling, imported, knn,
-                    model_file, orient, pca_frames, poisson, predict, queries, report, source, train, twin_match)
+from stages.commands import estimate, experiments, export, model, reconstruct, report
+from stages.commands.inspect_confidence import inspect_confidence
+from stages.commands.inspect_training import inspect_training
+from stages.dag import (baseline, confidence, evaluate, global_sampling, imported, knn, orient, pca_frames, predict,
+                        queries, source, train, twin_match)
 from stages.datasets import KINDS, resolve_dataset
 
 SHIPPED_MANIFEST = Path(__file__).resolve().parents[1] / "data_manifest.yaml"
 
 PIPELINE = Pipeline(
     stages=(source.STAGE, queries.STAGE, knn.STAGE, global_sampling.STAGE, pca_frames.STAGE, twin_match.STAGE,
-            confidence.STAGE, baseline.STAGE, train.STAGE, predict.STAGE, orient.STAGE, imported.STAGE,
-            evaluate.STAGE),
+            dataclasses.replace(confidence.STAGE, inspector=inspect_confidence), baseline.STAGE,
+            dataclasses.replace(train.STAGE, inspector=inspect_training), predict.STAGE, orient.STAGE,
+            imported.STAGE, evaluate.STAGE),
     resolve_dataset=resolve_dataset,
     dataset_kinds=KINDS,
 )
@@ -30,5 +39,4 @@ def main(argv: list[str] | None = None) -> int:
 
     return engine_main(argv, pipeline=PIPELINE, shipped_manifest=SHIPPED_MANIFEST, prog="normals",
                        extra=(*export.COMMANDS, *report.COMMANDS, *experiments.COMMANDS, *estimate.COMMANDS,
-                              *model_file.COMMANDS, *poisson.COMMANDS))
-
+                              *model.COMMANDS, *reconstruct.COMMANDS))

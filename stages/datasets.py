@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from pipeline.datasets import DatasetView
 from pipeline.errors import InputError, SetupError
 from pipeline.manifest import ManifestEntry
-from stages.pcpnet_io import read_list_file
+from stages.formats.pcpnet_io import read_list_file
 
 COLUMNS = ("None", "0.12%", "0.6%", "1.2%", "Striped", "Gradient")
 PCPNET_TEST_LISTS = {

@@ -1,1 +1,1 @@
-"""The two-branch normal network with its QSTN, and its losses (method.md §3), in pure torch."""
+"""The two-branch normal network with its QSTN, and its losses (docs/method.md §3), in pure torch."""

@@ -1,15 +1,15 @@
-"""The seed's training losses L1-L5 (method.md §3.3, §9.2-§9.5), per sample and confidence-weighted.
+"""The seed's training losses L1-L5 (docs/method.md §3.3, §9.2-§9.5), per sample and confidence-weighted.
 
 In:  outputs, a ``NetworkOutput``: normal (B, 3) and neighbour_normals (B, M, 3) in the QSTN frame,
        rotation (B, 3, 3) R (p'' = p' @ R), weights (B, M) for patch rows 0..M-1;
      targets, a ``LossTargets``: normal (B, 3) the GT query normal, patch_normals (B, K, 3) the GT normals of the
        patch rows, patch (B, K, 3) the network's input patch (query at the origin), all in the PCA frame, K >= M;
-     confidence (B,) float >= 0, c_i of each sample (method.md §7), or None for all ones.
+     confidence (B,) float >= 0, c_i of each sample (docs/method.md §7), or None for all ones.
 Out: ``per_sample_losses`` -> {term: (B,)}; ``total_loss`` -> (scalar L, {term: scalar}) with
      L = sum_t lambda_t term_t. Terms, in that order: "transform" (L1), "z" (L2), "center" (L3), "weight" (L4),
      "consistency" (L5). L3-L5 are c_i * loss_i averaged over the batch, not divided by sum c (§9.5);
      L1 and L2 are plain batch means. The dict holds the terms before their lambdas.
-Predictions are compared in the PCA frame, mapped back by R.T (method.md §3.3). Normals are unit vectors and
+Predictions are compared in the PCA frame, mapped back by R.T (docs/method.md §3.3). Normals are unit vectors and
 the sine losses |a x b| = |sin angle| are sign-free.
 """
 from __future__ import annotations
@@ -32,7 +32,7 @@ _DELTA_EPS = 1e-5
 
 @dataclass(frozen=True)
 class LossConfig:
-    """Lambdas and variants of the losses (method.md §3.3, §9.3, §9.4); defaults are the seed's final model.
+    """Lambdas and variants of the losses (docs/method.md §3.3, §9.3, §9.4); defaults are the seed's final model.
 
     lambda_transform, lambda_z, lambda_center, lambda_weight, lambda_consistency: finite floats >= 0, default
     0.1, 0.5, 0.1, 1, 0.25 (lambda_z = 0 is Table 4 without "+ z-loss"). transform_form: "elementwise", ZTEE /
@@ -102,7 +102,7 @@ def z_direction_loss(normal: torch.Tensor, rotation: torch.Tensor) -> torch.Tens
 
 
 def weight_targets(points: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
-    """GT point weights w_k = exp(-e_k / delta) of L4 (method.md §3.3, §9.2).
+    """GT point weights w_k = exp(-e_k / delta) of L4 (docs/method.md §3.3, §9.2).
 
     points: (B, M, 3), patch rows 0..M-1 (row 0 the query). normal: (B, 3) GT normal, same frame.
     The rows are re-centred on row 0 and divided by their largest norm; e_k = (p_k . n)^2 and

@@ -1,15 +1,15 @@
-"""The two-branch SHS-style normal network with a shared QSTN (method.md §3.1, §3.2, §9.9, §9.13).
+"""The two-branch SHS-style normal network with a shared QSTN (docs/method.md §3.1, §3.2, §9.9, §9.13).
 
 In:  patch (B, K, 3) float32, the query's K nearest neighbours sorted by distance (row 0 the query, at the
-       origin), scaled into the unit ball and PCA-aligned, p' = p @ U (method.md §2.3, §2.5);
+       origin), scaled into the unit ball and PCA-aligned, p' = p @ U (docs/method.md §2.3, §2.5);
      global_sample (B, R, 3) float32, the distance-weighted global draw, centred on the query, in the unit ball,
-       turned by the same U (method.md §2.4, §2.5); a single-branch network takes None.
+       turned by the same U (docs/method.md §2.4, §2.5); a single-branch network takes None.
 Out: ``NetworkOutput``:
      normal (B, 3) float32, unit query normals in the QSTN frame;
      rotation (B, 3, 3) float32, the QSTN rotation R, p'' = p' @ R (the identity when the QSTN is off);
      weights (B, M) float32 in (0.01, 1.01), one per patch row 0..M-1 (the M nearest points, query included);
      neighbour_normals (B, M, 3) float32, unit normals of patch rows 0..M-1, in the QSTN frame.
-Frames: R is computed from the PCA-frame patch alone and turns both inputs (method.md §9.9), so the backbone and
+Frames: R is computed from the PCA-frame patch alone and turns both inputs (docs/method.md §9.9), so the backbone and
 its outputs live in the QSTN frame. To the PCA frame: n' = n'' @ R.T (``to_pca_frame``, what the losses compare);
 to the world: n = n'' @ R.T @ U.T (``to_world``). Normals are unoriented; SHS's sign logit is omitted (§9.13).
 Point counts: n = K // 4; the local encoder keeps the nearest 2n, n, n, n // 2, n // 2 points, the decoder
@@ -33,7 +33,7 @@ _DENSE_LAYERS = 3
 
 @dataclass(frozen=True)
 class NetworkConfig:
-    """Widths and point counts of ``Network``; defaults are the paper's (method.md §3.1, §3.2, §4).
+    """Widths and point counts of ``Network``; defaults are the paper's (docs/method.md §3.1, §3.2, §4).
 
     patch_points: K, points per local patch, >= 16 (so that M >= 1). global_points: R, points per global sample,
     >= 8. encode_knn: graph neighbours per patch point in the local EncodeNet, in [1, K); 1 makes it per-point.
@@ -115,7 +115,7 @@ class NetworkOutput(NamedTuple):
 
 class Network(nn.Module):
     """Local patch encoder + global sample encoder, hierarchical fusion, attention-weighted normal head,
-    point-weight head and neighbour-normal head, behind a shared QSTN (method.md §3.1, §3.2).
+    point-weight head and neighbour-normal head, behind a shared QSTN (docs/method.md §3.1, §3.2).
 
     BatchNorm over pooled features needs B >= 2 patches in training mode; eval mode takes any B >= 1.
     """
@@ -136,7 +136,7 @@ class Network(nn.Module):
         self.weighted = _unit(d, d)
         self.query = nn.Conv1d(d, a, 1)
         self.value = nn.Conv1d(d, a, 1)
-        # SHS has no activation between these two layers (method.md §3.1); 3 outputs, no sign logit (§9.13).
+        # SHS has no activation between these two layers (docs/method.md §3.1); 3 outputs, no sign logit (§9.13).
         self.normal_head = nn.Sequential(nn.Linear(a, a), nn.Linear(a, 3))
         self.neighbour_head = nn.Linear(d, 3)
 
@@ -205,7 +205,7 @@ def to_world(vectors: torch.Tensor, rotation: torch.Tensor, frames: torch.Tensor
     """vectors (B, 3) or (B, M, 3) in the QSTN frame -> the same shape in the world: v @ rotation.T @ frames.T.
 
     rotation: (B, 3, 3), ``NetworkOutput.rotation``. frames: (B, 3, 3), the patches' PCA frames U (p' = p @ U,
-    det may be -1; method.md §2.5). ValueError on shapes that do not fit.
+    det may be -1; docs/method.md §2.5). ValueError on shapes that do not fit.
     """
     _check_vectors(vectors, "vectors")
     _check_frames(rotation, "rotation", len(vectors))
@@ -237,7 +237,7 @@ def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 
 
 def _unit(c_in: int, c_out: int, *, norm: bool = True, relu: bool = True) -> nn.Sequential:
-    """1x1 conv over (B, C, N), then BatchNorm and ReLU unless switched off: method.md's "Conv1D"."""
+    """1x1 conv over (B, C, N), then BatchNorm and ReLU unless switched off: docs/method.md's "Conv1D"."""
     layers: list[nn.Module] = [nn.Conv1d(c_in, c_out, 1)]
     if norm:
         layers.append(nn.BatchNorm1d(c_out))

@@ -1,6 +1,6 @@
-"""Quaternion spatial transformer (PCPNet QSTN, method.md §3.2) and the quaternion-to-rotation map.
+"""Quaternion spatial transformer (PCPNet QSTN, docs/method.md §3.2) and the quaternion-to-rotation map.
 
-In:  patch (B, K, 3) float32, PCA-aligned local patches (method.md §2.5) with the query at the origin;
+In:  patch (B, K, 3) float32, PCA-aligned local patches (docs/method.md §2.5) with the query at the origin;
      q (B, 4) float, quaternions (a, b, c, d) = (w, x, y, z), scalar first, any non-zero norm.
 Out: ``QSTN(...)(patch)`` -> ``QSTNOutput(rotation (B, 3, 3), quaternion (B, 4))``, the quaternion unit-norm;
      ``quat_to_rotmat(q)`` -> (B, 3, 3) rotation matrices with det +1.
@@ -10,7 +10,7 @@ Convention (PCPNet ``batch_quat_to_rotmat``): with s = 2 / |q|^2,
          [s(bc + ad),     1 - s(b² + d²), s(cd - ab)    ],
          [s(bd - ac),     s(cd + ab),     1 - s(b² + c²)]],
 the usual column-vector matrix of q, so q = (cos θ/2, 0, 0, sin θ/2) gives a rotation by +θ about z.
-The network applies it to row vectors, p' = p @ R (PCPNet, method.md §3.2), which turns points by the inverse
+The network applies it to row vectors, p' = p @ R (PCPNet, docs/method.md §3.2), which turns points by the inverse
 of q; p' @ R.T undoes it. Only this row-vector use matters downstream: ``R`` maps the PCA frame to the QSTN frame.
 """
 from __future__ import annotations
@@ -20,7 +20,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-# Per-point widths 3 -> 64 -> 128 -> 1024, then FC 1024 -> 512 -> 256 -> 4 (PCPNet QSTN, method.md §3.2).
+# Per-point widths 3 -> 64 -> 128 -> 1024, then FC 1024 -> 512 -> 256 -> 4 (PCPNet QSTN, docs/method.md §3.2).
 PAPER_WIDTHS = (64, 128, 1024, 512, 256)
 
 

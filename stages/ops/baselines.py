@@ -1,4 +1,4 @@
-"""Classical normal estimators: PCA plane fit and n-jet fit over cached kNN neighbourhoods (method.md §6).
+"""Classical normal estimators: PCA plane fit and n-jet fit over cached kNN neighbourhoods (docs/method.md §6).
 
 Both take the cloud and a kNN index and return one unit normal per query:
 

@@ -1,4 +1,4 @@
-"""Per-point confidences of a training cloud against its clean twin (method.md §7) and CND normals (§8).
+"""Per-point confidences of a training cloud against its clean twin (docs/method.md §7) and CND normals (§8).
 
 In:  noisy_points (N, 3) float, the training cloud; clean_points (M, 3) float, its noise-free twin (a clean cloud
      is its own twin); noisy_normals (N, 3) and clean_normals (M, 3) float, their annotated normals (any
@@ -51,7 +51,7 @@ class NormalConfidence(NamedTuple):
 
 @dataclass(frozen=True)
 class Correspondence:
-    """Whether a noisy cloud keeps its clean twin's point order (method.md §7 data check).
+    """Whether a noisy cloud keeps its clean twin's point order (docs/method.md §7 data check).
 
     n_noisy, n_clean: N and M. median_offset: median of ||X_noisy[i] - X_clean[i]|| (nan when N != M).
     expected_median: CHI3_MEDIAN * noise_std, that median if X_noisy[i] = X_clean[i] + Gaussian noise.
@@ -91,7 +91,7 @@ def confidence_from_distance(d: np.ndarray, sigma: float, scale: float = 1.0) ->
 def surface_confidence(
     noisy_points: np.ndarray, clean_points: np.ndarray, scale: float, sigma_s: float = 0.05
 ) -> SurfaceConfidence:
-    """d_s, c_s and the nearest clean point of every noisy point (method.md §7).
+    """d_s, c_s and the nearest clean point of every noisy point (docs/method.md §7).
 
     noisy_points: (N, 3) float, finite. clean_points: (M, 3) float, finite, M >= 1. scale: finite float > 0,
     normally ``bbox_diagonal(clean_points)``. sigma_s: finite float > 0.
@@ -109,7 +109,7 @@ def surface_confidence(
 def normal_discrepancy(
     noisy_normals: np.ndarray, clean_normals: np.ndarray, nearest: np.ndarray, sigma_n: float = 0.06
 ) -> NormalConfidence:
-    """d_n and c_n of every noisy point against the clean normal at its nearest clean point (method.md §7).
+    """d_n and c_n of every noisy point against the clean normal at its nearest clean point (docs/method.md §7).
 
     noisy_normals: (N, 3) float, finite, non-zero rows. clean_normals: (M, 3) float, finite, non-zero rows.
     nearest: (N,) integer ids in [0, M), from ``surface_confidence``. sigma_n: finite float > 0.

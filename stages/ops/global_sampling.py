@@ -1,11 +1,11 @@
-"""Global samples of a cloud per query point (seed eq. 1 as method.md §2.4 resolves it), by exponential keys.
+"""Global samples of a cloud per query point (seed eq. 1 as docs/method.md §2.4 resolves it), by exponential keys.
 
 In:  points (N, 3) float32/float64, the whole cloud; queries (Q,) integer point ids; r = r', the sample size
      (1200); draws D; seed, the shape's seed entropy.
 Out: ``GlobalSample(idx, dmax, r_set)``:
      idx (D, Q, r) int32. idx[d, q, j] = i means point i was the j-th point drawn for query q in draw d
        (j = 0 drawn first). Each row holds r distinct ids and always the query. When N < r a row is a random
-       permutation of all N points followed by -1 in slots N..r-1 (method.md pads with 0, a real id; -1 cannot be).
+       permutation of all N points followed by -1 in slots N..r-1 (docs/method.md §2.4 pads with 0, a real id; -1 cannot be).
      dmax (Q,) float32, d_max of each query: its distance to the farthest point of the cloud.
      r_set (D, Q, m) int32, m = int(r / 1.5). r_set[d, q, j] = i means point i is in the random set R of query q
        in draw d, so its weight was set to 1. All -1 when N < r (no weighted draw happens).
@@ -36,7 +36,7 @@ from stages.ops._checks import check_points
 # and N = 100k. The draw itself runs row by row on 100k-element arrays, so wider blocks gain nothing.
 DEFAULT_BLOCK = 16
 
-# method.md §2.4: weights fall by 1.5 per d_max, floored at 0.05; R holds int(r / 1.5) ids (§9.1).
+# docs/method.md §2.4: weights fall by 1.5 per d_max, floored at 0.05; R holds int(r / 1.5) ids (§9.1).
 FALLOFF = 1.5
 FLOOR = 0.05
 

@@ -7,7 +7,7 @@ Out: ``Neighbours(idx, dist)``:
      idx (Q, k) int32. idx[q, j] = i means point i is the j-th nearest point to query q (j = 0 nearest);
        for id queries idx[q, 0] is the query's own id, even when a duplicate point also sits at distance 0.
      dist (Q, k) float32, Euclidean distances (not squared), non-decreasing along each row;
-       dist[:, -1] is the k-th neighbour distance, the patch radius of method.md §2.3.
+       dist[:, -1] is the k-th neighbour distance, the patch radius of docs/method.md §2.3.
 
 Every slot holds a real neighbour because k <= N is required: there is no fill value.
 The trees are built once per cloud by ``KnnIndex`` and reused by every query through it; queries run in row

@@ -1,4 +1,4 @@
-"""Evaluation metrics of the PCPNet-family protocol (method.md §1.2-1.4).
+"""Evaluation metrics of the PCPNet-family protocol (docs/method.md §1.2-1.4).
 
 Per shape, on its P evaluated (.pidx) points:
 

@@ -1,4 +1,4 @@
-"""Normal orientation: Hoppe's minimum-spanning-tree propagation and sign correction by a field (method.md §5).
+"""Normal orientation: Hoppe's minimum-spanning-tree propagation and sign correction by a field (docs/method.md §5).
 
     orient_mst(points (N,3) f32|f64, normals (N,3) f32|f64, k=10) -> (N,3) f32, normals[i] times +-1
     orient_through_cloud(cloud (N,3), ids (P,), normals (P,3), bridge (N,3), k=10) -> (P,3) f32, normals[p] times +-1
@@ -6,7 +6,7 @@
 
 Both only choose a sign per row: every output row is the input row or its negation, with the input's length (f32).
 
-``orient_mst`` (Hoppe et al. 1992; method.md §5.2): the symmetric kNN graph of the points (edge i-j when j is among
+``orient_mst`` (Hoppe et al. 1992; docs/method.md §5.2): the symmetric kNN graph of the points (edge i-j when j is among
 the k nearest neighbours of i or i among those of j) with edge cost 1 - |n_i . n_j| + EDGE_EPSILON, its minimum
 spanning forest, and per connected component a seed at its highest point (largest z, ties to the largest index)
 whose normal is turned to n_z > 0. Each normal is then flipped when it points against its tree parent's, the parent
@@ -110,7 +110,7 @@ def orient_mst(points: np.ndarray, normals: np.ndarray, k: int = 10, *,
 
 
 def sign_correct(normals: np.ndarray, field: np.ndarray) -> np.ndarray:
-    """Take only the sign from a field: sign(field[i] . normals[i]) * normals[i] (method.md §5.1, "seed use").
+    """Take only the sign from a field: sign(field[i] . normals[i]) * normals[i] (docs/method.md §5.1, "seed use").
 
     Args:
         normals: (N, 3) float, finite; the normals whose directions are kept.

@@ -1,4 +1,4 @@
-"""Training and inference batches assembled from one shape's cached arrays by index gathers (method.md §2.3-2.5).
+"""Training and inference batches assembled from one shape's cached arrays by index gathers (docs/method.md §2.3-2.5).
 
 Per shape (all loaded whole):
     points (N,3) f32, normals (N,3) f32 GT (or the CND-corrected targets), ids (Q,) int32 query ids,

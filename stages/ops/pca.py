@@ -1,4 +1,4 @@
-"""PCA frames of local patches and the patches expressed in them (method.md §2.5).
+"""PCA frames of local patches and the patches expressed in them (docs/method.md §2.5).
 
 In:  points (N, 3) float32/float64, the cloud;
      idx (Q, k) int32 from ``knn`` with point-id queries. idx[q, j] = i means point i is the j-th nearest

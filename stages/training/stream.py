@@ -1,5 +1,5 @@
 """The training stream: every random choice of an epoch is made up front in the main process, then batches are
-assembled by index gathers from shapes' arrays held in memory (method.md §2.2-2.5, §7, §8).
+assembled by index gathers from shapes' arrays held in memory (docs/method.md §2.2-2.5, §7, §8).
 
 An epoch plan is a list of batches; each batch is (shape index (B,), row (B,), draw (B,)), drawn by ``EpochSampler``
 uniformly without replacement from the concatenated query rows of all shapes, with a NumPy generator that keeps

@@ -36,7 +36,7 @@ REPRODUCIBLE_COLUMNS = LOG_COLUMNS[:4 + len(TERMS)]
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Everything that decides a trained model (method.md §4). milestones: epochs after which the LR is multiplied
+    """Everything that decides a trained model (docs/method.md §4). milestones: epochs after which the LR is multiplied
     by ``gamma`` (not below ``lr_floor``); samples_per_shape: patches per shape per epoch (the epoch draws
     samples_per_shape x shapes samples uniformly without replacement from all shapes' queries, §2.2); threads:
     torch intra-op threads on CPU (the reductions of a step split by it, so it decides the bits)."""
@@ -59,7 +59,7 @@ class TrainConfig:
 # 250 patches per shape on synth's 36 training shapes is about an hour; the quick network 0.09 s per batch of 32.
 PROFILES = {
     "paper": TrainConfig(),
-    # reduced for 2 CPU cores, about an hour on synth (not the paper setting; method.md §4 CPU note)
+    # reduced for 2 CPU cores, about an hour on synth (not the paper setting; docs/method.md §4 CPU note)
     "cpu": TrainConfig(network=NetworkConfig(patch_points=128, global_points=192, encode_knn=8, conv_channels=16,
                                              growth_rate=8, position_width=32, fusion_width=96, fusion_out=32,
                                              encoder_width=64, decoder_width=64, attention_width=32,

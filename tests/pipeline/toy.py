@@ -42,22 +42,22 @@ class GenParams(Params):
 
 
 def gen(ctx, params: GenParams) -> Result:
-    _log("gen", ctx.shape)
-    if ctx.shape in ctx.dataset.entry.model.fail:
-        raise InputError(f"{ctx.shape}.txt:3: toy failure")
+    _log("gen", ctx.member)
+    if ctx.member in ctx.dataset.entry.model.fail:
+        raise InputError(f"{ctx.member}.txt:3: toy failure")
     time.sleep(params.sleep)
-    n = ctx.dataset.meta[ctx.shape]["n"]
+    n = ctx.dataset.meta[ctx.member]["n"]
     values = (np.arange(n * params.rows * 3, dtype=np.float32).reshape(n * params.rows, 3) * params.scale)
     return Result({"values": values, "ids": np.arange(n * params.rows, dtype=np.int32)}, {"n": n})
 
 
 def double(ctx, params) -> Result:
-    _log("double", ctx.shape)
+    _log("double", ctx.member)
     return Result({"values": ctx.load("gen")["values"] * 2})
 
 
 def total(ctx, params) -> Result:
-    _log("total", ctx.shape)
+    _log("total", ctx.member)
     stores = ctx.load_all("double")
     return Result({"sums": np.array([stores[s]["values"].sum() for s in sorted(stores)], dtype=np.float64)})
 

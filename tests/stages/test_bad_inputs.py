@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import pipeline.store
-import stages.estimate
-import stages.source
+import stages.commands.estimate
+import stages.dag.source
 from pipeline.cli import build_parser
 from stages.app import main
 
@@ -265,7 +265,7 @@ def test_the_good_files_of_each_format_are_read(tmp_path, capsys):
              "g.off": ("OFF\n20 0 0\n" + ROWS).encode(),
              "gf.ply": _ply(F32 + (b"\x03" + np.arange(3, dtype="<i4").tobytes()) * 2,
                             extra_header="element face 2\nproperty list uchar int vertex_indices\n")}
-    from stages.cloud_io import read_cloud
+    from stages.formats.cloud_io import read_cloud
 
     for name, data in files.items():
         (tmp_path / name).write_bytes(data)
@@ -293,7 +293,7 @@ def test_an_os_refusal_outside_a_unit_is_one_line_and_exit_3(tmp_path, capsys, m
     def refuse(path, points, normals):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
 
-    monkeypatch.setattr(stages.estimate, "write_normals", refuse)
+    monkeypatch.setattr(stages.commands.estimate, "write_normals", refuse)
     (tmp_path / "c.xyz").write_text(ROWS)
     assert main(["estimate", str(tmp_path / "c.xyz"), "--k", "8", "--out", str(tmp_path / "o.ply")]) == 3
     assert capsys.readouterr().err == f"normals: error: {tmp_path}/o.ply: No space left on device\n"
@@ -306,7 +306,7 @@ def _boom(*args, **kwargs):
 @pytest.mark.parametrize("debug", ["", "--debug", "NORMALS_DEBUG"])
 def test_an_internal_error_is_one_line_exit_4_and_its_traceback_goes_to_the_log(tmp_path, capsys, monkeypatch,
                                                                                 debug):
-    monkeypatch.setattr(stages.source, "shape_attrs", _boom)
+    monkeypatch.setattr(stages.dag.source, "shape_attrs", _boom)
     if debug == "NORMALS_DEBUG":
         monkeypatch.setenv("NORMALS_DEBUG", "1")
     else:
@@ -327,7 +327,7 @@ def test_an_internal_error_is_one_line_exit_4_and_its_traceback_goes_to_the_log(
 
 
 def test_an_internal_error_outside_a_unit_creates_no_cache(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(stages.estimate, "read_cloud", _boom)
+    monkeypatch.setattr(stages.commands.estimate, "read_cloud", _boom)
     monkeypatch.chdir(tmp_path)
     assert main(["estimate", "c.xyz"]) == 4
     err = capsys.readouterr().err
@@ -340,8 +340,8 @@ def test_an_internal_error_outside_a_unit_creates_no_cache(tmp_path, capsys, mon
 
 def test_a_run_exits_with_its_worst_failure_class(tmp_path, capsys, monkeypatch):
     """One shape's input is malformed (1), another's compute hits a bug (4): --keep-going reports both, exits 4."""
-    original = stages.source.shape_attrs
-    monkeypatch.setattr(stages.source, "shape_attrs",
+    original = stages.dag.source.shape_attrs
+    monkeypatch.setattr(stages.dag.source, "shape_attrs",
                         lambda name, points: _boom() if name == "b100k" else original(name, points))
     root = tmp_path / "data"
     _write_set(root, {".xyz": _set(0, "1 2")(XYZ)}, train=[SHAPE, "b100k"])
@@ -357,7 +357,7 @@ def test_a_broken_pipe_exits_0_silently(tmp_path, capsys, monkeypatch):
     def closed(*args, **kwargs):
         raise BrokenPipeError(errno.EPIPE, "Broken pipe")
 
-    monkeypatch.setattr(stages.estimate, "read_cloud", closed)
+    monkeypatch.setattr(stages.commands.estimate, "read_cloud", closed)
     assert main(["estimate", str(tmp_path / "c.xyz")]) == 0
     assert capsys.readouterr().err == ""
 

@@ -5,7 +5,7 @@ import pandas as pd
 import pytest
 
 from stages.app import main
-from stages.confidence_report import noise_label, summarise_confidences
+from stages.commands.inspect_confidence import noise_label, summarise_confidences
 
 
 def test_summary_matches_numpy_per_noise_level():

@@ -6,8 +6,8 @@ import pytest
 
 from pipeline.api import Workspace
 from stages.app import PIPELINE, SHIPPED_MANIFEST, main
-from stages.cloud_io import read_cloud, write_normals
-from stages.estimate import estimate_normals
+from stages.formats.cloud_io import read_cloud, write_normals
+from stages.ops.estimate import estimate_normals
 from tests.tiny import tiny_workspace
 
 PARAMS = {"knn": {"k": 120}, "global_sampling": {"r": 64}, "queries": {"pool": 100},
@@ -100,7 +100,7 @@ def test_imported_normals_join_the_tables(tiny, tmp_path, capsys):
     gt_dir, flipped_dir = tmp_path / "gt", tmp_path / "flipped"
     gt_dir.mkdir(), flipped_dir.mkdir()
     view = ws.view("tiny")
-    tests = [s for s in view.shapes if view.in_group(s, "test")]
+    tests = [s for s in view.members if view.in_group(s, "test")]
     for shape in tests:
         source = ws.open("source", "tiny", shape)
         np.savetxt(gt_dir / f"{shape}.normals", source["normals"], fmt="%.6f")  # N rows
@@ -125,7 +125,7 @@ def test_imported_file_with_wrong_row_count_fails_its_unit(tiny, tmp_path):
     folder = tmp_path / "short"
     folder.mkdir()
     view = ws.view("tiny")
-    for shape in (s for s in view.shapes if view.in_group(s, "test")):
+    for shape in (s for s in view.members if view.in_group(s, "test")):
         np.savetxt(folder / f"{shape}.normals", np.tile([0.0, 0.0, 1.0], (7, 1)))
     extra = tmp_path / "m.yaml"
     extra.write_text(f"datasets:\n  tiny:\n    kind: generated\n    points: 2000\n    pidx: 80\n    train: [torus]\n"
@@ -210,7 +210,7 @@ def test_inspect_train_summarises_the_log_and_draws_the_curve(tiny, capsys):
 
 
 def test_predicted_normals_do_not_depend_on_the_batch_size(tiny, monkeypatch):
-    import stages.predict as predict
+    import stages.training.inference as predict
     from stages.ops.patches import ShapeArrays
 
     ws, shape = tiny[0], "d202k_noise_white_1.00e-01"
@@ -275,9 +275,9 @@ def test_trained_experiments_join_table1_and_the_ablation_table(tiny, capsys):
     t4 = {"train": {**PARAMS["train"], "weighting": "none", "qstn": False, "lambda_z": 0.0, "consistency": "mse"}}
     params = {**PARAMS, **t4}
     label = ws.open("train", "tiny", params=params).attrs["label"]
-    rmse = pd.DataFrame([{"column": c, "rmse": ws.open("evaluate", "tiny", u.shape, params=params).attrs["rmse"][label]}
+    rmse = pd.DataFrame([{"column": c, "rmse": ws.open("evaluate", "tiny", u.member, params=params).attrs["rmse"][label]}
                          for u in ws.units("evaluate", "tiny")
-                         for c in ws.open("evaluate", "tiny", u.shape, params=params).attrs["columns"]])
+                         for c in ws.open("evaluate", "tiny", u.member, params=params).attrs["columns"]])
     expected = rmse.groupby("column")["rmse"].mean()
     assert ablation.loc["two branch: baseline", "Average"] == pytest.approx(expected.mean(), abs=1e-3)
     assert ablation.loc["two branch: baseline", "Average (PCPNet, quoted)"] == 9.97
@@ -286,7 +286,7 @@ def test_trained_experiments_join_table1_and_the_ablation_table(tiny, capsys):
 
 def test_poisson_from_radial_normals_recovers_the_sphere():
     pytest.importorskip("pymeshlab", reason="Poisson reconstruction is the optional extra normals[poisson]")
-    from stages.poisson import poisson_mesh, surface_distances
+    from stages.commands.reconstruct import poisson_mesh, surface_distances
 
     rng = np.random.default_rng(2)
     points = rng.normal(size=(4000, 3))
@@ -317,7 +317,8 @@ def test_reconstruct_writes_a_mesh_per_oriented_row(tiny, capsys):
 def test_exported_model_estimates_a_users_cloud_as_the_predict_stage_does(tiny, tmp_path, capsys):
     import zlib
 
-    from stages.model_file import cloud_normals, load_model_file
+    from stages.formats.model_file import load_model_file
+    from stages.training.inference import cloud_normals
 
     ws, manifest, _ = tiny
     common = ["--manifest", str(manifest), "--dataset", "tiny", "--cache", str(ws.cache.root), *P]
@@ -327,7 +328,7 @@ def test_exported_model_estimates_a_users_cloud_as_the_predict_stage_does(tiny, 
     assert model.r_prime == 64 and model.label == "Ours(N) [quick]"
     shape = "d202k_noise_white_1.00e-01"
     source = ws.open("source", "tiny", shape)
-    from stages.global_sampling import GlobalSamplingParams
+    from stages.dag.global_sampling import GlobalSamplingParams
 
     seed = [GlobalSamplingParams().seed, zlib.crc32(shape.encode())]
     normals = cloud_normals(source["points"], model, seed=seed)

@@ -25,9 +25,9 @@ def test_synth_has_pcpnet_list_structure():
     assert "sphere_analytic100k_noise_white_1.00e-02" in view.groups["test/0.12%"]
     assert "ball100k_ddist_minmax_layers" in view.groups["test/Striped"]
     assert not any("analytic" in s for s in view.groups["test/Gradient"])
-    assert all(view.meta[s]["points"] == 100_000 for s in view.shapes)
+    assert all(view.meta[s]["points"] == 100_000 for s in view.members)
     mini = ws.view("synth-mini")
-    assert set(mini.groups) == set(view.groups) and len(mini.shapes) < len(view.shapes)
+    assert set(mini.groups) == set(view.groups) and len(mini.members) < len(view.members)
 
 
 def test_same_seed_gives_byte_identical_stores_and_another_seed_differs(tmp_path):
@@ -66,7 +66,7 @@ def test_export_then_ingest_as_pcpnet_dir_round_trips(tmp_path, capsys):
     back.write_text(f"datasets:\n  back:\n    kind: pcpnet_dir\n    root: {out}\n    train: [trainingset.txt]\n")
     ws = Workspace(PIPELINE, [SHIPPED_MANIFEST, manifest, back], cache)
     assert ws.run(datasets=["back"], only=["source"], scheduler="sync").ok
-    for shape in ws.view("back").shapes:
+    for shape in ws.view("back").members:
         ours, theirs = ws.open("source", "back", shape), ws.open("source", "tiny", shape)
         assert np.abs(ours["points"] - theirs["points"]).max() <= 5e-7 + 1e-6 * np.abs(theirs["points"]).max()
         assert np.array_equal(ours["pidx"], theirs["pidx"])
@@ -87,7 +87,7 @@ def test_add_meshes_builds_a_benchmark_from_mesh_files(tmp_path, shared_data, ca
     assert main(["plan", "--json", "--manifest", str(target), "--dataset", "mine", "--cache", str(tmp_path / "c"),
                  "--only", "source"]) == 0
     plan = json.loads(capsys.readouterr().out.split("\n", 1)[1])
-    shapes = sorted(p["shape"] for p in plan)
+    shapes = sorted(p["member"] for p in plan)
     assert {p["action"] for p in plan} == {"reuse"} and len(shapes) == 4 + 6
     assert "fandisk2k_ddist_minmax" in shapes and "stanford-bunny2k_noise_white_1.00e-01" in shapes
 

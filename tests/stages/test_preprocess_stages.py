@@ -31,12 +31,12 @@ def test_each_stage_writes_exactly_its_declared_arrays_deterministically(tiny, t
         pytest.skip("imported has units only where a dataset names imported methods (test_evaluation_stages.py)")
     assert units
     for item in units:
-        store = ws.open(stage, "tiny", item.unit.shape, params=PARAMS)
+        store = ws.open(stage, "tiny", item.unit.member, params=PARAMS)
         assert sorted(store.arrays) == sorted(o.name for o in declared.outputs)
         for out in declared.outputs:
             assert np.dtype(store.arrays[out.name]["dtype"]) == np.dtype(out.dtype)
             assert len(store.arrays[out.name]["shape"]) == len(out.shape)
-        assert again.open(stage, "tiny", item.unit.shape, params=PARAMS).arrays == store.arrays
+        assert again.open(stage, "tiny", item.unit.member, params=PARAMS).arrays == store.arrays
 
 
 def test_queries_are_pidx_for_test_shapes_and_a_pool_for_training_shapes(tiny):
@@ -96,5 +96,5 @@ def test_a_sigma_change_recomputes_only_confidence_and_its_dependents(tiny):
 
 def test_only_training_shapes_get_confidences(tiny):
     ws = tiny[0]
-    shapes = {i.unit.shape for i in ws.plan(["tiny"], params=PARAMS) if i.unit.stage == "confidence"}
+    shapes = {i.unit.member for i in ws.plan(["tiny"], params=PARAMS) if i.unit.stage == "confidence"}
     assert shapes == {"torus1500", "torus1500_noise_white_5.00e-02"}

@@ -191,7 +191,7 @@ def test_cli_plan_json_status_inspect_verify_gc(tmp_path, capsys):
     assert main(["plan", "--json", *src, *m]) == 0
     assert {p["reason"] for p in json.loads(capsys.readouterr().out)} == {"cached"}
     assert main(["inspect", "source", "--shape", "nope", *m]) == 2
-    assert "has no unit for shape 'nope'" in capsys.readouterr().err
+    assert "has no unit for member 'nope'" in capsys.readouterr().err
     assert main(["plan", "--bogus", *m]) == 2
     assert "unrecognized arguments: --bogus" in capsys.readouterr().err
 

@@ -4,7 +4,7 @@ boundary checks.
 
 Parameter counts (weights, biases and BatchNorm affine vectors; running statistics excluded):
   Network(NetworkConfig())        4,075,979 = 3,274,183 backbone (1,480,754 per encoder) + 801,796 QSTN
-                                  (method.md §3.1/§3.2: about 3.27 M + 0.80 M; SHS's 65-parameter sign
+                                  (docs/method.md §3.1/§3.2: about 3.27 M + 0.80 M; SHS's 65-parameter sign
                                   logit is omitted, §9.13)
   Network(NetworkConfig.tiny())   64,579
 """

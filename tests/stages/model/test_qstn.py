@@ -89,7 +89,7 @@ def test_qstn_with_a_zero_last_layer_gives_the_identity():
 def test_paper_qstn_has_pcpnet_parameter_count():
     c1, c2, c3, f1, f2 = PAPER_WIDTHS
     # Conv/linear weights and biases plus BatchNorm's two affine vectors per hidden layer: 801,796, the
-    # "about 0.80 M" of method.md §3.2.
+    # "about 0.80 M" of docs/method.md §3.2.
     expected = sum(i * o + o for i, o in [(3, c1), (c1, c2), (c2, c3), (c3, f1), (f1, f2), (f2, 4)])
     expected += 2 * (c1 + c2 + c3 + f1 + f2)
     assert sum(p.numel() for p in QSTN().parameters()) == expected == 801_796

@@ -1,4 +1,4 @@
-"""Confidences (method.md §7) and CND normals (§8) on closed forms: a clean cloud scores 1, a point lifted d off
+"""Confidences (docs/method.md §7) and CND normals (§8) on closed forms: a clean cloud scores 1, a point lifted d off
 a sampled plane is d away, angles of 0, 45, 90, 135 and 180 degrees, c = 1/e at d = sigma."""
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""Global sampling (method.md §2.4): its law against exact enumeration and a slow sequential oracle, its structure
+"""Global sampling (docs/method.md §2.4): its law against exact enumeration and a slow sequential oracle, its structure
 (query included, distinct ids, -1 fill), reproducibility, and the weights rebuilt for inspection."""
 import itertools
 from collections import Counter

@@ -1,4 +1,4 @@
-"""Evaluation metrics against hand-built cases with known answers (method.md §1.2-1.4)."""
+"""Evaluation metrics against hand-built cases with known answers (docs/method.md §1.2-1.4)."""
 import numpy as np
 import pytest
 
@@ -14,7 +14,7 @@ from stages.ops.metrics import (
     unoriented_angles,
 )
 
-# Seed Table 1, PCA (PCPNet) row, and its quoted average (method.md §1.3).
+# Seed Table 1, PCA (PCPNet) row, and its quoted average (docs/method.md §1.3).
 _PCA_ROW = {"None": 12.29, "0.12%": 12.87, "0.6%": 18.38, "1.2%": 27.52, "Striped": 13.66, "Gradient": 12.81}
 
 

@@ -1,4 +1,4 @@
-"""PCA frames (method.md §2.5): planes map their normal to +-z, known axes come back in variance order, frames
+"""PCA frames (docs/method.md §2.5): planes map their normal to +-z, known axes come back in variance order, frames
 rotate with the input, and they match a slow per-patch SVD up to column signs."""
 import numpy as np
 import pytest

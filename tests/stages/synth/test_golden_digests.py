@@ -60,7 +60,7 @@ def _source_keys(tmp_path: Path) -> dict[str, str]:
     manifest.write_text("datasets:\n  tiny:\n    kind: generated\n    points: 500\n    pidx: 50\n"
                         "    train: [torus]\n    test: [can]\n    analytic: []\n")
     ws = Workspace(PIPELINE, [SHIPPED_MANIFEST, manifest], tmp_path / "cache")
-    return {item.unit.shape: item.key for item in ws.plan(["tiny"], only=["source"])}
+    return {item.unit.member: item.key for item in ws.plan(["tiny"], only=["source"])}
 
 
 def test_identity_names_the_installed_versions():

@@ -1,4 +1,4 @@
-"""A per-shape neural gradient field fitted to a cloud without GT normals (NeuralGF, method.md §5.1).
+"""A per-shape neural gradient field fitted to a cloud without GT normals (NeuralGF, docs/method.md §5.1).
 
     fit_neural_gf(points (N,3) f32|f64, config, seed=2023) -> NeuralGFModel
     gradient_normals(model, points (Q,3) f32|f64)            -> (Q,3) f32 unit, normalise(g0 + g1), INWARD
@@ -8,7 +8,7 @@
 The field f: R^3 -> R is an MLP (ReLU, ``hidden_layers`` x ``hidden_width``, the input re-concatenated before the
 middle layer and the sum scaled by 1/sqrt(2)) on coordinates centred on the bounding-box centre and divided by the
 largest bounding-box extent. Geometric initialisation makes f about 0.5 - |x| > 0 inside, and training normally
-keeps that sign, so the gradient points INWARD (method.md §5.1, §9.10); ``outward_normals`` turns it outward and
+keeps that sign, so the gradient points INWARD (docs/method.md §5.1, §9.10); ``outward_normals`` turns it outward and
 checks the result globally. With g_hat the unit gradient, a query q moves twice:
 q1 = q - f(q) g_hat(q), and the normal is normalise(g_hat(q) + g_hat(q1)).
 
@@ -56,7 +56,7 @@ _CONSISTENCY_SHARPNESS = 60.0
 _COPIES_QUERY_BUDGET = 1_000_000
 _COPIES_MIN = 10
 _DIS_SCALE_REFERENCE_N = 20_000
-PAPER_SEED = 2023  # NeuralGF's default seed (method.md §5.1)
+PAPER_SEED = 2023  # NeuralGF's default seed (docs/method.md §5.1)
 
 
 def _int_in(low: int) -> dict:
@@ -71,7 +71,7 @@ def _float_above(low: float) -> dict:
 
 @dataclass(frozen=True)
 class NeuralGFConfig:
-    """Settings of one fit; the defaults are method.md §5.1's (``paper()``), meant for a GPU.
+    """Settings of one fit; the defaults are docs/method.md §5.1's (``paper()``), meant for a GPU.
 
     hidden_layers: hidden ReLU layers, int >= 2, default 8; the input is re-concatenated before layer
         hidden_layers // 2.
@@ -116,7 +116,7 @@ class NeuralGFConfig:
 
     @classmethod
     def paper(cls) -> NeuralGFConfig:
-        """method.md §5.1 as published: 8 x 256, 20000 iterations of 5000 + 2500 points. GPU minutes per shape."""
+        """docs/method.md §5.1 as published: 8 x 256, 20000 iterations of 5000 + 2500 points. GPU minutes per shape."""
         return cls()
 
     @classmethod
@@ -155,7 +155,7 @@ class NeuralGFModel:
 
 
 def fit_neural_gf(points: np.ndarray, config: NeuralGFConfig, seed: int = PAPER_SEED) -> NeuralGFModel:
-    """Fit the field of method.md §5.1 to one cloud (no normals used).
+    """Fit the field of docs/method.md §5.1 to one cloud (no normals used).
 
     Args:
         points: (N, 3) float32 or float64, finite, not all equal; N >= max(dis_k + 1, 8).
@@ -193,7 +193,7 @@ def gradient_normals(model: NeuralGFModel, points: np.ndarray) -> np.ndarray:
         points: (Q, 3) float32 or float64, finite, in the coordinates the model was fitted in.
 
     Returns:
-        (Q, 3) float32 unit rows pointing INWARD (towards f > 0, NeuralGF's sign, method.md §9.10); a zero row
+        (Q, 3) float32 unit rows pointing INWARD (towards f > 0, NeuralGF's sign, docs/method.md §9.10); a zero row
         where the two unit gradients cancel or the field is flat.
     """
     if not isinstance(model, NeuralGFModel):
@@ -240,7 +240,7 @@ def orient_neural_gf(
 ) -> np.ndarray:
     """Orient given normals with a field fitted to the cloud: sign_correct(normals, outward_normals(fit)).
 
-    Only the sign comes from the field (method.md §5.1, "seed use"): n_i = sign(n_field,i . n_i) n_i.
+    Only the sign comes from the field (docs/method.md §5.1, "seed use"): n_i = sign(n_field,i . n_i) n_i.
 
     Args:
         points: (N, 3) float32 or float64, finite; the cloud the field is fitted to (see ``fit_neural_gf``).

@@ -1,4 +1,4 @@
-"""Stage ``global_sampling``: D global samples of r' points per query by the paper's eq. 1 (method.md §2.4)
+"""Stage ``global_sampling``: D global samples of r' points per query by the paper's eq. 1 (docs/method.md §2.4)
 -> idx (D,Q,R) int32 (-1 fill when N < r'), dmax (Q,) f32, r_set (D,Q,M) int32 (the random set R of each draw).
 
 ``dmax`` and ``r_set`` are what defines each query's probabilities, so an inspector can rebuild them with
@@ -37,7 +37,7 @@ def compute(ctx: Context, params: GlobalSamplingParams) -> Result:
     queries = ctx.load("queries")
     draws = params.draws_train if queries.attrs["role"] == "train" else params.draws_test
     sample = global_sample(points, queries["ids"], params.r, draws=draws,
-                           seed=[params.seed, zlib.crc32(ctx.shape.encode())])
+                           seed=[params.seed, zlib.crc32(ctx.member.encode())])
     return Result({"idx": sample.idx, "dmax": sample.dmax, "r_set": sample.r_set}, {"draws": draws})
 
 

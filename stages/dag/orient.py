@@ -1,5 +1,5 @@
 """Stage ``orient``: consistently oriented normals of a test shape's evaluation points, from an unoriented method's
-(method.md §5) -> normals (M,P,3) f32; attrs ``methods`` ("PCA (k=112) + MST", "Ours(N) + NGF-sign", ...).
+(docs/method.md §5) -> normals (M,P,3) f32; attrs ``methods`` ("PCA (k=112) + MST", "Ours(N) + NGF-sign", ...).
 
 ``mst``: Hoppe's minimum-spanning-tree propagation over a kNN graph (``mst_k`` neighbours; per connected component
 its highest point is turned to +z). ``mst_graph = cloud`` (default) builds the graph over the whole cloud, the
@@ -21,10 +21,10 @@ from pydantic import Field
 from pipeline.context import Context
 from pipeline.datasets import DatasetView
 from pipeline.stage import Dep, Output, Params, Result, Stage
-from stages.baseline import is_test_shape
-from stages.ops.neural_gf import NeuralGFConfig, fit_neural_gf, outward_normals
-from stages.estimate import estimate_normals
+from stages.ops.estimate import estimate_normals
 from stages.ops.orient_mst import graph_neighbours, orient_mst, orient_through_cloud, sign_correct
+from stages.selectors import is_test_shape
+from stages.training.neural_field import NeuralGFConfig, fit_neural_gf, outward_normals
 from stages.training.threads import torch_build
 
 NAME = "orient"

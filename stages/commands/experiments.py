@@ -1,5 +1,5 @@
 """Named experiments: parameter overrides on top of a base setting (the profile, epochs, ... given by ``-p``), one
-trained network each, and the table of the paper each belongs to (method.md §6 Table 4, §9.6-9.7 Table 5).
+trained network each, and the table of the paper each belongs to (docs/method.md §6 Table 4, §9.6-9.7 Table 5).
 
 An experiment's row enters the report when its ``train`` unit is complete for base + overrides ("renders whichever
 were trained"); ``normals experiments --run NAME`` trains and evaluates one. Experiments whose overrides give the

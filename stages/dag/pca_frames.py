@@ -1,4 +1,4 @@
-"""Stage ``pca_frames``: each query's PCA rotation of its normalised local patch (method.md §2.5), for a patch of
+"""Stage ``pca_frames``: each query's PCA rotation of its normalised local patch (docs/method.md §2.5), for a patch of
 the first ``k`` cached neighbours -> frames (Q,3,3) f32, columns by decreasing variance (column 2 ~ the normal),
 p' = p @ frames[q]; radius (Q,) f32 the distance to the k-th neighbour, the patch's scale.
 
@@ -32,16 +32,16 @@ def compute(ctx: Context, params: PcaFramesParams) -> Result:
     cached = knn["idx"].shape[1]
     k = params.k or cached
     if k > cached:
-        raise InputError(f"{ctx.shape}: pca_frames.k = {k} exceeds the cached knn.k = {cached}")
+        raise InputError(f"{ctx.member}: pca_frames.k = {k} exceeds the cached knn.k = {cached}")
     degenerate = cloud_degeneracy(points)
     if degenerate is not None:
-        raise InputError(f"{ctx.shape}: {degenerate}: no patch has a plane, so no frame is defined")
+        raise InputError(f"{ctx.member}: {degenerate}: no patch has a plane, so no frame is defined")
     idx = knn["idx"][:, :k]
     radius = knn["kth"] if k == cached else np.linalg.norm(points[idx[:, -1]] - points[idx[:, 0]], axis=1)
     radius = radius.astype(np.float32)
     flat = np.flatnonzero(~(radius > 0))
     if flat.size:
-        raise InputError(f"{ctx.shape}: the {k} nearest neighbours of point {idx[flat[0], 0]} all sit at its position "
+        raise InputError(f"{ctx.member}: the {k} nearest neighbours of point {idx[flat[0], 0]} all sit at its position "
                          f"(duplicate points; {flat.size} such queries): its patch has no radius")
     return Result({"frames": pca_frames(points, idx, radius), "radius": radius}, {"k": k})
 

@@ -19,7 +19,7 @@ VERSION = 1
 
 
 class QueriesParams(Params):
-    pool: int | Literal["all"] = Field(20000, description="training queries per shape (method.md §2.2), or 'all'")
+    pool: int | Literal["all"] = Field(20000, description="training queries per shape (docs/method.md §2.2), or 'all'")
     seed: int = Field(0, ge=0)
 
 
@@ -37,8 +37,8 @@ def training_pool(n_points: int, pool: int | str, shape: str, seed: int) -> np.n
 
 def compute(ctx: Context, params: QueriesParams) -> Result:
     source = ctx.load("source")
-    if ctx.dataset.in_group(ctx.shape, "train"):
-        ids = training_pool(source.attrs["n_points"], params.pool, ctx.shape, params.seed)
+    if ctx.dataset.in_group(ctx.member, "train"):
+        ids = training_pool(source.attrs["n_points"], params.pool, ctx.member, params.seed)
         role = "train"
     else:
         ids, role = np.asarray(source["pidx"], dtype=np.int32), "test"

@@ -18,9 +18,9 @@ from pipeline.context import Context
 from pipeline.datasets import DatasetView
 from pipeline.errors import InputError
 from pipeline.stage import Output, Params, Result, Stage
-from stages.cloud_formats import check_declared_counts
+from stages.formats.cloud_formats import check_declared_counts
 from stages.naming import parse_shape_name
-from stages.pcpnet_io import check_unit_normals, parse_float_table, parse_pidx
+from stages.formats.pcpnet_io import check_unit_normals, parse_float_table, parse_pidx
 
 NAME = "source"
 VERSION = 1
@@ -119,10 +119,10 @@ def _read_pcpnet(shape: str, meta: dict, params: SourceParams) -> tuple[np.ndarr
 
 
 def compute(ctx: Context, params: SourceParams) -> Result:
-    meta = ctx.dataset.meta[ctx.shape]
+    meta = ctx.dataset.meta[ctx.member]
     read = _read_pcpnet if meta["kind"] == "pcpnet_dir" else lambda s, m, p: _generate(s, m)
-    points, normals, pidx = read(ctx.shape, meta, params)
-    return Result({"points": points, "normals": normals, "pidx": pidx}, shape_attrs(ctx.shape, points))
+    points, normals, pidx = read(ctx.member, meta, params)
+    return Result({"points": points, "normals": normals, "pidx": pidx}, shape_attrs(ctx.member, points))
 
 
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=SourceParams, input_files=_files, key_extra=_generator_settings,

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from stages.ops.neural_gf import (
+from stages.training.neural_field import (
     NeuralGFConfig,
     NeuralGFModel,
     _learning_rate,
@@ -44,7 +44,7 @@ def test_gradient_normals_are_radial_and_inward(sphere, model):
     assert normals.dtype == np.float32 and normals.shape == (N, 3)
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-5)
     assert (_sign_free_degrees(normals, truth) < 20).mean() > 0.95
-    # NeuralGF's convention (method.md §9.10): f > 0 inside, so the gradient points towards the centre.
+    # NeuralGF's convention (docs/method.md §9.10): f > 0 inside, so the gradient points towards the centre.
     assert (np.einsum("ij,ij->i", normals, truth) < 0).mean() > 0.95
     assert model.losses.shape == (TINY.iterations,) and model.losses[-1] < model.losses[0]
 

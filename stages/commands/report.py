@@ -2,7 +2,7 @@
 
 - table1_unoriented / table2_oriented / table3_cnd (.md and .csv): one row per method, the columns None, 0.12%,
   0.6%, 1.2%, Striped, Gradient (the mean over a column's shapes of the per-shape RMSE) and Average (the mean of
-  the six), method.md §1.3. The paper's quoted rows follow ours, marked ``(PCPNet, quoted)``.
+  the six), docs/method.md §1.3. The paper's quoted rows follow ours, marked ``(PCPNet, quoted)``.
 - per_shape.csv: method, shape, column, rmse, oriented_rmse, cnd_rmse (read it with pandas'
   ``keep_default_na=False``: the column named ``None`` is a name, not a missing value).
 - pgp.png: the PGP curve per column (mean over the column's shapes), one line per method, like the paper's Fig. 4.
@@ -20,7 +20,7 @@ import pandas as pd
 from pipeline.errors import SetupError
 from pipeline.keys import canonical_json
 from stages.datasets import COLUMNS
-from stages.experiments import (
+from stages.commands.experiments import (
     EXPERIMENTS,
     TABLE_TITLES,
     Experiment,
@@ -28,9 +28,9 @@ from stages.experiments import (
     is_trained,
 )
 from stages.ops.metrics import category_mean, table_average
-from stages.orient import SUFFIX as ORIENT_SUFFIX
+from stages.dag.orient import SUFFIX as ORIENT_SUFFIX
 
-# method.md §6 (seed Tables 1 and 2, PCPNet); Table 3 quotes only what §9.7 gives.
+# docs/method.md §6 (seed Tables 1 and 2, PCPNet); Table 3 quotes only what §9.7 gives.
 QUOTED = {
     "table1_unoriented": {
         "Jet (PCPNet, quoted)": [12.35, 12.84, 18.33, 27.68, 13.39, 13.13, 16.29],
@@ -152,7 +152,7 @@ def _evaluations(ws: Any, name: str, params: dict) -> dict[str, Any]:
     if report.failures:
         first = report.failures[0]
         raise SetupError(f"cannot report: {len(report.failures)} units failed, e.g. {first.unit}: {first.error}")
-    return {u.shape: ws.open("evaluate", name, u.shape, params=params) for u in ws.units("evaluate", name)}
+    return {u.member: ws.open("evaluate", name, u.member, params=params) for u in ws.units("evaluate", name)}
 
 
 def experiment_table(results: list[tuple[Experiment, str, pd.DataFrame]]) -> pd.DataFrame:

@@ -67,11 +67,11 @@ def plot_confidence_histograms(samples: pd.DataFrame, path: Path, title: str) ->
     plt.close(fig)
 
 
-def inspect_confidence(ws: Any, *, dataset: str | None, shape: str | None,
+def inspect_confidence(ws: Any, *, dataset: str | None, member: str | None,
                        params: Mapping[str, Mapping[str, Any]], out: Path | None) -> str:
     """Compute (or reuse) the confidences of ``dataset`` (one ``shape`` if given), then tabulate and plot them."""
-    name = ws.dataset_names([dataset] if dataset else None)[0]
-    units = [u for u in ws.units("confidence", name) if shape is None or u.shape == shape]
+    name, shape = ws.dataset_names([dataset] if dataset else None)[0], member
+    units = [u for u in ws.units("confidence", name) if shape is None or u.member == shape]
     if not units:
         raise SetupError(f"dataset {name!r} has no training shape {shape!r}" if shape
                          else f"dataset {name!r} has no training shapes, so no confidences")
@@ -81,8 +81,8 @@ def inspect_confidence(ws: Any, *, dataset: str | None, shape: str | None,
         raise SetupError(f"cannot inspect confidences: {first.unit} failed: {first.error}")
     frames = []
     for unit in units:
-        store = ws.open("confidence", name, unit.shape, params=params)
-        frames.append(pd.DataFrame({"shape": unit.shape, "noise": store.attrs["noise"],
+        store = ws.open("confidence", name, unit.member, params=params)
+        frames.append(pd.DataFrame({"shape": unit.member, "noise": store.attrs["noise"],
                                     "c_s": store["c_s"], "c_n": store["c_n"]}))
     samples = pd.concat(frames, ignore_index=True)
     table = summarise_confidences(samples)

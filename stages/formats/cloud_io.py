@@ -1,7 +1,7 @@
 """Reading and writing users' point clouds for ``normals estimate``.
 
 read_cloud(path) -> points (N,3) float64 from ``.xyz`` (3 columns; PCPNet's format), ``.ply`` (ASCII or binary, read by
-``stages.cloud_formats``: the header is checked against the body), ``.pcd`` (PCL, ASCII or binary,
+``stages.formats.cloud_formats``: the header is checked against the body), ``.pcd`` (PCL, ASCII or binary,
 fields x y z as float32/float64) or any other file trimesh reads (OBJ, OFF, STL, GLB...: the vertices).
 write_normals(path, points, normals): ``.ply`` (binary PLY with x y z nx ny nz float32) or ``.xyz`` (writes
 ``.xyz`` and a ``.normals`` beside it) or ``.normals`` (normals only).
@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError
-from stages.cloud_formats import check_off, check_stl, read_pcd, read_ply
-from stages.pcpnet_io import FLOAT32_MAX, parse_float_table
+from stages.formats.cloud_formats import check_off, check_stl, read_pcd, read_ply
+from stages.formats.pcpnet_io import FLOAT32_MAX, parse_float_table
 
 OUTPUT_SUFFIXES = (".ply", ".xyz", ".normals")
 

@@ -1,4 +1,4 @@
-"""Stage ``baseline``: classical normals of a test shape's evaluation points from its cached kNN (method.md §6)
+"""Stage ``baseline``: classical normals of a test shape's evaluation points from its cached kNN (docs/method.md §6)
 -> normals (M,P,3) f32, one row per method: PCA at each ``pca_k`` and n-jet at ``jet_k``; attrs ``methods`` names
 them in that order. One kNN at the largest k serves the smaller ones by prefix.
 """
@@ -8,10 +8,10 @@ import numpy as np
 from pydantic import Field
 
 from pipeline.context import Context
-from pipeline.datasets import DatasetView
 from pipeline.errors import InputError
 from pipeline.stage import Dep, Output, Params, Result, Stage
 from stages.ops.baselines import jet_normals, pca_normals
+from stages.selectors import is_test_shape
 
 NAME = "baseline"
 VERSION = 1
@@ -26,10 +26,6 @@ class BaselineParams(Params):
 OUTPUTS = (Output("normals", ("M", "P", 3), "float32", chunks=(1, None, None)),)
 
 
-def is_test_shape(view: DatasetView, shape: str) -> bool:
-    return view.in_group(shape, "test")
-
-
 def method_names(params: BaselineParams) -> list[str]:
     return [f"PCA (k={k})" for k in params.pca_k] + [f"Jet (k={params.jet_k})"]
 
@@ -39,7 +35,7 @@ def compute(ctx: Context, params: BaselineParams) -> Result:
     idx = ctx.load("knn")["idx"]
     largest = max(*params.pca_k, params.jet_k)
     if largest > idx.shape[1]:
-        raise InputError(f"{ctx.shape}: baseline k = {largest} needs knn.k >= {largest}; the cached kNN has "
+        raise InputError(f"{ctx.member}: baseline k = {largest} needs knn.k >= {largest}; the cached kNN has "
                          f"k = {idx.shape[1]}")
     normals = [pca_normals(points, idx, k) for k in params.pca_k]
     normals.append(jet_normals(points, idx, params.jet_k, degree=params.jet_degree))

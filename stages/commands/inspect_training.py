@@ -48,7 +48,7 @@ def plot_training_curve(log: pd.DataFrame, path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def inspect_training(ws: Any, *, dataset: str | None, shape: str | None, params: Mapping[str, Mapping[str, Any]],
+def inspect_training(ws: Any, *, dataset: str | None, member: str | None, params: Mapping[str, Mapping[str, Any]],
                      out: Path | None) -> str:
     """Train (or reuse) the dataset's model, then summarise and plot its log."""
     name = ws.dataset_names([dataset] if dataset else None)[0]

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError
-from stages.pcpnet_io import parse_float_table, text_problem
+from stages.formats.pcpnet_io import parse_float_table, text_problem
 
 _PCD_TYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("I", 4): "<i4", ("U", 4): "<u4", ("I", 2): "<i2", ("U", 2): "<u2",
               ("I", 1): "i1", ("U", 1): "u1"}

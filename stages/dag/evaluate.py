@@ -1,4 +1,4 @@
-"""Stage ``evaluate``: every method's errors on one test shape, by the PCPNet-family protocol (method.md §1.2-1.4)
+"""Stage ``evaluate``: every method's errors on one test shape, by the PCPNet-family protocol (docs/method.md §1.2-1.4)
 -> unoriented (M,P) f32 degrees in [0, 90]; oriented (M,P) f32 in [0, 180] after SHS's global-flip rule; cnd (M,P)
 f32, the unoriented error against the clean twin's normal at the nearest clean point (CND reference); pgp (M,T) f32
 the PGP curve at thresholds 0..30 degrees. attrs: methods, rmse / oriented_rmse / cnd_rmse / flipped per method,
@@ -11,10 +11,8 @@ import numpy as np
 from pipeline.context import Context
 from pipeline.datasets import DatasetView
 from pipeline.stage import Dep, NoParams, Output, Result, Stage
-from stages.baseline import is_test_shape
-from stages.imported import has_imports
 from stages.ops.metrics import PGP_THRESHOLDS, cnd_reference, oriented_angles, pgp_curve, rmse, unoriented_angles
-from stages.twin_match import clean_twin
+from stages.selectors import clean_twin, has_imports, is_test_shape
 
 NAME = "evaluate"
 VERSION = 1
@@ -58,7 +56,7 @@ def compute(ctx: Context, params: NoParams) -> Result:
         pgp.append(pgp_curve(unoriented[-1]))
     arrays = {name: np.asarray(values, dtype=np.float32).reshape(len(methods), -1)
               for name, values in (("unoriented", unoriented), ("oriented", oriented), ("cnd", cnd), ("pgp", pgp))}
-    attrs = {"methods": methods, "columns": table_columns(ctx.dataset, ctx.shape),
+    attrs = {"methods": methods, "columns": table_columns(ctx.dataset, ctx.member),
              "thresholds": list(PGP_THRESHOLDS), "flipped": dict(zip(methods, flipped))}
     for name, values in (("rmse", unoriented), ("oriented_rmse", oriented), ("cnd_rmse", cnd)):
         attrs[name] = {m: rmse(v) for m, v in zip(methods, values)}
@@ -66,6 +64,6 @@ def compute(ctx: Context, params: NoParams) -> Result:
 
 
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS,
-              deps=(Dep("source"), Dep("source", alias="clean", shapes=clean_twin), Dep("baseline"), Dep("predict"),
-                    Dep("orient"), Dep("imported", shapes=_imported_shape)),
+              deps=(Dep("source"), Dep("source", alias="clean", members=clean_twin), Dep("baseline"), Dep("predict"),
+                    Dep("orient"), Dep("imported", members=_imported_shape)),
               applies=is_test_shape, description="per-point angle errors, per-shape RMSE and PGP of every method")

@@ -29,8 +29,8 @@ def write_pcpnet_files(out: Path, name: str, points: np.ndarray, normals: np.nda
 def export(ws: Workspace, dataset: str, out: Path, shapes: list[str] | None = None) -> list[str]:
     """Compute (or reuse) the source stores of ``dataset`` and write them to ``out`` as PCPNet files."""
     view = ws.view(dataset)
-    wanted = shapes or list(view.shapes)
-    unknown = [s for s in wanted if s not in view.shapes]
+    wanted = shapes or list(view.members)
+    unknown = [s for s in wanted if s not in view.members]
     if unknown:
         raise SetupError(f"dataset {dataset!r} has no shape {unknown[0]!r}")
     report = ws.run(datasets=[dataset], only=["source"], scheduler="threads", keep_going=True)
@@ -92,7 +92,7 @@ def cmd_add_meshes(args: argparse.Namespace, ws: Workspace) -> int:
     entry = {"kind": "mesh_dir", "root": str(args.dir.resolve()), "points": args.points, "train": args.train}
     ws, report = _record_and_run(ws, args.to, args.name, entry, "source")
     view = ws.view(args.name)
-    print(f"dataset {args.name!r} ({len(view.shapes)} clouds) added to {args.to}; "
+    print(f"dataset {args.name!r} ({len(view.members)} clouds) added to {args.to}; "
           f"use: normals run --manifest {args.to} --dataset {args.name}")
     return 0 if report.ok else 1
 
@@ -122,7 +122,7 @@ def cmd_import_normals(args: argparse.Namespace, ws: Workspace) -> int:
     folder = args.dir.resolve()
     if not folder.is_dir():
         raise SetupError(f"{args.dir}: not a folder")
-    tests = [s for s in view.shapes if view.in_group(s, "test")]
+    tests = [s for s in view.members if view.in_group(s, "test")]
     found = [s for s in tests if (folder / f"{s}.normals").is_file()]
     if not found:
         raise SetupError(f"{folder}: no <shape>.normals file for any test shape of {args.dataset!r} "

@@ -1,5 +1,5 @@
 """``normals reconstruct``: screened Poisson surfaces from oriented normals, one per method, compared on one shape
-(the paper's application of its oriented normals; method.md §5).
+(the paper's application of its oriented normals; docs/method.md §5).
 
 The surface comes from pymeshlab's screened Poisson filter (the optional extra ``pip install 'normals[poisson]'``).
 Its input is a test shape's evaluation points with the normals of the ``orient`` rows chosen by ``--method``. Each

@@ -1,5 +1,5 @@
 """Stage ``train`` (one unit per dataset): the two-branch network trained on the cached patches of every training
-shape, with per-sample confidence weights (method.md §2-4, §7-9) -> weights (W,) f32, the flattened state of the
+shape, with per-sample confidence weights (docs/method.md §2-4, §7-9) -> weights (W,) f32, the flattened state of the
 trained network (attrs ``layout`` rebuilds it); log (S, C) f64, one row per step of the reproducible columns
 (attrs ``log_columns``: epoch, step, lr, loss and its terms). The full per-step CSV, timings included (patches/s,
 data-wait seconds), is the unit's ``log.csv`` in its log folder (``normals inspect train`` shows it).
@@ -28,7 +28,6 @@ from pipeline.stage import Dep, Output, Params, Result, Stage
 from stages.ops.patches import ShapeArrays
 from stages.training.stream import TrainingShape
 from stages.training.threads import torch_build
-from stages.train_report import inspect_training
 from stages.training.trainer import PROFILES, REPRODUCIBLE_COLUMNS, TrainConfig, config_json, flatten_state, train
 
 NAME = "train"
@@ -104,7 +103,7 @@ def load_training_shape(ctx: Context, shape: str, config: TrainConfig, params: T
 
 def compute(ctx: Context, params: TrainParams) -> Result:
     config = train_config(params)
-    shapes = ctx.dep_shapes("source")
+    shapes = ctx.dep_members("source")
     if not shapes:
         raise InputError(f"dataset {ctx.dataset.name!r} has no training shapes")
     data = [load_training_shape(ctx, s, config, params) for s in shapes]
@@ -115,7 +114,7 @@ def compute(ctx: Context, params: TrainParams) -> Result:
                    "log_columns": list(REPRODUCIBLE_COLUMNS), "shapes": shapes})
 
 
-_DEPS = tuple(Dep(name, shapes=training_shapes)
+_DEPS = tuple(Dep(name, members=training_shapes)
               for name in ("source", "queries", "knn", "global_sampling", "pca_frames", "twin_match", "confidence"))
 def key_extra(view: DatasetView, shape: str | None, params: TrainParams) -> dict:
     """The torch build and device the weights come from (the trainer uses CUDA when torch sees a device)."""
@@ -123,5 +122,5 @@ def key_extra(view: DatasetView, shape: str | None, params: TrainParams) -> dict
 
 
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=TrainParams, deps=_DEPS, scope="global",
-              key_extra=key_extra, inspector=inspect_training,
+              key_extra=key_extra,
               description="the two-branch network trained with confidence weights")

@@ -1,5 +1,5 @@
 """Stage ``knn``: the k nearest neighbours of each query -> idx (Q,k) int32 sorted by distance (the query first),
-kth (Q,) f32 the distance to the k-th neighbour (the patch radius of method.md §2.3).
+kth (Q,) f32 the distance to the k-th neighbour (the patch radius of docs/method.md §2.3).
 
 idx[q, j] = i means point i is the j-th nearest neighbour of query q; -1 fills nothing here (k <= N is enforced).
 """
@@ -18,7 +18,7 @@ VERSION = 1
 
 
 class KnnParams(Params):
-    k: int = Field(700, ge=1, description="patch size K (method.md §2.3)")
+    k: int = Field(700, ge=1, description="patch size K (docs/method.md §2.3)")
     block: int = Field(4096, ge=1, description="query rows per tree call (bounds memory, not the result)")
 
 
@@ -31,7 +31,7 @@ def compute(ctx: Context, params: KnnParams) -> Result:
     points = ctx.load("source")["points"]
     ids = ctx.load("queries")["ids"]
     if params.k > len(points):
-        raise InputError(f"{ctx.shape}: knn.k = {params.k} exceeds the cloud's {len(points)} points")
+        raise InputError(f"{ctx.member}: knn.k = {params.k} exceeds the cloud's {len(points)} points")
     found = KnnIndex(points).query(ids, params.k, block=params.block)
     return Result({"idx": found.idx, "kth": np.ascontiguousarray(found.dist[:, -1])})
 

@@ -12,21 +12,12 @@ from pipeline.context import Context
 from pipeline.datasets import DatasetView
 from pipeline.errors import InputError
 from pipeline.stage import Dep, NoParams, Output, Result, Stage
-from stages.baseline import is_test_shape
-from stages.pcpnet_io import parse_float_table
+from stages.formats.pcpnet_io import parse_float_table
+from stages.selectors import has_imports, imported_methods
 
 NAME = "imported"
 VERSION = 1
 OUTPUTS = (Output("normals", ("M", "P", 3), "float32", chunks=(1, None, None)),)
-
-
-def imported_methods(view: DatasetView) -> dict[str, Path]:
-    """method name -> folder of its .normals files, from the dataset's manifest entry."""
-    return {name: Path(folder) for name, folder in (view.entry.model.imported or {}).items()}
-
-
-def has_imports(view: DatasetView, shape: str) -> bool:
-    return bool(imported_methods(view)) and is_test_shape(view, shape)
 
 
 def _files(view: DatasetView, shape: str | None, params: NoParams) -> dict[str, Path]:
@@ -40,9 +31,9 @@ def compute(ctx: Context, params: NoParams) -> Result:
     pidx, n = source["pidx"], source.attrs["n_points"]
     rows = []
     for method, folder in imported_methods(ctx.dataset).items():
-        path = folder / f"{ctx.shape}.normals"
+        path = folder / f"{ctx.member}.normals"
         if not path.is_file():
-            raise InputError(f"{path}: missing; method {method!r} has no normals for shape {ctx.shape!r}")
+            raise InputError(f"{path}: missing; method {method!r} has no normals for shape {ctx.member!r}")
         normals = parse_float_table(path, path.read_bytes())
         if len(normals) == n:
             normals = normals[pidx]

@@ -1,0 +1,1 @@
+"""The DAG's stages: each module declares one stage (name, version, deps, params, outputs, compute)."""

@@ -1,0 +1,91 @@
+"""A trained network applied to points: rebuilt from its flat weights, run over patches in fixed-size batches on
+one torch thread, for a cached test shape (stage ``predict``) or a user's whole cloud (``normals estimate``).
+
+One thread (``THREADS``), whatever the environment says: the normals then cannot depend on the thread count, and
+test shapes predicted side by side by several workers do not oversubscribe the cores.
+``cloud_normals`` estimates a whole cloud: per block of points (kd-tree leaf order) the K-point patches and their
+PCA frames, the eq. 1 global draws (r' ids, the first R used, as the stages do), and the network's normals.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from pipeline.interrupts import check_interrupted
+from stages.formats.model_file import ModelFile
+from stages.ops.global_sampling import global_sample
+from stages.ops.knn import KnnIndex
+from stages.ops.patches import ShapeArrays, assemble
+from stages.ops.pca import pca_frames
+from stages.training.threads import fixed_threads
+
+# Patches per forward pass. On 2 CPU threads 64 runs 1.5x faster than 256 (bigger activations fall out of cache:
+# 240 vs 155 patches/s per thread, measured on synth's cpu-profile model); the normals are the same for any size.
+BATCH = 64
+THREADS = 1
+
+
+def load_network(store):
+    """The trained network of a ``train`` store, in eval mode on the CPU."""
+    return network_from_parts(store.attrs["config"]["network"], store["weights"], store.attrs["layout"])
+
+
+def network_from_parts(network: dict, weights: np.ndarray, layout: list[dict]):
+    """The network of config ``network`` (TrainConfig.network as JSON) with the flat weights (W,) of ``layout``."""
+    from stages.model.network import NetworkConfig
+    from stages.training.trainer import TrainConfig, build_model, load_state
+
+    network = dict(network)
+    network["qstn_widths"] = tuple(network["qstn_widths"])
+    model = build_model(TrainConfig(network=NetworkConfig(**network)))
+    load_state(model, np.asarray(weights, dtype=np.float32), layout)
+    return model.eval()
+
+
+def predict_normals(model, arrays: ShapeArrays, global_branch: bool) -> np.ndarray:
+    """(Q,3) f32 world normals of every query row of ``arrays`` (draw 0)."""
+    import torch
+
+    from stages.model.network import to_world
+
+    out = np.empty((len(arrays.ids), 3), dtype=np.float32)
+    with torch.no_grad(), fixed_threads(THREADS):
+        for start in range(0, len(arrays.ids), BATCH):
+            check_interrupted()
+            rows = np.arange(start, min(start + BATCH, len(arrays.ids)))
+            batch = assemble(arrays, rows, np.zeros_like(rows), 1)
+            result = model(torch.from_numpy(batch.patch),
+                           torch.from_numpy(batch.global_sample) if global_branch else None)
+            out[rows] = to_world(result.normal, result.rotation, torch.from_numpy(batch.frames)).numpy()
+    return out
+
+
+# Points per block of a whole cloud: bounds the gathered patches' memory.
+BLOCK = 1024
+
+
+def cloud_normals(points: np.ndarray, model_file: ModelFile, *, seed: int | Sequence[int] = 0,
+                  on_block=None) -> np.ndarray:
+    """(N,3) f32 world-frame normals of every point of ``points`` (N,3) by the network of ``model_file``.
+    ``seed``: the global draws' entropy (a stage's [global_sampling.seed, crc32(shape)] repeats its draws)."""
+    network = model_file.network
+    k, r = network["patch_points"], network["global_points"]
+    if len(points) < k:
+        raise ValueError(f"the model's patches have {k} points; the cloud has only {len(points)}")
+    model = network_from_parts(network, model_file.weights, model_file.layout)
+    index = KnnIndex(points)
+    order = index.locality_order(np.arange(len(points), dtype=np.int64))
+    zeros = np.zeros((len(points), 3), dtype=np.float32)  # GT normals: unknown, and unused by a prediction
+    normals = np.empty((len(points), 3), dtype=np.float32)
+    for start in range(0, len(points), BLOCK):
+        ids = order[start:start + BLOCK]
+        found = index.query(ids, k)
+        radius = found.dist[:, -1]
+        sample = global_sample(points, ids, model_file.r_prime, draws=1, seed=seed)
+        arrays = ShapeArrays(points, zeros, ids, found.idx, radius, pca_frames(points, found.idx, radius),
+                             np.ascontiguousarray(sample.idx[:, :, :r]), sample.dmax)
+        normals[ids] = predict_normals(model, arrays, network["global_branch"])
+        if on_block is not None:
+            on_block(len(ids))
+    return normals
