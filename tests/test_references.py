@@ -12,7 +12,7 @@ What counts as a reference, and when it resolves:
       or line; failing that, in a .py file to method.md, in a markdown file to that file itself.
   (b) a path-like token ending in ``.md``: it must exist relative to the repository root, to the citing file's
       folder, or as a file of that name in docs/.
-  (c) in markdown, a relative path to a ``.py`` file whose first folder is a top-level folder of the repository
+  (c) in markdown, comments and docstrings, a relative path to a ``.py`` file whose first folder is a top-level folder of the repository
       (``benchmarks/stream.py``, ``stages/ops/pca.py``) must exist. Paths in other projects' layouts and bare
       file names are not checked.
   Outside the repository: paths that climb out of it, or into the shared folder beside it, are allowed only under
@@ -265,7 +265,7 @@ class Checker:
             if token.endswith(".md") and re.search(r"[\w+-]\.md$", token):
                 if self.resolve_md(token, path) is None:
                     missing.append(f"{token} (no such file)")
-            elif kind == "markdown" and token.endswith(".py") and "/" in token:
+            elif kind in ("markdown", "prose") and token.endswith(".py") and "/" in token:
                 first = token.removeprefix("./").split("/", 1)[0]
                 if first in self.top_dirs and not (self.root / token).is_file() and not (path.parent / token).is_file():
                     missing.append(f"{token} (no such file)")
@@ -328,6 +328,7 @@ def _fake_repo(root: Path) -> None:
         f"PATH = '../{seeds}/paper.txt'  # the literal fails, and so does this: method" ".md §7\n"
         "NAME = 'table1.md'\n"
         f"DESC = 'queries per shape (method" ".md §2.2)'\n"
+        "# stages/real.py exists, stages/moved.py does not\n"
     )
     (root / "README.md").write_text(
         "Run `stages/real.py`, not `stages/gone.py`; SHS's `net/network.py` is theirs.\n"
@@ -351,6 +352,7 @@ def test_detector_catches_known_bad_references(tmp_path):
         "stages/cited.py:7: method.md -> docs/method.md has no section 7",
         "stages/cited.py:9: method.md -> docs/method.md has no section 2.2",
         "docs/protocol.md:2: docs/protocol.md -> docs/protocol.md has no section 3",
+        "stages/cited.py:10: stages/moved.py (no such file)",
         "README.md:1: stages/gone.py (no such file)",
         "README.md:2: docs/missing.md (no such file)",
         "README.md:3: /" "work/main/README.md (an absolute path outside the repository)",
