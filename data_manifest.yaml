@@ -20,8 +20,6 @@ datasets:
       "1.2%": testset_high_noise.txt
       Striped: testset_vardensity_striped.txt
       Gradient: testset_vardensity_gradient.txt
-    params:
-      pca_frames: {k: 64}   # the default (quick) training profile's patch size; paper: -p pca_frames.k=700
     checksums:
       armadillo100k.xyz: 48cbcc442538bcd037471c3cf97dd25bfbbd6d02051986997cf1790daca858ea
       armadillo100k.normals: 84e6349df3c3c736dada8939066bc3809e0e332826403f9778edce6765b0bdd1
@@ -34,8 +32,6 @@ datasets:
     description: PCPNet-protocol benchmark of the procedural shape library
     points: 100000
     seed: 0
-    params:
-      pca_frames: {k: 64}   # the default (quick) training profile's patch size; paper: -p pca_frames.k=700
 
   # The same structure at 20k points with fewer shapes: the quick default job and what tests use.
   synth-mini:
@@ -46,7 +42,6 @@ datasets:
     seed: 0
     params:
       queries: {pool: 2000}
-      pca_frames: {k: 64}   # the quick training profile's patch size
     train: [machined_part, blob, cross_boxes, torus]
     test: [ball, d20, star_prism_sharp, pipe_bent, superquadric_boxy]
     analytic: [sphere_analytic]

@@ -8,11 +8,12 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
 from collections import Counter
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,7 @@ from pipeline.cache import Cache
 from pipeline.datasets import DatasetView
 from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault, SetupError, StoreError
 from pipeline.graph import PlanItem, Selection, Unit, build_plan, stage_units
+from pipeline.keys import canonical_json
 from pipeline.manifest import Manifest, load_manifest
 from pipeline.runner import RunReport, run_plan
 from pipeline.stage import Pipeline
@@ -55,8 +57,25 @@ class VerifyReport:
     busy: list[Path]
 
 
+class _OncePerUnit:
+    """A stage's ``key_extra`` remembered by (dataset name, member, canonical params)."""
+
+    def __init__(self, key_extra: Callable[[DatasetView, str | None, Any], Any]):
+        self.key_extra = key_extra
+        self.seen: dict[tuple[str, str | None, str], Any] = {}
+
+    def __call__(self, view: DatasetView, member: str | None, params: Any) -> Any:
+        memo = (view.name, member, canonical_json(params))
+        if memo not in self.seen:
+            self.seen[memo] = self.key_extra(view, member, params)
+        return self.seen[memo]
+
+
 class Workspace:
     """A pipeline, its manifests and one cache folder."""
+
+    # (pipeline, its planning copy): see _planning_pipeline
+    _planning: tuple[Pipeline, Pipeline] | None = None
 
     def __init__(self, pipeline: Pipeline, manifests: Sequence[Path], cache: Path | str | None = None):
         self.pipeline = pipeline
@@ -92,7 +111,17 @@ class Workspace:
              params: Mapping[str, Mapping[str, Any]] | None = None) -> list[PlanItem]:
         views = [self.view(n) for n in self.dataset_names(datasets)]
         selection = Selection(frozenset(only), frozenset(force), params or {})
-        return build_plan(self.pipeline, views, self.cache, selection)
+        return build_plan(self._planning_pipeline(), views, self.cache, selection)
+
+    def _planning_pipeline(self) -> Pipeline:
+        """The pipeline whose stages' ``key_extra`` are computed once per (dataset, member, params) in this
+        workspace: a key_extra is a function of those alone, some are slow (installed package versions, torch's
+        build), and a report plans once per parameter setting over mostly the same units."""
+        if self._planning is None or self._planning[0] is not self.pipeline:
+            stages = tuple(dataclasses.replace(s, key_extra=_OncePerUnit(s.key_extra)) if s.key_extra else s
+                           for s in self.pipeline.stages)
+            self._planning = (self.pipeline, dataclasses.replace(self.pipeline, stages=stages))
+        return self._planning[1]
 
     def run(self, datasets: Iterable[str] | None = None, only: Iterable[str] = (), force: Iterable[str] = (),
             params: Mapping[str, Mapping[str, Any]] | None = None, scheduler: str = "threads",
@@ -120,18 +149,30 @@ class Workspace:
     def open(self, stage: str, dataset: str | None = None, member: str | None = None,
              params: Mapping[str, Mapping[str, Any]] | None = None) -> StoreReader:
         """The complete store of a unit for the current parameters; StoreError if it is not computed."""
+        return self.open_many(stage, dataset, [member], params)[member]
+
+    def open_many(self, stage: str, dataset: str | None = None, members: Iterable[str | None] | None = None,
+                  params: Mapping[str, Mapping[str, Any]] | None = None,
+                  plan: list[PlanItem] | None = None) -> dict[str | None, StoreReader]:
+        """member -> the complete store of each unit of ``stage`` in ``members`` (default: every unit), all from one
+        plan: ``plan`` when given (one made for ``params``, e.g. the one a run just executed: its units are complete
+        now), else a new one. StoreError names the first unit that is not computed."""
         dataset = self.dataset_names([dataset] if dataset else None)[0]
-        plan = self.plan([dataset], only=[stage], params=params)
-        unit = Unit(stage, dataset, member)
-        item = next((i for i in plan if i.unit == unit), None)
-        if item is None:
-            members = [i.unit.member for i in plan if i.unit.stage == stage]
-            raise SetupError(f"stage {stage!r} has no unit for member {member!r} in {dataset!r}"
-                             f" (members: {', '.join(map(str, members[:8]))}{'…' if len(members) > 8 else ''})")
-        if item.action != "reuse":
-            raise StoreError(f"{unit} is not computed for the current parameters ({item.reasons[0].detail}); "
-                             f"run `normals run --dataset {dataset} --only {stage}`")
-        return StoreReader(self.cache.store_path(stage, item.key), item.key)
+        plan = plan if plan is not None else self.plan([dataset], only=[stage], params=params)
+        items = {i.unit.member: i for i in plan if i.unit.stage == stage and i.unit.dataset == dataset}
+        stores = {}
+        for member in items if members is None else members:
+            item = items.get(member)
+            if item is None:
+                known = list(items)
+                raise SetupError(f"stage {stage!r} has no unit for member {member!r} in {dataset!r}"
+                                 f" (members: {', '.join(map(str, known[:8]))}{'…' if len(known) > 8 else ''})")
+            if not self.cache.is_complete(stage, item.key):
+                why = item.reasons[0].detail if item.action == "run" else "its store is gone"
+                raise StoreError(f"{item.unit} is not computed for the current parameters ({why}); "
+                                 f"run `normals run --dataset {dataset} --only {stage}`")
+            stores[member] = StoreReader(self.cache.store_path(stage, item.key), item.key)
+        return stores
 
     def status(self, datasets: Iterable[str] | None = None,
                params: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Counter]:

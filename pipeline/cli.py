@@ -8,6 +8,12 @@ writable; the line says where) and printed under ``--debug`` (accepted by every 
 Exit codes: one per failure class of ``pipeline.errors`` (``EXIT_CODES``, ``EXIT_MEANINGS``; the ``--help`` epilog
 lists them). A run whose units failed for several reasons exits with the most serious (input < environment <
 internal < interrupted); a closed stdout pipe still exits 0.
+
+Every command, the engine's and a domain's, is a ``Command`` declaring which standard options it takes (``-p``,
+``--dataset``, ``--scheduler``/``--workers``, ``--cache``, ``--manifest``); ``build_parser`` adds them with one
+wording (``STANDARD_HELP``), so a flag means the same wherever it appears and no command takes one it ignores. The
+manifests of a command are ``pipeline.manifest.manifests_in_effect``: the shipped one, the project's datasets file,
+then each ``--manifest``.
 """
 from __future__ import annotations
 
@@ -18,17 +24,58 @@ import os
 import sys
 import traceback
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pipeline.api import Workspace, default_cache_dir
 from pipeline.errors import EXIT_CODES, EXIT_MEANINGS, SetupError, classify, describe, worst
 from pipeline.graph import PlanItem
+from pipeline.manifest import DATASETS_ENV, DATASETS_FILE, manifests_in_effect
 from pipeline.stage import Pipeline
 
 EXIT_OK, EXIT_FAILED = EXIT_CODES["ok"], EXIT_CODES["input"]
 ERROR_LOG = Path("logs") / "errors.log"
-Command = tuple[str, str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace, Workspace], int]]
+
+
+@dataclass(frozen=True)
+class Command:
+    """A subcommand: its name, one-line help, its own options (``add_args``), the function that runs it
+    (``func(args, workspace)``; the workspace is None for a command that takes neither cache nor manifests) and the
+    standard options it takes, which the parser adds with one wording everywhere (``STANDARD_HELP``):
+
+    - params: ``-p STAGE.PARAM=VALUE`` (``args.params``, parse it with ``parse_overrides``);
+    - datasets: ``--dataset``, repeatable everywhere, default the manifest's default. ``"many"``: ``args.dataset``
+      is the list as given (None: the default). ``"one"``: the command works on one dataset, refuses several with a
+      one-line error, and finds ``args.dataset`` resolved to that one name;
+    - compute: ``--scheduler`` and ``--workers`` (``args.scheduler``, ``args.workers``), for a command that may
+      compute units;
+    - cache / manifests: ``--cache`` and ``--manifest``, for a command that reads the cache / the datasets.
+    """
+
+    name: str
+    help: str
+    add_args: Callable[[argparse.ArgumentParser], None] | None
+    func: Callable[[argparse.Namespace, Workspace | None], int]
+    params: bool = False
+    datasets: Literal["one", "many"] | None = None
+    compute: bool = False
+    cache: bool = True
+    manifests: bool = True
+
+
+STANDARD_HELP = {
+    "--cache": "cache folder (default $NORMALS_CACHE or .normals-cache)",
+    "--manifest": f"a datasets file merged after the shipped manifest and the project's datasets file "
+                  f"(${DATASETS_ENV} or ./{DATASETS_FILE}); repeatable, a later file's dataset wins",
+    "--dataset": "dataset to work on (repeatable; 'all' for every one; default: the manifests' default); a command "
+                 "that works on one dataset refuses several",
+    "-p": "set a stage parameter, e.g. -p train.profile=cpu; VALUE is read as YAML (0.01, true, [mst, neural_gf]); "
+          "repeatable",
+    "--scheduler": "where units compute: sync | threads | processes | a dask.distributed scheduler ADDRESS "
+                   "(default threads)",
+    "--workers": "local worker count (default: one per core)",
+}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -58,21 +105,36 @@ def _split(values: Sequence[str] | None) -> list[str]:
     return [v for value in values or [] for v in value.split(",") if v]
 
 
-def _common(parser: argparse.ArgumentParser) -> None:
+def _standard(parser: argparse.ArgumentParser, command: Command) -> None:
+    """Add the standard options ``command`` declares, each with its one help text."""
     # SUPPRESS: a subcommand without --debug must not reset the top-level parser's value
     parser.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help="print the traceback of internal errors (or set NORMALS_DEBUG=1)")
-    parser.add_argument("--cache", type=Path, default=None, help="cache folder (default $NORMALS_CACHE or .normals-cache)")
-    parser.add_argument("--manifest", type=Path, action="append", default=[],
-                        help="extra manifest merged over the shipped one (repeatable)")
+    if command.cache:
+        parser.add_argument("--cache", type=Path, default=None, help=STANDARD_HELP["--cache"])
+    if command.manifests:
+        parser.add_argument("--manifest", type=Path, action="append", default=[], help=STANDARD_HELP["--manifest"])
+    if command.datasets:
+        parser.add_argument("--dataset", action="append", default=None, help=STANDARD_HELP["--dataset"])
+    if command.params:
+        parser.add_argument("-p", dest="params", action="append", default=[], metavar="STAGE.PARAM=VALUE",
+                            help=STANDARD_HELP["-p"])
+    if command.compute:
+        parser.add_argument("--scheduler", default="threads", help=STANDARD_HELP["--scheduler"])
+        parser.add_argument("--workers", type=int, default=None, help=STANDARD_HELP["--workers"])
 
 
-def _selection(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--dataset", action="append", help="dataset name (repeatable; 'all' for every one)")
+def _targets(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--only", action="append", help="target stage(s): these and what they need")
     parser.add_argument("--force", action="append", help="recompute these stages' units")
-    parser.add_argument("-p", dest="params", action="append", default=[], metavar="STAGE.PARAM=VALUE",
-                        help="override a stage parameter (repeatable)")
+
+
+def _one_dataset(ws: Workspace, given: Sequence[str] | None, command: str) -> str:
+    """The single dataset a one-dataset command works on: the one given, or the manifests' default."""
+    names = ws.dataset_names(given)
+    if len(names) != 1:
+        raise SetupError(f"{command} works on one dataset; got {len(names)} ({', '.join(names)}): give one --dataset")
+    return names[0]
 
 
 def _plan_kwargs(args: argparse.Namespace) -> dict[str, Any]:
@@ -100,6 +162,7 @@ def cmd_plan(args: argparse.Namespace, ws: Workspace) -> int:
     if args.json:
         print(json.dumps([item.to_json() for item in plan], indent=1))
     else:
+        print("manifests: " + ", ".join(map(str, ws.manifest_paths)))  # which files decided the datasets
         _print_plan(plan)
     return EXIT_OK
 
@@ -181,8 +244,19 @@ def cmd_inspect(args: argparse.Namespace, ws: Workspace) -> int:
     if args.stage not in ws.pipeline.stage_names:
         raise SetupError(f"unknown stage {args.stage!r} (stages: {', '.join(ws.pipeline.stage_names)})")
     inspector = ws.pipeline.stage(args.stage).inspector
-    if inspector is not None and not args.store:
-        print(inspector(ws, dataset=args.dataset, member=args.member, params=parse_overrides(args.params), out=args.out))
+    reporting = inspector is not None and not args.store
+    if reporting and args.json:
+        raise SetupError(f"inspect {args.stage}: --json applies to the store listing only (add --store)")
+    ignored = [] if reporting else [flag for flag, given in (
+        ("--out", args.out is not None), ("--scheduler", args.scheduler != "threads"),
+        ("--workers", args.workers is not None)) if given]
+    if ignored:
+        reports = ", ".join(s.name for s in ws.pipeline.stages if s.inspector is not None)
+        raise SetupError(f"inspect {args.stage}: {ignored[0]} applies to a stage's own report ({reports}), not to a "
+                         "store listing")
+    if reporting:
+        print(inspector(ws, dataset=args.dataset, member=args.member, params=parse_overrides(args.params), out=args.out,
+                        scheduler=args.scheduler, workers=args.workers))
         return EXIT_OK
     store = ws.open(args.stage, args.dataset, args.member, params=parse_overrides(args.params))
     info = {"stage": args.stage, "key": store.key, "path": str(store.path),
@@ -201,7 +275,53 @@ def cmd_inspect(args: argparse.Namespace, ws: Workspace) -> int:
     return EXIT_OK
 
 
+def _plan_args(parser: argparse.ArgumentParser) -> None:
+    _targets(parser)
+    parser.add_argument("--json", action="store_true", help="a JSON list of {stage, unit, action, reason, ...}")
+
+
+def _run_args(parser: argparse.ArgumentParser) -> None:
+    _targets(parser)
+    parser.add_argument("--keep-going", action="store_true", help="after a failure, finish every unit that can be")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _status_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="a JSON object stage -> {complete, missing, stale}")
+
+
+def _gc_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dry-run", action="store_true", help="list what would be removed, remove nothing")
+
+
+def _inspect_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("stage")
+    parser.add_argument("--member", "--shape", dest="member", help="the dataset member (a shape) of a per-member stage")
+    parser.add_argument("--json", action="store_true", help="the store listing as JSON")
+    parser.add_argument("--store", action="store_true", help="list the store even where the stage has its own report")
+    parser.add_argument("--out", type=Path, default=None, help="folder for a stage report's tables and figures")
+
+
+ENGINE_COMMANDS = (
+    Command("plan", "show each unit's action (run/reuse) and why", _plan_args, cmd_plan, params=True,
+            datasets="many"),
+    Command("run", "compute what the plan says to run", _run_args, cmd_run, params=True, datasets="many",
+            compute=True),
+    Command("status", "per stage: complete / missing / stale units", _status_args, cmd_status, params=True,
+            datasets="many"),
+    # verify reads every store of the cache, whatever the manifests say
+    Command("verify", "re-read every store against its checksums; set corrupt ones aside", None, cmd_verify,
+            manifests=False),
+    # gc keeps what the plans of every dataset reference, so it takes no --dataset
+    Command("gc", "remove stores no current plan references", _gc_args, cmd_gc, params=True),
+    # a stage's own report (inspect confidence, inspect train) computes what it shows
+    Command("inspect", "a store's key, arrays, shapes, dtypes and attributes (or a stage's own report)",
+            _inspect_args, cmd_inspect, params=True, datasets="one", compute=True),
+)
+
+
 def build_parser(prog: str, extra: Sequence[Command] = ()) -> argparse.ArgumentParser:
+    """The parser of the engine's commands and ``extra``: each command's own options, then its standard ones."""
     epilog = "exit codes:\n" + "".join(f"  {code:<4} {kind:<12} {EXIT_MEANINGS[kind]}\n"
                                         for kind, code in EXIT_CODES.items())
     parser = _Parser(prog=prog, description="Cached, staged pipeline for point-cloud normal estimation.",
@@ -210,54 +330,12 @@ def build_parser(prog: str, extra: Sequence[Command] = ()) -> argparse.ArgumentP
     parser.add_argument("--debug", action="store_true", help="print the traceback of internal errors "
                         "(or set NORMALS_DEBUG=1); accepted after any subcommand too")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
-    p = sub.add_parser("plan", help="show each unit's action (run/reuse) and why")
-    _common(p), _selection(p)
-    p.add_argument("--json", action="store_true", help="a JSON list of {stage, unit, action, reason, ...}")
-    p.set_defaults(func=cmd_plan)
-
-    p = sub.add_parser("run", help="compute what the plan says to run")
-    _common(p), _selection(p)
-    p.add_argument("--scheduler", default="threads",
-                   help="sync | threads | processes | a dask.distributed scheduler ADDRESS (default threads)")
-    p.add_argument("--workers", type=int, default=None, help="local worker count (default: one per core)")
-    p.add_argument("--keep-going", action="store_true", help="after a failure, finish every unit that can be")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.set_defaults(func=cmd_run)
-
-    p = sub.add_parser("status", help="per stage: complete / missing / stale units")
-    _common(p)
-    p.add_argument("--dataset", action="append")
-    p.add_argument("-p", dest="params", action="append", default=[], metavar="STAGE.PARAM=VALUE")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_status)
-
-    p = sub.add_parser("verify", help="re-read every store against its checksums; set corrupt ones aside")
-    _common(p)
-    p.set_defaults(func=cmd_verify)
-
-    p = sub.add_parser("gc", help="remove stores no current plan references")
-    _common(p)
-    p.add_argument("-p", dest="params", action="append", default=[], metavar="STAGE.PARAM=VALUE")
-    p.add_argument("--dry-run", action="store_true")
-    p.set_defaults(func=cmd_gc)
-
-    p = sub.add_parser("inspect", help="a store's key, arrays, shapes, dtypes and attributes")
-    _common(p)
-    p.add_argument("stage")
-    p.add_argument("--dataset")
-    p.add_argument("--member", "--shape", dest="member", help="the dataset member (a shape) of a per-member stage")
-    p.add_argument("-p", dest="params", action="append", default=[], metavar="STAGE.PARAM=VALUE")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--store", action="store_true", help="list the store even where the stage has its own report")
-    p.add_argument("--out", type=Path, default=None, help="folder for a stage report's tables and figures")
-    p.set_defaults(func=cmd_inspect)
-
-    for name, help_text, add_args, func in extra:
-        p = sub.add_parser(name, help=help_text)
-        _common(p)
-        add_args(p)
-        p.set_defaults(func=func)
+    for command in (*ENGINE_COMMANDS, *extra):
+        p = sub.add_parser(command.name, help=command.help, description=command.help)
+        if command.add_args is not None:
+            command.add_args(p)
+        _standard(p, command)
+        p.set_defaults(declared=command)
     return parser
 
 
@@ -304,9 +382,15 @@ def main(argv: Sequence[str] | None = None, *, pipeline: Pipeline, shipped_manif
     args: argparse.Namespace | None = None
     try:
         args = build_parser(prog, extra).parse_args(argv)
-        ws = Workspace(pipeline, [shipped_manifest, *args.manifest],
-                       args.cache if args.cache is not None else default_cache_dir())
-        return args.func(args, ws)
+        command: Command = args.declared
+        ws = None
+        if command.cache or command.manifests:
+            manifests = (manifests_in_effect(shipped_manifest, args.manifest) if command.manifests
+                         else [shipped_manifest])
+            ws = Workspace(pipeline, manifests, getattr(args, "cache", None) or default_cache_dir())
+        if command.datasets == "one":
+            args.dataset = _one_dataset(ws, args.dataset, command.name)
+        return command.func(args, ws)
     except BrokenPipeError:  # output piped into `head` and closed early
         _quiet_stdout()
         return EXIT_OK

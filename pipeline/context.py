@@ -1,7 +1,8 @@
 """What a stage's ``compute`` sees: its unit, dataset view, params, and read-only access to upstream stores."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,7 @@ class Context:
     _deps: dict[str, dict[str, tuple[Any, str]]]
     _stage: str = ""
     _key: str = ""
+    _kinds: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
 
     def workdir(self) -> Path:
         """A folder of this unit's own that survives a crash or kill (checkpoints of a long computation, so a rerun
@@ -47,6 +49,13 @@ class Context:
         cache = Cache(self._cache_root)
         return {member if member != GLOBAL_MEMBER else None: StoreReader(cache.store_path(unit.stage, key), key)
                 for member, (unit, key) in self._dep(alias).items()}
+
+    def load_kind(self, kind: str) -> list[StoreReader]:
+        """The stores of every stage providing ``kind`` (``Stage.reads``) that this unit reads: providers in pipeline
+        order, each provider's members in plan order; a provider without a unit for this member adds none."""
+        if kind not in self._kinds:
+            raise KeyError(f"stage {self._stage!r} does not read kind {kind!r}; it reads: {sorted(self._kinds)}")
+        return [store for alias in self._kinds[kind] for store in self.load_all(alias).values()]
 
     def logdir(self) -> Path:
         """A folder for this unit's by-products that are not results and need not be reproducible (logs with

@@ -4,11 +4,20 @@ A unit's key is computed from its inputs (params, code version, upstream keys, i
 its outputs, so the whole plan is known before anything runs. Each plan item says run or reuse and why; reasons are
 data (``Reason``), root causes rather than the cascade: a unit that reruns because its upstream reruns names the
 upstream and that upstream's own cause.
+
+Two declarations on a ``Dep`` shape a dataset's plan before any key is made (``pipeline.stage.Dep``):
+- ``derive``: upstream parameters that follow from the consumer's. Consumers are settled first, so a derived value
+  can decide a further upstream's; the value then holds for every unit of the upstream stage, and a given value that
+  differs is a SetupError naming both sides. A derivation binds only where the consumer reads some unit of that
+  upstream in the dataset (a dataset without training shapes asks nothing of a trainer's inputs).
+- ``keyed_by``: the upstream parameters that decide what the consumer reads. The consumer's provenance records, for
+  that upstream, the key of the upstream's provenance with every other parameter at its default, so a parameter it
+  does not read cannot change its key; the store it loads is still the upstream unit's own.
 """
 from __future__ import annotations
 
 import difflib
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -18,7 +27,7 @@ from pipeline.cache import GLOBAL_MEMBER, Cache, FileDigests
 from pipeline.datasets import DatasetView
 from pipeline.errors import SetupError
 from pipeline.keys import key_of, normalise
-from pipeline.stage import Pipeline, Stage
+from pipeline.stage import Dep, Pipeline, Stage
 
 REASON_KINDS = ("missing", "params", "version", "upstream", "input", "forced", "corrupt", "cached")
 
@@ -45,7 +54,9 @@ class Reason:
 
 @dataclass
 class PlanItem:
-    """A unit with its key, action and reasons. ``deps``: alias -> {member or '_global': (unit, key)}."""
+    """A unit with its key, action and reasons. ``deps``: alias -> {member or '_global': (unit, key of the store it
+    loads)}; ``provenance["deps"]`` holds the keys its own key is made of (they differ where a Dep is ``keyed_by``).
+    ``derived``: param -> the consumer settings a derived value of this unit's params follows from."""
 
     unit: Unit
     key: str
@@ -54,6 +65,7 @@ class PlanItem:
     params: Any
     deps: dict[str, dict[str, tuple[Unit, str]]]
     provenance: dict[str, Any]
+    derived: dict[str, str] = field(default_factory=dict)
 
     @property
     def forced(self) -> bool:
@@ -62,7 +74,8 @@ class PlanItem:
     def to_json(self) -> dict[str, Any]:
         return {"stage": self.unit.stage, "dataset": self.unit.dataset, "member": self.unit.member,
                 "unit": str(self.unit), "key": self.key, "action": self.action, "reason": self.reasons[0].kind,
-                "reasons": [{"kind": r.kind, "detail": r.detail} for r in self.reasons]}
+                "reasons": [{"kind": r.kind, "detail": r.detail} for r in self.reasons],
+                "params": self.provenance["params"], "derived": self.derived}
 
 
 @dataclass
@@ -123,9 +136,11 @@ def build_params(pipeline: Pipeline, overrides: Mapping[str, Mapping[str, Any]])
         try:
             params[stage.name] = stage.params(**given)
         except ValidationError as exc:
-            err = exc.errors()[0]
-            loc = ".".join(str(p) for p in err["loc"])
-            raise SetupError(f"-p {stage.name}.{loc}={err.get('input')!r}: {err['msg']}") from None
+            from pipeline.validation import describe
+
+            field = exc.errors()[0]["loc"][:1]
+            given_as = f"{stage.name}.{field[0]}={given[field[0]]!r}" if field and field[0] in given else stage.name
+            raise SetupError(f"-p {given_as}: {describe(exc, prefix=f'{stage.name}.')}") from None
     return params
 
 
@@ -144,16 +159,17 @@ def stage_units(stage: Stage, view: DatasetView) -> list[str | None]:
     return [s for s in view.members if stage.applies is None or stage.applies(view, s)]
 
 
-def _param_changes(stage: str, old: Mapping, new: Mapping) -> list[str]:
+def _param_changes(stage: str, old: Mapping, new: Mapping, derived: Mapping[str, str]) -> list[str]:
     changes = []
     for name in sorted(set(old) | set(new)):
         if old.get(name, "∅") != new.get(name, "∅"):
-            changes.append(f"{stage}.{name} {old.get(name, '∅')}→{new.get(name, '∅')}")
+            cause = f" (from {derived[name]})" if name in derived else ""
+            changes.append(f"{stage}.{name} {old.get(name, '∅')}→{new.get(name, '∅')}{cause}")
     return changes
 
 
 def _reasons_for_run(item_prov: dict, record: dict | None, unit: Unit, upstream_items: dict[Unit, "PlanItem"],
-                     deps: dict[str, dict[str, tuple[Unit, str]]]) -> list[Reason]:
+                     deps: dict[str, dict[str, tuple[Unit, str]]], derived: Mapping[str, str]) -> list[Reason]:
     if record is None:
         return [Reason("missing", "never computed")]
     old = record.get("provenance", {})
@@ -161,7 +177,7 @@ def _reasons_for_run(item_prov: dict, record: dict | None, unit: Unit, upstream_
     if old.get("version") != item_prov["version"]:
         reasons.append(Reason("version", f"code version {old.get('version')}→{item_prov['version']}"))
     if old.get("params") != item_prov["params"]:
-        changes = _param_changes(unit.stage, old.get("params") or {}, item_prov["params"])
+        changes = _param_changes(unit.stage, old.get("params") or {}, item_prov["params"], derived)
         reasons.append(Reason("params", "params changed: " + ", ".join(changes)))
     if old.get("inputs") != item_prov["inputs"] or old.get("extra") != item_prov["extra"]:
         changed = sorted(n for n in set(old.get("inputs", {})) | set(item_prov["inputs"])
@@ -170,8 +186,8 @@ def _reasons_for_run(item_prov: dict, record: dict | None, unit: Unit, upstream_
     if old.get("deps") != item_prov["deps"]:
         details = []
         for alias, by_member in deps.items():
-            for member, (dep_unit, dep_key) in by_member.items():
-                if (old.get("deps", {}).get(alias) or {}).get(member) == dep_key:
+            for member, (dep_unit, _) in by_member.items():
+                if (old.get("deps", {}).get(alias) or {}).get(member) == item_prov["deps"][alias][member]:
                     continue
                 dep_item = upstream_items.get(dep_unit)
                 root = "; ".join(r.detail for r in dep_item.reasons) if dep_item and dep_item.action == "run" else "key changed"
@@ -179,6 +195,115 @@ def _reasons_for_run(item_prov: dict, record: dict | None, unit: Unit, upstream_
         reasons.append(Reason("upstream", "upstream changed: " + ", ".join(details[:3])
                               + (f" and {len(details) - 3} more" if len(details) > 3 else "")))
     return reasons or [Reason("missing", "store absent")]
+
+
+@dataclass(frozen=True)
+class _Ask:
+    """What one consumer asks of an upstream parameter: exactly ``value``, or at least it. ``by``: the consumer's
+    settings it follows from (``train.profile=cpu``)."""
+
+    value: Any
+    at_least: bool
+    by: str
+
+    def need(self, stage: str, param: str) -> str:
+        return f"{stage}.{param}{' >= ' if self.at_least else '='}{self.value}"
+
+
+def derive_params(stages: Sequence[Stage], params: dict[str, Any], given: Mapping[str, Mapping[str, Any]],
+                  given_as: Callable[[str, str], str],
+                  reads: Callable[[Stage, Dep], bool]) -> dict[str, dict[str, str]]:
+    """Apply every Dep's ``derive`` to ``params`` (stage -> Params, replaced in place) and return stage -> param ->
+    the consumer settings each derived value follows from.
+
+    stages: in dependency order; they are settled consumers first, so a derived value can decide a further
+    upstream's. given: the values set by ``-p`` or a manifest (stage -> field -> value), which a derived value must
+    equal; ``given_as(stage, field)`` names one in an error. reads(consumer, dep): whether the consumer's units read
+    any unit of ``dep.stage`` in this dataset (a derivation binds only then).
+    """
+    by_name = {s.name: s for s in stages}
+    asks: dict[str, dict[str, list[_Ask]]] = {}
+    derived: dict[str, dict[str, str]] = {}
+    for stage in reversed(stages):
+        if stage.name in asks:
+            derived[stage.name] = _settle(stage, params, asks[stage.name], given.get(stage.name, {}), given_as)
+        for dep in stage.deps:
+            if not dep.derive or not reads(stage, dep):
+                continue
+            for rule in dep.derive:
+                if rule.param not in by_name[dep.stage].params.model_fields:
+                    raise SetupError(f"stage {stage.name!r} derives {dep.stage}.{rule.param}, which is no parameter "
+                                     f"of stage {dep.stage!r}")
+                values = [getattr(params[stage.name], f) for f in rule.of]
+                value = rule.value(*values)
+                if value is None:
+                    continue
+                ours = derived.get(stage.name, {})
+                by = ", ".join(f"{stage.name}.{f}={v}" + (f" (from {ours[f]})" if f in ours else "")
+                               for f, v in zip(rule.of, values))
+                asks.setdefault(dep.stage, {}).setdefault(rule.param, []).append(_Ask(value, rule.at_least, by))
+    return derived
+
+
+def _settle(stage: Stage, params: dict[str, Any], asks: Mapping[str, list[_Ask]], given: Mapping[str, Any],
+            given_as: Callable[[str, str], str]) -> dict[str, str]:
+    """Give ``stage`` the exact values its consumers ask, then check their bounds; param -> what it follows from."""
+    exact: dict[str, _Ask] = {}
+    for param, asked in asks.items():
+        for ask in (a for a in asked if not a.at_least):
+            first = exact.setdefault(param, ask)
+            if ask.value != first.value:
+                raise SetupError(f"{first.by}, which needs {first.need(stage.name, param)}, conflicts with {ask.by}, "
+                                 f"which needs {ask.need(stage.name, param)}")
+        if param in exact and param in given and getattr(params[stage.name], param) != exact[param].value:
+            raise SetupError(f"{given_as(stage.name, param)} conflicts with {exact[param].by}, which needs "
+                             f"{exact[param].need(stage.name, param)}")
+    if exact:
+        values = {param: ask.value for param, ask in exact.items()}
+        try:
+            params[stage.name] = stage.params(**{**given, **values})
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            param = str(err["loc"][0]) if err["loc"] else next(iter(values))
+            cause = f" (from {exact[param].by})" if param in exact else ""
+            raise SetupError(f"{stage.name}.{param}={err.get('input')}{cause}: {err['msg']}") from None
+    for param, asked in asks.items():
+        value = getattr(params[stage.name], param)
+        for ask in (a for a in asked if a.at_least):
+            if value is not None and value >= ask.value:
+                continue
+            if param in exact:
+                setting = f"{stage.name}.{param}={value} (from {exact[param].by})"
+            elif param in given:
+                setting = given_as(stage.name, param)
+            else:
+                setting = f"{stage.name}.{param}={value} (its default)"
+            raise SetupError(f"{setting} conflicts with {ask.by}, which needs {ask.need(stage.name, param)}")
+    return {param: ask.by for param, ask in exact.items()}
+
+
+def _dep_members(pipeline: Pipeline, stage: Stage, dep: Dep, view: DatasetView, member: str | None,
+                 units_of: Mapping[str, list[str | None]]) -> list[str | None]:
+    """The members of ``dep.stage`` that ``stage``'s unit for ``member`` reads."""
+    if dep.members is not None:
+        return list(dep.members(view, member))
+    if pipeline.stage(dep.stage).scope == "global":
+        return [None]
+    if stage.scope == "member":
+        return [member]
+    return sorted(units_of[dep.stage])
+
+
+def _keyed_params(pipeline: Pipeline, stage: Stage, dep: Dep, params: Mapping[str, Any]) -> Any:
+    """The upstream params ``stage``'s key carries for ``dep`` (which has ``keyed_by``): those it names, the others
+    at their defaults, as key JSON."""
+    upstream = params[dep.stage]
+    names = list(dep.keyed_by(params[stage.name]))
+    fields = pipeline.stage(dep.stage).params.model_fields
+    unknown = [n for n in names if n not in fields]
+    if unknown:
+        raise SetupError(f"stage {stage.name!r} keys {dep.stage!r} by {unknown[0]!r}, which is no parameter of it")
+    return normalise(type(upstream)(**{n: getattr(upstream, n) for n in names}))
 
 
 def build_plan(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache, selection: Selection) -> list[PlanItem]:
@@ -190,32 +315,42 @@ def build_plan(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache, s
     digests = FileDigests(cache)
     items: dict[Unit, PlanItem] = {}
     for view in views:
-        params = build_params(pipeline, merge_params(getattr(view.entry, "params", None) or {}, selection.overrides))
         units_of = {s.name: stage_units(s, view) for s in stages}
+        given = merge_params(getattr(view.entry, "params", None) or {}, selection.overrides)
+        params = build_params(pipeline, given)
+
+        def given_as(stage_name: str, param: str) -> str:
+            value = getattr(params[stage_name], param)
+            if param in selection.overrides.get(stage_name, {}):
+                return f"-p {stage_name}.{param}={value}"
+            where = getattr(view.entry, "where", None)
+            return f"{where + ': ' if where else ''}dataset {view.name!r} params {stage_name}.{param}={value}"
+
+        def reads(stage: Stage, dep: Dep) -> bool:
+            return any(_dep_members(pipeline, stage, dep, view, m, units_of) for m in units_of[stage.name])
+
+        derived = derive_params(stages, params, given, given_as, reads)
         for stage in stages:
             stage_params = params[stage.name]
             params_json = normalise(stage_params)
+            keyed = {dep.name: _keyed_params(pipeline, stage, dep, params) for dep in stage.deps
+                     if dep.keyed_by is not None}
             for member in units_of[stage.name]:
                 unit = Unit(stage.name, view.name, member)
                 deps: dict[str, dict[str, tuple[Unit, str]]] = {}
+                dep_keys: dict[str, dict[str, str]] = {}
                 for dep in stage.deps:
-                    dep_stage = pipeline.stage(dep.stage)
-                    if dep.members is not None:
-                        dep_members = list(dep.members(view, member))
-                    elif dep_stage.scope == "global":
-                        dep_members = [None]
-                    elif stage.scope == "member":
-                        dep_members = [member]
-                    else:
-                        dep_members = sorted(units_of[dep.stage])
-                    entry = {}
-                    for dep_member in dep_members:
+                    entry, key_entry = {}, {}
+                    for dep_member in _dep_members(pipeline, stage, dep, view, member, units_of):
                         if dep_member not in units_of[dep.stage]:
                             raise SetupError(f"{unit} needs {Unit(dep.stage, view.name, dep_member)}, "
                                              f"which dataset {view.name!r} does not have")
-                        dep_unit = Unit(dep.stage, view.name, dep_member)
-                        entry[dep_member or GLOBAL_MEMBER] = (dep_unit, items[dep_unit].key)
-                    deps[dep.name] = entry
+                        dep_item = items[Unit(dep.stage, view.name, dep_member)]
+                        entry[dep_member or GLOBAL_MEMBER] = (dep_item.unit, dep_item.key)
+                        key_entry[dep_member or GLOBAL_MEMBER] = (
+                            key_of({**dep_item.provenance, "params": keyed[dep.name]}) if dep.name in keyed
+                            else dep_item.key)
+                    deps[dep.name], dep_keys[dep.name] = entry, key_entry
                 inputs: dict[str, str] = {}
                 if stage.input_files is not None:
                     files = stage.input_files(view, member, stage_params)
@@ -230,11 +365,12 @@ def build_plan(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache, s
                 provenance = {
                     "stage": stage.name, "version": stage.version, "params": params_json,
                     "shape": member,  # the field kept its first name: renaming it would change every key
-                    "deps": {alias: {s: k for s, (_, k) in by_member.items()} for alias, by_member in deps.items()},
+                    "deps": dep_keys,
                     "inputs": inputs,
                     "extra": normalise(stage.key_extra(view, member, stage_params)) if stage.key_extra else None,
                 }
                 key = key_of(provenance)
+                stage_derived = derived.get(stage.name, {})
                 if stage.name in selection.force:
                     action, reasons = "run", [Reason("forced", "--force " + stage.name)]
                 elif cache.is_complete(stage.name, key):
@@ -245,8 +381,9 @@ def build_plan(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache, s
                     action, reasons = "run", [Reason("corrupt", "damaged store set aside (by verify or a reader)")]
                 else:
                     record = cache.read_unit_record(view.name, stage.name, member)
-                    action, reasons = "run", _reasons_for_run(provenance, record, unit, items, deps)
-                items[unit] = PlanItem(unit, key, action, tuple(reasons), stage_params, deps, provenance)
+                    action, reasons = "run", _reasons_for_run(provenance, record, unit, items, deps, stage_derived)
+                items[unit] = PlanItem(unit, key, action, tuple(reasons), stage_params, deps, provenance,
+                                       dict(stage_derived))
     digests.save()
     plan = list(items.values())
     if selection.only:

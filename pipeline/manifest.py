@@ -4,9 +4,17 @@ A manifest is YAML: ``{default: NAME, datasets: {NAME: {kind: KIND, params: {STA
 Each dataset entry is validated by the pydantic model its pipeline registers for ``kind``; its optional ``params``
 are that dataset's stage-parameter defaults (command-line ``-p`` still wins). Several files merge in order: a later file's dataset entry
 replaces an earlier one of the same name, and its ``default`` wins. Every error is one line ``file:line: problem``.
+
+The files in effect for a command (``manifests_in_effect``): the application's shipped manifest, then the project's
+datasets file when it exists, then each ``--manifest`` file. The datasets file is ``./normals_datasets.yaml`` (or
+``$NORMALS_DATASETS``): it lives with the user's project, beside the data and scripts it describes, where it can be
+read, edited and committed; not in the cache, which gc, a copied or a shared cache (``$NORMALS_CACHE``) must be
+free to drop without losing which datasets exist. Commands that record datasets (``add-meshes``,
+``import-normals``) write there by default, so the next command finds them without flags.
 """
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,6 +24,22 @@ import yaml
 from pydantic import BaseModel, ValidationError
 
 from pipeline.errors import SetupError
+from pipeline.validation import describe
+
+DATASETS_FILE = "normals_datasets.yaml"
+DATASETS_ENV = "NORMALS_DATASETS"
+
+
+def datasets_file() -> Path:
+    """The project's datasets file: ``$NORMALS_DATASETS``, or ``normals_datasets.yaml`` in the current folder."""
+    return Path(os.environ.get(DATASETS_ENV) or DATASETS_FILE)
+
+
+def manifests_in_effect(shipped: Path, extra: Sequence[Path] = ()) -> list[Path]:
+    """The manifest files a command merges, in order: ``shipped``, the project's datasets file if it exists (a
+    missing one is no error: most projects have none until ``add-meshes`` writes it), then ``extra``."""
+    local = datasets_file()
+    return [shipped, *([local] if local.is_file() else []), *map(Path, extra)]
 
 
 @dataclass(frozen=True)
@@ -125,9 +149,8 @@ def load_manifest(paths: Sequence[Path], kinds: Mapping[str, type[BaseModel]]) -
                 model = kinds[kind].model_validate(raw)
             except ValidationError as exc:
                 err = exc.errors()[0]
-                where = ".".join(str(p) for p in err["loc"])
                 raise SetupError(f"{path.name}:{_line(root, loc + list(err['loc']))}: dataset {name!r}: "
-                                 f"{where}: {err['msg']}") from None
+                                 f"{describe(exc)}") from None
             datasets[name] = ManifestEntry(name, model, path, line, params)
     if default is not None and default not in datasets:
         raise SetupError(f"manifest default {default!r} is not a dataset (known: {', '.join(sorted(datasets))})")

@@ -130,7 +130,9 @@ def execute_unit(task: UnitTask, dep_results: list[UnitResult]) -> UnitResult:
             if not item.forced and cache.is_complete(stage.name, item.key):
                 status = "reused"
             else:
-                ctx = Context(task.view, item.unit.member, item.params, cache.root, item.deps, stage.name, item.key)
+                kinds = {kind: tuple(task.pipeline.providers(kind, stage.name)) for kind in stage.reads}
+                ctx = Context(task.view, item.unit.member, item.params, cache.root, item.deps, stage.name, item.key,
+                              kinds)
                 result = stage.compute(ctx, item.params)
                 publish(cache.store_path(stage.name, item.key), item.key, stage.name, stage.outputs,
                         result.arrays, result.attrs, replace=item.forced)

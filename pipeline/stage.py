@@ -6,6 +6,7 @@ a frozen pydantic ``Params`` model with defaults, its ``Output`` specs and ``com
 """
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -13,6 +14,8 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict
+
+from pipeline.errors import SetupError
 
 if TYPE_CHECKING:
     from pipeline.context import Context
@@ -59,14 +62,41 @@ MemberSelector = Callable[["DatasetView", str | None], Sequence[str]]
 
 
 @dataclass(frozen=True)
+class Derived:
+    """An upstream parameter that follows from the consumer's: ``value(*the consumer's values of the fields in of)`` is
+    what the upstream's ``param`` must be, or, with ``at_least``, its lower bound; None: nothing follows from them.
+
+    The plan applies an exact value to every unit of the upstream stage in the dataset (another consumer of the same
+    stores reads them at that value too); a given value (``-p`` or a manifest's params) that differs, a bound the
+    upstream's value misses, and two consumers asking different values are refused when the plan is made.
+    """
+
+    param: str
+    of: tuple[str, ...]
+    value: Callable[..., Any]
+    at_least: bool = False
+
+
+@dataclass(frozen=True)
 class Dep:
     """An upstream stage. ``members`` maps (dataset, this unit's member) to the upstream members it reads; by default
     the same member for a per-member stage, every unit of the upstream stage for a global one. ``alias`` is the name
-    ``ctx.load`` knows it by (default: the stage name)."""
+    ``ctx.load`` knows it by (default: the stage name).
+
+    derive: upstream parameters that follow from this stage's (``Derived``), so a user sets the consumer's alone.
+    keyed_by: (this stage's params) -> the upstream parameters that decide what it reads of the upstream's stores;
+        None: all of them. This unit's key then carries, for that upstream, the key the upstream unit would have
+        with every other parameter at its default: changing one it does not read reruns the upstream but reuses
+        this unit, and where the others are at their defaults it is the upstream unit's own key, so stores keyed
+        before the declaration stay valid. (Naming parameters rather than arrays keeps it one declaration, in the
+        consumer, next to the code that reads.)
+    """
 
     stage: str
     alias: str | None = None
     members: MemberSelector | None = None
+    derive: tuple[Derived, ...] = ()
+    keyed_by: Callable[[Any], Sequence[str]] | None = None
 
     @property
     def name(self) -> str:
@@ -84,8 +114,14 @@ class Stage:
         paths, enter the key, so moving a dataset folder keeps its cache.
     key_extra: other JSON that decides the result, e.g. a member's manifest entry.
     inspector: what ``inspect STAGE`` shows instead of the store listing: called as
-        ``inspector(workspace, dataset=..., member=... or None, params=..., out=folder or None)``, returns the text to
-        print (it may write files, e.g. tables and figures, and say where).
+        ``inspector(workspace, dataset=..., member=... or None, params=..., out=folder or None, scheduler=...,
+        workers=... or None)``, returns the text to print (it may write files, e.g. tables and figures, and say
+        where); what it computes runs on ``scheduler`` with ``workers``, as ``normals run``'s units would.
+    provides: the kinds of store this stage's stores are (names of contracts the domain defines, e.g. rows of
+        normals), so stages that read a kind need not name their providers.
+    reads: kinds this stage reads from every stage that provides them (itself excepted). The Pipeline turns each
+        into one ordinary Dep per provider, known by the provider's name, that reads the provider's unit of the same
+        member, or none where the provider has no unit for it; ``ctx.load_kind(kind)`` returns those stores.
     """
 
     name: str
@@ -100,12 +136,30 @@ class Stage:
     key_extra: Callable[["DatasetView", str | None, Any], Any] | None = None
     inspector: Callable[..., str] | None = None
     description: str = ""
+    provides: tuple[str, ...] = ()
+    reads: tuple[str, ...] = ()
 
     def output(self, name: str) -> Output:
         for out in self.outputs:
             if out.name == name:
                 return out
         raise KeyError(f"stage {self.name!r} declares no output {name!r}")
+
+
+@dataclass(frozen=True)
+class ProvidedMembers:
+    """The members a reader of a kind reads of one provider: the same member where the provider has a unit for it
+    (none where it has not), every unit of the provider for a global reader, the one unit of a global provider."""
+
+    scope: Literal["member", "global"]
+    applies: Callable[["DatasetView", str], bool] | None
+
+    def __call__(self, view: "DatasetView", member: str | None) -> list[str | None]:
+        if self.scope == "global":
+            return [None]
+        if member is None:
+            return sorted(m for m in view.members if self.applies is None or self.applies(view, m))
+        return [member] if self.applies is None or self.applies(view, member) else []
 
 
 @dataclass(frozen=True)
@@ -118,6 +172,33 @@ class Pipeline:
     stages: tuple[Stage, ...]
     resolve_dataset: Callable[[Any, str], "DatasetView"]
     dataset_kinds: Mapping[str, type[BaseModel]]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "stages", tuple(self._with_kind_deps(stage) for stage in self.stages))
+
+    def providers(self, kind: str, reader: str | None = None) -> list[str]:
+        """The stages that provide ``kind``, in declaration order; ``reader`` (a stage reading it) left out."""
+        return [s.name for s in self.stages if kind in s.provides and s.name != reader]
+
+    def _with_kind_deps(self, stage: Stage) -> Stage:
+        """``stage`` with one Dep per provider of each kind it reads. The Deps are rebuilt from ``reads`` every time,
+        so a Pipeline made from another's stages (``dataclasses.replace`` with a stage added) has exactly its own
+        providers."""
+        if not stage.reads:
+            return stage
+        declared = tuple(d for d in stage.deps if not isinstance(d.members, ProvidedMembers))
+        taken = {d.name for d in declared}
+        added: list[Dep] = []
+        for kind in stage.reads:
+            for name in self.providers(kind, stage.name):
+                if name in {d.name for d in added}:
+                    continue
+                if name in taken:
+                    raise SetupError(f"stage {stage.name!r} reads kind {kind!r} from stage {name!r} and also declares "
+                                     f"a dependency named {name!r}")
+                provider = next(s for s in self.stages if s.name == name)
+                added.append(Dep(name, members=ProvidedMembers(provider.scope, provider.applies)))
+        return dataclasses.replace(stage, deps=declared + tuple(added))
 
     def stage(self, name: str) -> Stage:
         for stage in self.stages:

@@ -14,7 +14,7 @@ from stages.commands import estimate, experiments, export, model, reconstruct, r
 from stages.commands.inspect_confidence import inspect_confidence
 from stages.commands.inspect_training import inspect_training
 from stages.dag import (baseline, confidence, evaluate, global_sampling, imported, knn, orient, pca_frames, predict,
-                        queries, source, train, twin_match)
+                        queries, source, tables, train, twin_match)
 from stages.datasets import KINDS, resolve_dataset
 
 SHIPPED_MANIFEST = Path(__file__).resolve().parents[1] / "data_manifest.yaml"
@@ -23,7 +23,7 @@ PIPELINE = Pipeline(
     stages=(source.STAGE, queries.STAGE, knn.STAGE, global_sampling.STAGE, pca_frames.STAGE, twin_match.STAGE,
             dataclasses.replace(confidence.STAGE, inspector=inspect_confidence), baseline.STAGE,
             dataclasses.replace(train.STAGE, inspector=inspect_training), predict.STAGE, orient.STAGE,
-            imported.STAGE, evaluate.STAGE),
+            imported.STAGE, evaluate.STAGE, tables.STAGE),
     resolve_dataset=resolve_dataset,
     dataset_kinds=KINDS,
 )
@@ -34,9 +34,12 @@ def workspace(cache: Path | str | None = None, manifests: list[Path | str] = ())
     return Workspace(PIPELINE, [SHIPPED_MANIFEST, *map(Path, manifests)], cache)
 
 
+# the domain's commands beside the engine's own (pipeline.cli.ENGINE_COMMANDS), in the order --help lists them
+COMMANDS = (*export.COMMANDS, *report.COMMANDS, *experiments.COMMANDS, *estimate.COMMANDS, *model.COMMANDS,
+            *reconstruct.COMMANDS)
+
+
 def main(argv: list[str] | None = None) -> int:
     from pipeline.cli import main as engine_main
 
-    return engine_main(argv, pipeline=PIPELINE, shipped_manifest=SHIPPED_MANIFEST, prog="normals",
-                       extra=(*export.COMMANDS, *report.COMMANDS, *experiments.COMMANDS, *estimate.COMMANDS,
-                              *model.COMMANDS, *reconstruct.COMMANDS))
+    return engine_main(argv, pipeline=PIPELINE, shipped_manifest=SHIPPED_MANIFEST, prog="normals", extra=COMMANDS)

@@ -1,4 +1,5 @@
-"""Shared fixtures: where the read-only benchmark files live, and skipping cleanly without them."""
+"""Shared fixtures: where the read-only benchmark files live (skipping cleanly without them), and no stray project
+datasets file."""
 from pathlib import Path
 
 import pytest
@@ -20,3 +21,12 @@ def pcpnet_dir(shared_data: Path) -> Path:
     if not (path / "armadillo100k.xyz").is_file():
         pytest.skip(f"{path} has no armadillo100k files")
     return path
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _no_project_datasets_file(tmp_path_factory):
+    """Point $NORMALS_DATASETS at a file that does not exist, so that a ./normals_datasets.yaml left in the checkout
+    by `normals add-meshes` never joins the tests' manifests (a test of that file sets its own)."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("NORMALS_DATASETS", str(tmp_path_factory.mktemp("project") / "normals_datasets.yaml"))
+        yield

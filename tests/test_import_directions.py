@@ -10,17 +10,19 @@ ROOT = Path(__file__).resolve().parents[1] / "stages"
 
 # room -> the rooms (and engine modules) it may import; a room always may import itself.
 ALLOWED = {
-    "ops": {"pipeline.interrupts"},
-    "model": {"ops"},
+    "ops": {"pipeline.interrupts", "pipeline.validation"},
+    "model": {"ops", "pipeline.validation"},
     "formats": {"pipeline.errors"},
     "naming": set(),
-    "synth": {"naming", "ops", "pipeline.errors"},
-    "training": {"ops", "model", "formats", "pipeline.interrupts", "pipeline.errors"},
+    "synth": {"naming", "ops", "pipeline.errors", "pipeline.validation"},
+    "training": {"ops", "model", "formats", "pipeline.interrupts", "pipeline.errors", "pipeline.validation"},
     "selectors": {"naming", "pipeline"},
+    "normal_rows": {"pipeline"},
     "datasets": {"formats", "naming", "synth", "pipeline"},
-    "dag": {"ops", "model", "training", "formats", "synth", "naming", "selectors", "datasets", "pipeline"},
-    "commands": {"ops", "model", "training", "formats", "synth", "naming", "selectors", "datasets", "dag",
-                 "pipeline"},
+    "dag": {"ops", "model", "training", "formats", "synth", "naming", "selectors", "datasets", "normal_rows",
+            "pipeline"},
+    "commands": {"ops", "model", "training", "formats", "synth", "naming", "selectors", "datasets", "normal_rows",
+                 "dag", "pipeline"},
     "app": {"commands", "dag", "datasets", "pipeline"},
     "command": {"app", "pipeline.interrupts"},
 }

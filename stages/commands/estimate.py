@@ -7,8 +7,8 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
 
+from pipeline.cli import Command
 from pipeline.errors import InputError, SetupError
 from stages.formats.cloud_io import OUTPUT_SUFFIXES, read_cloud, write_normals
 from stages.formats.model_file import load_model_file
@@ -17,6 +17,7 @@ from stages.ops.orient_mst import orient_mst
 from stages.ops.pca import cloud_degeneracy
 from stages.training.inference import cloud_normals
 from stages.training.neural_field import NeuralGFConfig, orient_neural_gf
+
 
 def _args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("cloud", type=Path, help=".xyz, .ply, .pcd or any file trimesh reads")
@@ -32,7 +33,7 @@ def _args(parser: argparse.ArgumentParser) -> None:
                         help="output .ply (points + normals), .xyz (+ .normals) or .normals; default CLOUD.normals.ply")
 
 
-def cmd_estimate(args: argparse.Namespace, ws: Any) -> int:
+def cmd_estimate(args: argparse.Namespace, ws: None) -> int:
     from rich.console import Console
     from rich.progress import Progress
 
@@ -73,4 +74,6 @@ def cmd_estimate(args: argparse.Namespace, ws: Any) -> int:
     return 0
 
 
-COMMANDS = (("estimate", "normals for your own point cloud (PCA, n-jet or a trained model)", _args, cmd_estimate),)
+# a file in, a file out: no cache, no manifest, no dataset (and so no workspace)
+COMMANDS = (Command("estimate", "normals for your own point cloud (PCA, n-jet or a trained model)", _args, cmd_estimate,
+                    cache=False, manifests=False),)

@@ -12,7 +12,9 @@ import argparse
 from dataclasses import dataclass, field
 from typing import Any
 
-from pipeline.graph import merge_params
+from pipeline.cli import Command
+from pipeline.graph import build_params, merge_params
+from pipeline.keys import canonical_json
 
 TABLE_TITLES = {"table1": "Table 1 (confidence weighting)",
                 "table4": "Table 4: ablation, Average unoriented RMSE (degrees)",
@@ -76,18 +78,33 @@ def in_table(table: str) -> list[Experiment]:
     return [e for e in EXPERIMENTS.values() if e.table == table]
 
 
-def is_trained(ws: Any, dataset: str, experiment: Experiment, base: dict[str, dict[str, Any]]) -> bool:
-    """Whether the experiment's ``train`` unit is complete in the cache for base + overrides."""
-    plan = ws.plan([dataset], only=["train"], params=experiment.params(base))
-    return all(item.action == "reuse" for item in plan if item.unit.stage == "train")
+def resolved_params(ws: Any, dataset: str, params: dict[str, dict[str, Any]]) -> str:
+    """The canonical JSON of every stage's parameters for ``dataset`` under ``params``, the manifest entry's under
+    them as a plan merges them: two settings that resolve alike have the same units (``ours_n`` is the default)."""
+    entry = getattr(ws.view(dataset).entry, "params", None) or {}
+    return canonical_json(build_params(ws.pipeline, merge_params(entry, params)))
+
+
+def trained_experiments(ws: Any, dataset: str, base: dict[str, dict[str, Any]]) -> list[tuple[Experiment, str]]:
+    """(experiment, its model's label) for every experiment whose ``train`` unit is complete in the cache for base +
+    overrides, in ``EXPERIMENTS`` order; one plan per distinct parameter setting."""
+    labels: dict[str, str | None] = {}
+    trained = []
+    for experiment in EXPERIMENTS.values():
+        params = experiment.params(base)
+        same = resolved_params(ws, dataset, params)
+        if same not in labels:
+            plan = ws.plan([dataset], only=["train"], params=params)
+            complete = all(item.action == "reuse" for item in plan if item.unit.stage == "train")
+            labels[same] = ws.open_many("train", dataset, params=params, plan=plan)[None].attrs["label"] if complete \
+                else None
+        if labels[same] is not None:
+            trained.append((experiment, labels[same]))
+    return trained
 
 
 def _experiments_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--dataset")
-    parser.add_argument("-p", dest="params", action="append", default=[], metavar="STAGE.PARAM=VALUE",
-                        help="the base setting every experiment's overrides go on top of")
     parser.add_argument("--run", nargs="+", default=[], metavar="NAME", help="train and evaluate these experiments")
-    parser.add_argument("--scheduler", default="threads")
 
 
 def cmd_experiments(args: argparse.Namespace, ws: Any) -> int:
@@ -100,19 +117,24 @@ def cmd_experiments(args: argparse.Namespace, ws: Any) -> int:
     if unknown:
         raise SetupError(f"unknown experiment {unknown[0]!r}; the experiments are {', '.join(EXPERIMENTS)}")
     for name in args.run:
-        report = ws.run([dataset], only=["evaluate"], params=EXPERIMENTS[name].params(base),
-                        scheduler=args.scheduler, keep_going=True)
+        # up to its tables, so a report afterwards only reads them
+        report = ws.run([dataset], only=["tables"], params=EXPERIMENTS[name].params(base),
+                        scheduler=getattr(args, "scheduler", "threads"), workers=getattr(args, "workers", None),
+                        keep_going=True)
         if report.failures:
             print(f"{name}: {len(report.failures)} units failed, e.g. {report.failures[0].unit}: "
                   f"{report.failures[0].error}")
             return 1
         print(f"{name}: trained and evaluated")
     if not args.run:
+        trained = {e.name for e, _ in trained_experiments(ws, dataset, base)}
         for experiment in EXPERIMENTS.values():
-            state = "trained" if is_trained(ws, dataset, experiment, base) else "not trained"
+            state = "trained" if experiment.name in trained else "not trained"
             print(f"{experiment.name:22} {experiment.table}  {state:11}  {experiment.title}")
     return 0
 
 
-COMMANDS = (("experiments", "list the named experiments (Tables 1, 4, 5) and whether each is trained, or run them",
-             _experiments_args, cmd_experiments),)
+# -p is the base setting every experiment's overrides go on top of; --run trains, so it computes
+COMMANDS = (Command("experiments", "list the named experiments (Tables 1, 4, 5) and whether each is trained, or run "
+                    "them (-p: the base setting under every experiment's overrides)", _experiments_args,
+                    cmd_experiments, params=True, datasets="one", compute=True),)

@@ -13,7 +13,9 @@ import numpy as np
 import yaml
 
 from pipeline.api import Workspace
+from pipeline.cli import Command
 from pipeline.errors import SetupError
+from pipeline.manifest import datasets_file
 from stages.datasets import PCPNET_TEST_LISTS
 
 LIST_NAMES = {"train": "trainingset.txt", **{f"test/{c}": name for c, name in PCPNET_TEST_LISTS.items()}}
@@ -26,14 +28,16 @@ def write_pcpnet_files(out: Path, name: str, points: np.ndarray, normals: np.nda
     np.savetxt(out / f"{name}.pidx", pidx, fmt="%d")
 
 
-def export(ws: Workspace, dataset: str, out: Path, shapes: list[str] | None = None) -> list[str]:
-    """Compute (or reuse) the source stores of ``dataset`` and write them to ``out`` as PCPNet files."""
+def export(ws: Workspace, dataset: str, out: Path, shapes: list[str] | None = None, *, scheduler: str = "threads",
+           workers: int | None = None) -> list[str]:
+    """Compute (or reuse) the source stores of ``dataset`` on ``scheduler`` and write them to ``out`` as PCPNet
+    files."""
     view = ws.view(dataset)
     wanted = shapes or list(view.members)
     unknown = [s for s in wanted if s not in view.members]
     if unknown:
         raise SetupError(f"dataset {dataset!r} has no shape {unknown[0]!r}")
-    report = ws.run(datasets=[dataset], only=["source"], scheduler="threads", keep_going=True)
+    report = ws.run(datasets=[dataset], only=["source"], scheduler=scheduler, workers=workers, keep_going=True)
     failed = {str(r.unit): r.error for r in report.failures}
     if failed:
         raise SetupError(f"cannot export: {len(failed)} source units failed, e.g. {next(iter(failed.items()))}")
@@ -49,29 +53,40 @@ def export(ws: Workspace, dataset: str, out: Path, shapes: list[str] | None = No
 
 
 def _export_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--dataset", required=True)
     parser.add_argument("--shape", action="append", help="only these shapes (repeatable)")
     parser.add_argument("--out", type=Path, required=True, help="folder to write the PCPNet files into")
 
 
 def cmd_export(args: argparse.Namespace, ws: Workspace) -> int:
-    written = export(ws, args.dataset, args.out, args.shape)
+    written = export(ws, args.dataset, args.out, args.shape, scheduler=args.scheduler, workers=args.workers)
     print(f"wrote {len(written)} shapes of {args.dataset!r} to {args.out} (.xyz .normals .pidx and list files)")
     return 0
+
+
+TO_HELP = ("datasets file to record it in (default: the project's datasets file, $NORMALS_DATASETS or "
+           "./normals_datasets.yaml, which every command reads)")
+
+
+def _manifest_flag(to: Path) -> str:
+    """The ``--manifest`` a later command needs to see ``to``: none for the project's datasets file."""
+    return "" if to.resolve() == datasets_file().resolve() else f" --manifest {to}"
 
 
 def _read_manifest(path: Path) -> dict:
     return (yaml.safe_load(path.read_text()) if path.is_file() else None) or {}
 
 
-def _record_and_run(ws: Workspace, to: Path, name: str, entry: dict, stage: str):
-    """Write ``entry`` as dataset ``name`` into the manifest file ``to`` (kept with its other datasets), then
-    compute ``stage`` for it with that file merged in, printing each failed unit. Returns (workspace, report)."""
+def _record_and_run(ws: Workspace, args: argparse.Namespace, name: str, entry: dict, stage: str):
+    """Write ``entry`` as dataset ``name`` into the manifest file ``args.to`` (kept with its other datasets), then
+    compute ``stage`` for it with that file merged last, printing each failed unit. Returns (workspace, report)."""
+    to = args.to
     manifest = _read_manifest(to)
     manifest.setdefault("datasets", {})[name] = entry
     to.write_text(yaml.safe_dump(manifest, sort_keys=False))
-    ws = Workspace(ws.pipeline, [*ws.manifest_paths, to], ws.cache.root)
-    report = ws.run(datasets=[name], only=[stage], keep_going=True)
+    # last, so the entry just written is the one computed, even where a --manifest file names the same dataset
+    others = [p for p in ws.manifest_paths if p.resolve() != to.resolve()]
+    ws = Workspace(ws.pipeline, [*others, to], ws.cache.root)
+    report = ws.run(datasets=[name], only=[stage], scheduler=args.scheduler, workers=args.workers, keep_going=True)
     for r in report.failures:
         print(f"  failed {r.unit}: {r.error}")
     return ws, report
@@ -80,9 +95,8 @@ def _record_and_run(ws: Workspace, to: Path, name: str, entry: dict, stage: str)
 def _add_meshes_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dir", type=Path, help="folder of meshes (OBJ, OFF, PLY, STL)")
     parser.add_argument("--name", required=True, help="name of the new dataset")
-    parser.add_argument("--to", type=Path, default=Path("normals_datasets.yaml"),
-                        help="manifest file to add the dataset to (default ./normals_datasets.yaml)")
-    parser.add_argument("--points", type=int, default=100_000)
+    parser.add_argument("--to", type=Path, default=None, help=TO_HELP)
+    parser.add_argument("--points", type=int, default=100_000, help="points per generated cloud (default 100000)")
     parser.add_argument("--train", action="append", default=[], help="mesh names to use for training (repeatable)")
 
 
@@ -90,19 +104,18 @@ def cmd_add_meshes(args: argparse.Namespace, ws: Workspace) -> int:
     if not args.dir.is_dir():
         raise SetupError(f"{args.dir}: not a folder")
     entry = {"kind": "mesh_dir", "root": str(args.dir.resolve()), "points": args.points, "train": args.train}
-    ws, report = _record_and_run(ws, args.to, args.name, entry, "source")
+    args.to = args.to or datasets_file()
+    ws, report = _record_and_run(ws, args, args.name, entry, "source")
     view = ws.view(args.name)
     print(f"dataset {args.name!r} ({len(view.members)} clouds) added to {args.to}; "
-          f"use: normals run --manifest {args.to} --dataset {args.name}")
+          f"use: normals run{_manifest_flag(args.to)} --dataset {args.name}")
     return 0 if report.ok else 1
 
 
 def _import_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dir", type=Path, help="folder of <shape>.normals files (N rows, or P rows for the .pidx)")
-    parser.add_argument("--dataset", required=True)
     parser.add_argument("--method", required=True, help="the name its rows get in the tables")
-    parser.add_argument("--to", type=Path, default=Path("normals_datasets.yaml"),
-                        help="manifest file to record the import in (default ./normals_datasets.yaml)")
+    parser.add_argument("--to", type=Path, default=None, help=TO_HELP)
 
 
 def _portable_entry(ws: Workspace, name: str) -> dict:
@@ -127,17 +140,20 @@ def cmd_import_normals(args: argparse.Namespace, ws: Workspace) -> int:
     if not found:
         raise SetupError(f"{folder}: no <shape>.normals file for any test shape of {args.dataset!r} "
                          f"(e.g. {tests[0]}.normals)")
+    args.to = args.to or datasets_file()
     entry = _read_manifest(args.to).get("datasets", {}).get(args.dataset) or _portable_entry(ws, args.dataset)
     entry.setdefault("imported", {})[args.method] = str(folder)
-    _, report = _record_and_run(ws, args.to, args.dataset, entry, "imported")
+    _, report = _record_and_run(ws, args, args.dataset, entry, "imported")
     print(f"method {args.method!r}: normals of {len(found)} of {len(tests)} test shapes imported, recorded in "
-          f"{args.to}; tables: normals report --manifest {args.to} --dataset {args.dataset}")
+          f"{args.to}; tables: normals report{_manifest_flag(args.to)} --dataset {args.dataset}")
     return 0 if report.ok else 1
 
 
 COMMANDS = (
-    ("export", "write a dataset's clouds as PCPNet-format files", _export_args, cmd_export),
-    ("add-meshes", "make a PCPNet-protocol benchmark from a folder of meshes", _add_meshes_args, cmd_add_meshes),
-    ("import-normals", "read another tool's predicted .normals so its rows join the tables", _import_args,
-     cmd_import_normals),
+    Command("export", "write a dataset's clouds as PCPNet-format files", _export_args, cmd_export, datasets="one",
+            compute=True),
+    Command("add-meshes", "make a PCPNet-protocol benchmark from a folder of meshes (recorded in the project's "
+            "datasets file)", _add_meshes_args, cmd_add_meshes, compute=True),
+    Command("import-normals", "read another tool's predicted .normals so its rows join the tables", _import_args,
+            cmd_import_normals, datasets="one", compute=True),
 )

@@ -68,14 +68,15 @@ def plot_confidence_histograms(samples: pd.DataFrame, path: Path, title: str) ->
 
 
 def inspect_confidence(ws: Any, *, dataset: str | None, member: str | None,
-                       params: Mapping[str, Mapping[str, Any]], out: Path | None) -> str:
+                       params: Mapping[str, Mapping[str, Any]], out: Path | None, scheduler: str = "threads",
+                       workers: int | None = None) -> str:
     """Compute (or reuse) the confidences of ``dataset`` (one ``shape`` if given), then tabulate and plot them."""
     name, shape = ws.dataset_names([dataset] if dataset else None)[0], member
     units = [u for u in ws.units("confidence", name) if shape is None or u.member == shape]
     if not units:
         raise SetupError(f"dataset {name!r} has no training shape {shape!r}" if shape
                          else f"dataset {name!r} has no training shapes, so no confidences")
-    report = ws.run(datasets=[name], only=["confidence"], params=params)
+    report = ws.run(datasets=[name], only=["confidence"], params=params, scheduler=scheduler, workers=workers)
     if report.failures:
         first = report.failures[0]
         raise SetupError(f"cannot inspect confidences: {first.unit} failed: {first.error}")

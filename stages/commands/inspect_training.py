@@ -49,10 +49,10 @@ def plot_training_curve(log: pd.DataFrame, path: Path, title: str) -> None:
 
 
 def inspect_training(ws: Any, *, dataset: str | None, member: str | None, params: Mapping[str, Mapping[str, Any]],
-                     out: Path | None) -> str:
+                     out: Path | None, scheduler: str = "threads", workers: int | None = None) -> str:
     """Train (or reuse) the dataset's model, then summarise and plot its log."""
     name = ws.dataset_names([dataset] if dataset else None)[0]
-    report = ws.run(datasets=[name], only=["train"], params=params)
+    report = ws.run(datasets=[name], only=["train"], params=params, scheduler=scheduler, workers=workers)
     if report.failures:
         raise StoreError(f"cannot inspect training: {report.failures[0].unit} failed: {report.failures[0].error}")
     store = ws.open("train", name, params=params)

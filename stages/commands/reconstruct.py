@@ -2,7 +2,8 @@
 (the paper's application of its oriented normals; docs/method.md §5).
 
 The surface comes from pymeshlab's screened Poisson filter (the optional extra ``pip install 'normals[poisson]'``).
-Its input is a test shape's evaluation points with the normals of the ``orient`` rows chosen by ``--method``. Each
+Its input is a test shape's evaluation points with the normals of the oriented rows (any normal-rows provider's rows
+whose identity is oriented, stages/normal_rows.py) chosen by ``--method``. Each
 mesh is scored against the clean twin: the mean distance from the mesh's vertices to the clean surface (to the
 tangent plane of the nearest clean point, so the cloud's own spacing does not count) and from the clean points to
 the nearest vertex (coverage), both as a fraction of the clean cloud's bounding-box diagonal.
@@ -19,8 +20,10 @@ import numpy as np
 import pandas as pd
 from scipy.spatial import cKDTree
 
+from pipeline.cli import Command
 from pipeline.errors import SetupError
 from stages.naming import parse_shape_name
+from stages.normal_rows import KIND, rows_of
 
 DEFAULT_DEPTH = 8
 
@@ -84,29 +87,47 @@ def plot_meshes(meshes: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]], pa
     plt.close(fig)
 
 
+def oriented_rows(ws: Any, name: str, shape: str, params: dict, scheduler: str = "threads",
+                  workers: int | None = None) -> tuple[dict[str, np.ndarray], list]:
+    """label -> normals (P,3) of every oriented normal row of ``shape`` (from whichever stages provide normal rows,
+    stages/normal_rows.py), computing what is missing; and the plan they come from."""
+    providers = ws.pipeline.providers(KIND)
+    plan = ws.plan([name], only=[*providers, "source"], params=params)
+    if any(item.action == "run" for item in plan):
+        report = ws.run(plan=plan, scheduler=scheduler, workers=workers, keep_going=True)
+        if report.failures:
+            first = report.failures[0]
+            raise SetupError(f"cannot reconstruct: {len(report.failures)} units failed, e.g. {first.unit}: "
+                             f"{first.error}")
+    having = {item.unit.stage for item in plan if item.unit.member == shape}
+    rows = {}
+    for provider in (p for p in providers if p in having):
+        store = ws.open_many(provider, name, [shape], plan=plan)[shape]
+        rows.update((row.label, normals) for row, normals in zip(rows_of(store), store["normals"]) if row.oriented)
+    return rows, plan
+
+
 def reconstruct(ws: Any, dataset: str | None, shape: str, methods: list[str] | None, params: dict, out: Path,
-                depth: int = DEFAULT_DEPTH) -> pd.DataFrame:
-    """Reconstruct ``shape`` from each named ``orient`` row (None: every row); write the meshes, figure and scores
+                depth: int = DEFAULT_DEPTH, scheduler: str = "threads", workers: int | None = None) -> pd.DataFrame:
+    """Reconstruct ``shape`` from each named oriented row (None: every row); write the meshes, figure and scores
     under ``out``; returns the scores, one row per method."""
     name = ws.dataset_names([dataset] if dataset else None)[0]
-    report = ws.run(datasets=[name], only=["orient", "source"], params=params, keep_going=True)
-    if report.failures:
-        first = report.failures[0]
-        raise SetupError(f"cannot reconstruct: {len(report.failures)} units failed, e.g. {first.unit}: {first.error}")
-    oriented = ws.open("orient", name, shape, params=params)
-    available = list(oriented.attrs["methods"])
+    oriented, plan = oriented_rows(ws, name, shape, params, scheduler, workers)
+    available = list(oriented)
+    if not available:
+        raise SetupError(f"{shape}: no oriented rows; is it a test shape of {name!r}?")
     methods = methods or available
     missing = [m for m in methods if m not in available]
     if missing:
-        raise SetupError(f"{shape}: no oriented row {missing[0]!r}; the orient rows are {', '.join(available)}")
-    source = ws.open("source", name, shape)
-    twin = ws.open("source", name, parse_shape_name(shape).clean_twin)
+        raise SetupError(f"{shape}: no oriented row {missing[0]!r}; the oriented rows are {', '.join(available)}")
+    sources = ws.open_many("source", name, sorted({shape, parse_shape_name(shape).clean_twin}), plan=plan)
+    source, twin = sources[shape], sources[parse_shape_name(shape).clean_twin]
     clean, clean_normals = twin["points"], twin["normals"]
     points = source["points"][source["pidx"]]
     out.mkdir(parents=True, exist_ok=True)
     rows, drawn = [], []
     for n, method in enumerate(methods):
-        vertices, faces = poisson_mesh(points, oriented["normals"][available.index(method)], depth)
+        vertices, faces = poisson_mesh(points, oriented[method], depth)
         scores = surface_distances(vertices, clean, clean_normals)
         face_distance = plane_distances(vertices[faces].mean(axis=1), clean, clean_normals)
         mesh_path = out / f"poisson_{shape}_{n}.ply"
@@ -129,12 +150,11 @@ def _write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
 
 
 def _args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--dataset")
-    parser.add_argument("--shape", required=True)
+    parser.add_argument("--shape", required=True, help="the test shape to reconstruct")
     parser.add_argument("--method", action="append", default=[], dest="methods",
                         help="an orient row by its label, e.g. 'PCA (k=112) + MST' (repeatable; default: every row)")
-    parser.add_argument("-p", dest="params", action="append", default=[], metavar="STAGE.PARAM=VALUE")
-    parser.add_argument("--depth", type=int, default=DEFAULT_DEPTH)
+    parser.add_argument("--depth", type=int, default=DEFAULT_DEPTH,
+                        help=f"Poisson octree depth (default {DEFAULT_DEPTH})")
     parser.add_argument("--out", type=Path, default=None, help="folder (default reports/<dataset>)")
 
 
@@ -143,10 +163,12 @@ def cmd_reconstruct(args: argparse.Namespace, ws: Any) -> int:
 
     name = ws.dataset_names([args.dataset] if args.dataset else None)[0]
     table = reconstruct(ws, name, args.shape, args.methods or None, parse_overrides(args.params),
-                        args.out or Path("reports") / name, args.depth)
+                        args.out or Path("reports") / name, args.depth, getattr(args, "scheduler", "threads"),
+                        getattr(args, "workers", None))
     print(table.to_string(index=False))
     return 0
 
 
-COMMANDS = (("reconstruct", "screened Poisson surfaces of one test shape from each method's oriented normals",
-             _args, cmd_reconstruct),)
+# it computes the orient rows it reconstructs from
+COMMANDS = (Command("reconstruct", "screened Poisson surfaces of one test shape from each method's oriented normals",
+                    _args, cmd_reconstruct, params=True, datasets="one", compute=True),)

@@ -1,6 +1,7 @@
 """Stage ``baseline``: classical normals of a test shape's evaluation points from its cached kNN (docs/method.md §6)
--> normals (M,P,3) f32, one row per method: PCA at each ``pca_k`` and n-jet at ``jet_k``; attrs ``methods`` names
-them in that order. One kNN at the largest k serves the smaller ones by prefix.
+-> normal rows (stages/normal_rows.py): normals (M,P,3) f32, one row per method, PCA at each ``pca_k`` (family
+``pca``, params k) and n-jet at ``jet_k`` (family ``jet``, params k and degree), in that order. One kNN at the largest
+k serves the smaller ones by prefix.
 """
 from __future__ import annotations
 
@@ -9,12 +10,14 @@ from pydantic import Field
 
 from pipeline.context import Context
 from pipeline.errors import InputError
-from pipeline.stage import Dep, Output, Params, Result, Stage
+from pipeline.stage import Dep, Params, Result, Stage
+from stages.normal_rows import KIND, OUTPUT, Row, rows_result
 from stages.ops.baselines import jet_normals, pca_normals
 from stages.selectors import is_test_shape
 
 NAME = "baseline"
-VERSION = 1
+# 2: attrs ``rows`` (each row's identity) beside ``methods``
+VERSION = 2
 
 
 class BaselineParams(Params):
@@ -23,11 +26,13 @@ class BaselineParams(Params):
     jet_degree: int = Field(2, ge=1, le=4)
 
 
-OUTPUTS = (Output("normals", ("M", "P", 3), "float32", chunks=(1, None, None)),)
+OUTPUTS = (OUTPUT,)
 
 
-def method_names(params: BaselineParams) -> list[str]:
-    return [f"PCA (k={k})" for k in params.pca_k] + [f"Jet (k={params.jet_k})"]
+def method_rows(params: BaselineParams) -> list[Row]:
+    """The identities of the rows, in the order ``compute`` stacks them."""
+    return ([Row("pca", {"k": k}) for k in params.pca_k]
+            + [Row("jet", {"k": params.jet_k, "degree": params.jet_degree})])
 
 
 def compute(ctx: Context, params: BaselineParams) -> Result:
@@ -39,8 +44,8 @@ def compute(ctx: Context, params: BaselineParams) -> Result:
                          f"k = {idx.shape[1]}")
     normals = [pca_normals(points, idx, k) for k in params.pca_k]
     normals.append(jet_normals(points, idx, params.jet_k, degree=params.jet_degree))
-    return Result({"normals": np.stack(normals).astype(np.float32)}, {"methods": method_names(params)})
+    return rows_result(method_rows(params), np.stack(normals), len(idx))
 
 
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=BaselineParams, deps=(Dep("source"), Dep("knn")),
-              applies=is_test_shape, description="PCA and n-jet normals of the evaluation points")
+              applies=is_test_shape, provides=(KIND,), description="PCA and n-jet normals of the evaluation points")

@@ -1,7 +1,8 @@
 """Stage ``confidence``: per-sample confidences of a training shape from its raw twin distances (docs/method.md §7)
 -> c_s (N,) f32 = exp(-d_s / (s sigma_s)), s the clean twin's bbox diagonal; c_n (N,) f32 = exp(-d_n / sigma_n).
 
-A sigma change recomputes only this stage (and what reads it); the kd-tree matching stays cached in ``twin_match``.
+A sigma change recomputes only this stage and the readers of the confidence it decides: the kd-tree matching stays
+cached in ``twin_match``, and ``train`` keys this stage by the one sigma its weighting reads (``Dep.keyed_by``).
 """
 from __future__ import annotations
 

@@ -2,7 +2,8 @@
 -> idx (D,Q,R) int32 (-1 fill when N < r'), dmax (Q,) f32, r_set (D,Q,M) int32 (the random set R of each draw).
 
 ``dmax`` and ``r_set`` are what defines each query's probabilities, so an inspector can rebuild them with
-``stages.ops.global_sampling.sampling_weights``. Seeds are per (shape, draw, query).
+``stages.ops.global_sampling.sampling_weights``. Seeds are per (shape, draw, query). ``train`` reads the first R
+points of each draw, so the plan refuses an r' below its profile's R.
 """
 from __future__ import annotations
 

@@ -1,6 +1,7 @@
 """Stage ``imported``: normals predicted by other tools, read from their ``.normals`` files (the PCPNet-family
 output convention: one ``<shape>.normals`` per shape, N rows for every point or P rows for the .pidx points)
--> normals (M,P,3) f32 at the evaluation points; attrs ``methods`` in the order of the dataset's ``imported`` map.
+-> normal rows (stages/normal_rows.py): normals (M,P,3) f32 at the evaluation points, family ``imported`` named by
+the method, in the order of the dataset's ``imported`` map.
 """
 from __future__ import annotations
 
@@ -11,13 +12,15 @@ import numpy as np
 from pipeline.context import Context
 from pipeline.datasets import DatasetView
 from pipeline.errors import InputError
-from pipeline.stage import Dep, NoParams, Output, Result, Stage
+from pipeline.stage import Dep, NoParams, Result, Stage
 from stages.formats.pcpnet_io import parse_float_table
+from stages.normal_rows import KIND, OUTPUT, Row, rows_result
 from stages.selectors import has_imports, imported_methods
 
 NAME = "imported"
-VERSION = 1
-OUTPUTS = (Output("normals", ("M", "P", 3), "float32", chunks=(1, None, None)),)
+# 2: attrs ``rows`` (each row's identity) beside ``methods``
+VERSION = 2
+OUTPUTS = (OUTPUT,)
 
 
 def _files(view: DatasetView, shape: str | None, params: NoParams) -> dict[str, Path]:
@@ -44,8 +47,8 @@ def compute(ctx: Context, params: NoParams) -> Result:
         if zero.size:
             raise InputError(f"{path}:{zero[0] + 1}: zero-length normal")
         rows.append(normals.astype(np.float32))
-    return Result({"normals": np.stack(rows)}, {"methods": list(imported_methods(ctx.dataset))})
+    return rows_result([Row("imported", name=method) for method in imported_methods(ctx.dataset)], rows, len(pidx))
 
 
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, deps=(Dep("source"),), applies=has_imports, input_files=_files,
-              description="normals predicted by other tools, at the evaluation points")
+              provides=(KIND,), description="normals predicted by other tools, at the evaluation points")

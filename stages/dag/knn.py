@@ -2,6 +2,7 @@
 kth (Q,) f32 the distance to the k-th neighbour (the patch radius of docs/method.md §2.3).
 
 idx[q, j] = i means point i is the j-th nearest neighbour of query q; -1 fills nothing here (k <= N is enforced).
+``pca_frames`` takes a prefix of k, so the plan refuses a k below its patch size.
 """
 from __future__ import annotations
 

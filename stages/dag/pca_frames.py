@@ -3,7 +3,8 @@ the first ``k`` cached neighbours -> frames (Q,3,3) f32, columns by decreasing v
 p' = p @ frames[q]; radius (Q,) f32 the distance to the k-th neighbour, the patch's scale.
 
 ``k`` defaults to the cached kNN's k (the paper's 700); a smaller k serves reduced training profiles from the same
-kNN by prefix (neighbours are sorted, so the first k are the k nearest).
+kNN by prefix (neighbours are sorted, so the first k are the k nearest). ``train`` derives it from its profile, so a
+user sets ``train.profile`` alone; the plan refuses a ``knn.k`` below it.
 """
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from pydantic import Field
 
 from pipeline.context import Context
 from pipeline.errors import InputError
-from pipeline.stage import Dep, Output, Params, Result, Stage
+from pipeline.stage import Dep, Derived, Output, Params, Result, Stage
 from stages.ops.pca import cloud_degeneracy, pca_frames
 
 NAME = "pca_frames"
@@ -31,8 +32,6 @@ def compute(ctx: Context, params: PcaFramesParams) -> Result:
     points = ctx.load("source")["points"]
     cached = knn["idx"].shape[1]
     k = params.k or cached
-    if k > cached:
-        raise InputError(f"{ctx.member}: pca_frames.k = {k} exceeds the cached knn.k = {cached}")
     degenerate = cloud_degeneracy(points)
     if degenerate is not None:
         raise InputError(f"{ctx.member}: {degenerate}: no patch has a plane, so no frame is defined")
@@ -46,5 +45,11 @@ def compute(ctx: Context, params: PcaFramesParams) -> Result:
     return Result({"frames": pca_frames(points, idx, radius), "radius": radius}, {"k": k})
 
 
-STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=PcaFramesParams, deps=(Dep("source"), Dep("knn")),
+def knn_needed(k: int | None) -> int | None:
+    """The fewest cached neighbours a k-point patch takes: k (None: the patch is the cached kNN, any k fits)."""
+    return k
+
+
+STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=PcaFramesParams,
+              deps=(Dep("source"), Dep("knn", derive=(Derived("k", ("k",), knn_needed, at_least=True),))),
               description="PCA frame and radius of each query's normalised patch")

@@ -1,5 +1,6 @@
-"""Stage ``predict``: the trained network's normals at a test shape's evaluation points -> normals (1,P,3) f32 in
-the world frame (n = n'' @ R.T @ U.T, docs/method.md §9.9); attrs ``methods`` = [the train unit's label].
+"""Stage ``predict``: the trained network's normals at a test shape's evaluation points -> one normal row
+(stages/normal_rows.py): normals (1,P,3) f32 in the world frame (n = n'' @ R.T @ U.T, docs/method.md §9.9), family
+``network`` with the train unit's label.
 
 Each query's patch is its first K cached neighbours with the ``pca_frames`` frame, and its global sample the first
 R points of draw 0 (test shapes have one draw).
@@ -14,15 +15,19 @@ import numpy as np
 
 from pipeline.context import Context
 from pipeline.datasets import DatasetView
-from pipeline.stage import Dep, NoParams, Output, Result, Stage
+from pipeline.stage import Dep, NoParams, Result, Stage
+from stages.normal_rows import KIND, OUTPUT, Row, rows_result
 from stages.ops.patches import ShapeArrays
 from stages.selectors import is_test_shape
 from stages.training.inference import load_network, predict_normals
 from stages.training.threads import torch_build
 
 NAME = "predict"
-VERSION = 1
-OUTPUTS = (Output("normals", ("M", "P", 3), "float32", chunks=(1, None, None)),)
+# 2: attrs ``rows`` (the row's identity) beside ``methods``
+VERSION = 2
+OUTPUTS = (OUTPUT,)
+
+
 def compute(ctx: Context, params: NoParams) -> Result:
     trained = ctx.load("train")
     network = trained.attrs["config"]["network"]
@@ -32,7 +37,7 @@ def compute(ctx: Context, params: NoParams) -> Result:
                          ctx.load("knn")["idx"][:, :k], frames["radius"], frames["frames"],
                          np.ascontiguousarray(sample["idx"][:1, :, :r]), sample["dmax"])
     normals = predict_normals(load_network(trained), arrays, network["global_branch"])
-    return Result({"normals": normals[None]}, {"methods": [trained.attrs["label"]]})
+    return rows_result([Row("network", train=trained.attrs["label"])], normals[None], len(normals))
 
 
 def key_extra(view: DatasetView, shape: str | None, params: NoParams) -> dict:
@@ -43,4 +48,5 @@ def key_extra(view: DatasetView, shape: str | None, params: NoParams) -> dict:
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, key_extra=key_extra,
               deps=(Dep("source"), Dep("queries"), Dep("knn"), Dep("global_sampling"), Dep("pca_frames"),
                     Dep("train")),
-              applies=is_test_shape, description="the trained network's normals at the evaluation points")
+              applies=is_test_shape, provides=(KIND,),
+              description="the trained network's normals at the evaluation points")

@@ -7,7 +7,12 @@ data-wait seconds), is the unit's ``log.csv`` in its log folder (``normals inspe
 The profile picks the setting: ``paper`` (700 / 1200 points, batch 145, 800 epochs; for a GPU), ``cpu`` (reduced,
 about an hour on 2 cores) or ``quick`` (minutes). The patches use the first K cached neighbours and the frames of
 ``pca_frames`` at that K, the global samples the first R of the cached eq. 1 draws (the draw order is sequential, so a
-prefix is itself a weighted draw without replacement). Checkpoints live in the unit's workdir, so a killed run resumes.
+prefix is itself a weighted draw without replacement). Both follow from the profile, so the Deps declare them: the plan
+sets ``pca_frames.k`` = K (for predict's test shapes too) and refuses a ``global_sampling.r`` below R. Checkpoints live
+in the unit's workdir, so a killed run resumes.
+
+The weights read one confidence (or none), so only its sigma enters the key (``keyed_by``): with ``weighting=c_s`` a
+new ``confidence.sigma_n`` recomputes the cheap confidences and reuses this unit, its predictions and evaluations.
 
 The bytes depend on torch's intra-op thread count, so the stage fixes it (``threads``, default 1: one thread per
 training degrades gracefully on a shared machine, reports/benchmarks/threads.md) instead of taking the
@@ -24,7 +29,7 @@ from pydantic import Field
 from pipeline.context import Context
 from pipeline.datasets import DatasetView
 from pipeline.errors import InputError
-from pipeline.stage import Dep, Output, Params, Result, Stage
+from pipeline.stage import Dep, Derived, Output, Params, Result, Stage
 from stages.ops.patches import ShapeArrays
 from stages.training.stream import TrainingShape
 from stages.training.threads import torch_build
@@ -79,16 +84,10 @@ def train_config(params: TrainParams) -> TrainConfig:
 
 
 def load_training_shape(ctx: Context, shape: str, config: TrainConfig, params: TrainParams) -> TrainingShape:
-    """One shape's arrays for the stream: patches of the first K neighbours, global samples of the first R draws."""
+    """One shape's arrays for the stream: patches of the first K neighbours, global samples of the first R draws (the
+    plan made pca_frames.k = K and global_sampling.r >= R, so the stores fit)."""
     k, r = config.network.patch_points, config.network.global_points
-    frames = ctx.load("pca_frames", shape)
-    if frames.attrs["k"] != k:
-        raise InputError(f"train profile {params.profile!r} uses {k}-point patches but pca_frames has k = "
-                         f"{frames.attrs['k']}; run with -p pca_frames.k={k}")
-    sample = ctx.load("global_sampling", shape)
-    if sample["idx"].shape[2] < r:
-        raise InputError(f"train profile {params.profile!r} needs {r} global points; global_sampling.r = "
-                         f"{sample['idx'].shape[2]}")
+    frames, sample = ctx.load("pca_frames", shape), ctx.load("global_sampling", shape)
     source = ctx.load("source", shape)
     ids = ctx.load("queries", shape)["ids"]
     normals = ctx.load("twin_match", shape)["cnd_normals"] if params.target == "cnd" else source["normals"]
@@ -114,8 +113,28 @@ def compute(ctx: Context, params: TrainParams) -> Result:
                    "log_columns": list(REPRODUCIBLE_COLUMNS), "shapes": shapes})
 
 
-_DEPS = tuple(Dep(name, members=training_shapes)
-              for name in ("source", "queries", "knn", "global_sampling", "pca_frames", "twin_match", "confidence"))
+def patch_points(profile: str) -> int:
+    """K of ``profile``'s network: pca_frames.k for every shape the model reads."""
+    return PROFILES[profile].network.patch_points
+
+
+def global_points(profile: str) -> int:
+    """R of ``profile``'s network: the fewest points per global sample (global_sampling.r) it can read."""
+    return PROFILES[profile].network.global_points
+
+
+def confidence_read(params: TrainParams) -> tuple[str, ...]:
+    """The confidence parameter deciding the one array the weighting reads (c_s: sigma_s, c_n: sigma_n; none)."""
+    return {"c_s": ("sigma_s",), "c_n": ("sigma_n",), "none": ()}[params.weighting]
+
+
+_DEPS = (*(Dep(name, members=training_shapes) for name in ("source", "queries", "knn", "twin_match")),
+         Dep("global_sampling", members=training_shapes,
+             derive=(Derived("r", ("profile",), global_points, at_least=True),)),
+         Dep("pca_frames", members=training_shapes, derive=(Derived("k", ("profile",), patch_points),)),
+         Dep("confidence", members=training_shapes, keyed_by=confidence_read))
+
+
 def key_extra(view: DatasetView, shape: str | None, params: TrainParams) -> dict:
     """The torch build and device the weights come from (the trainer uses CUDA when torch sees a device)."""
     return torch_build(uses_cuda=True)

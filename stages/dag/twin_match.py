@@ -3,14 +3,15 @@
 normalised unoriented angle to the twin's normal there, in [0, 1]; cnd_normals (N,3) f32 the twin's normal there
 (the CND-corrected target). The twin is the name cut at ``_noise_white_``; a clean shape is its own twin.
 
-Only raw distances live here, so a new sigma (stage ``confidence``) costs no kd-tree query.
+Only raw distances live here (no confidence is computed), so a new sigma (stage ``confidence``) costs no kd-tree
+query.
 """
 from __future__ import annotations
 
 from pipeline.context import Context
 from pipeline.stage import Dep, NoParams, Output, Result, Stage
 from stages.naming import parse_shape_name
-from stages.ops.confidence import corrected_normals, index_correspondence, normal_discrepancy, surface_confidence
+from stages.ops.confidence import corrected_normals, index_correspondence, normal_discrepancy, surface_distance
 from stages.selectors import clean_twin, is_training_shape
 
 NAME = "twin_match"
@@ -25,15 +26,15 @@ OUTPUTS = (
 
 def compute(ctx: Context, params: NoParams) -> Result:
     noisy, clean = ctx.load("source"), ctx.load("clean")
-    surface = surface_confidence(noisy["points"], clean["points"], clean.attrs["diag"])
-    normal = normal_discrepancy(noisy["normals"], clean["normals"], surface.nearest)
+    surface = surface_distance(noisy["points"], clean["points"])
+    d_n = normal_discrepancy(noisy["normals"], clean["normals"], surface.nearest)
     attrs = {"clean_twin": parse_shape_name(ctx.member).clean_twin, "scale_diag": clean.attrs["diag"]}
     if noisy.attrs["noise"] > 0 and len(noisy["points"]) == len(clean["points"]):
         # docs/method.md §7: never rely on index correspondence, but record whether it holds
         lmax = max(b - a for a, b in zip(clean.attrs["bbox_min"], clean.attrs["bbox_max"]))
         check = index_correspondence(noisy["points"], clean["points"], noisy.attrs["noise"] * lmax / 12 ** 0.5)
         attrs["index_correspondence"] = bool(check.corresponds)
-    return Result({"d_s": surface.d_s, "nearest": surface.nearest, "d_n": normal.d_n,
+    return Result({"d_s": surface.d_s, "nearest": surface.nearest, "d_n": d_n,
                    "cnd_normals": corrected_normals(clean["normals"], surface.nearest)}, attrs)
 
 

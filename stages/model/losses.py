@@ -14,12 +14,12 @@ the sine losses |a x b| = |sin angle| are sign-free.
 """
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import torch
+from pydantic import Field
 
+from pipeline.validation import Float, config_dataclass
 from stages.model.network import NetworkOutput, to_pca_frame
 
 TERMS = ("transform", "z", "center", "weight", "consistency")
@@ -30,7 +30,7 @@ _DELTA_GAMMA = 0.3
 _DELTA_EPS = 1e-5
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class LossConfig:
     """Lambdas and variants of the losses (docs/method.md §3.3, §9.3, §9.4); defaults are the seed's final model.
 
@@ -39,26 +39,16 @@ class LossConfig:
     DeepFit's mean over the 9 entries of (R * R.T - I)^2 (§9.3), or "matrix", the seed's |I - R R.T|_F^2, which
     is ~0 for any rotation. consistency: "sin", D = |n_pred x n_gt| (the final "+ neighbor-sin" model), or
     "mse", D = |n_pred - n_gt|^2 (the SHS default, which SHS weights by 0.5, the Table 4 baseline).
+    A bad value raises ValueError (``pipeline.validation`` wording).
     """
 
-    lambda_transform: float = 0.1
-    lambda_z: float = 0.5
-    lambda_center: float = 0.1
-    lambda_weight: float = 1.0
-    lambda_consistency: float = 0.25
-    transform_form: str = "elementwise"
-    consistency: str = "sin"
-
-    def __post_init__(self):
-        for term in TERMS:
-            name = f"lambda_{term}"
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) \
-                    or value < 0:
-                raise ValueError(f"LossConfig.{name} must be a finite float >= 0; got {value!r}")
-        for name, allowed in (("transform_form", ("elementwise", "matrix")), ("consistency", ("sin", "mse"))):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"LossConfig.{name} must be one of {allowed}; got {getattr(self, name)!r}")
+    lambda_transform: Float = Field(0.1, ge=0, allow_inf_nan=False)
+    lambda_z: Float = Field(0.5, ge=0, allow_inf_nan=False)
+    lambda_center: Float = Field(0.1, ge=0, allow_inf_nan=False)
+    lambda_weight: Float = Field(1.0, ge=0, allow_inf_nan=False)
+    lambda_consistency: Float = Field(0.25, ge=0, allow_inf_nan=False)
+    transform_form: Literal["elementwise", "matrix"] = "elementwise"
+    consistency: Literal["sin", "mse"] = "sin"
 
 
 class LossTargets(NamedTuple):

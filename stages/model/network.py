@@ -17,21 +17,21 @@ n // 2, M, M with M = n // 4 (43 at K = 700); the global encoder does the same w
 """
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Annotated, NamedTuple
 
 import torch
+from pydantic import Field, model_validator
 from torch import nn
 from torch.nn import functional as F
 
+from pipeline.validation import Int, Invalid, config_dataclass
 from stages.model.qstn import PAPER_WIDTHS, QSTN
 
 # EncodeNet's densely connected GraphConv: 3 layers of growth_rate channels on top of conv_channels.
 _DENSE_LAYERS = 3
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class NetworkConfig:
     """Widths and point counts of ``Network``; defaults are the paper's (docs/method.md §3.1, §3.2, §4).
 
@@ -41,47 +41,36 @@ class NetworkConfig:
     position_width, fusion_width, fusion_out: FusionNet position embedding, hidden and output widths;
     fusion_width > position_width + code. encoder_width: PointEncoder output width (its PileConvs run at twice
     it). decoder_width, attention_width: fusion/decoder width and the attention query/value width.
-    qstn_widths: ``QSTN`` widths. global_branch: False drops the global encoder (Table 4 "single branch").
-    qstn: False replaces the QSTN by the identity (Table 4 without "+ QSTN").
+    qstn_widths: ``QSTN`` widths, 5 ints >= 1. global_branch: False drops the global encoder (Table 4 "single
+    branch"). qstn: False replaces the QSTN by the identity (Table 4 without "+ QSTN").
+    Every width and count is an int >= 1 unless a larger minimum is given; a bad value raises ValueError
+    (``pipeline.validation`` wording).
     """
 
-    patch_points: int = 700
-    global_points: int = 1200
-    encode_knn: int = 16
-    conv_channels: int = 24
-    growth_rate: int = 12
-    position_width: int = 64
-    fusion_width: int = 128
-    fusion_out: int = 64
-    encoder_width: int = 128
-    decoder_width: int = 128
-    attention_width: int = 64
-    qstn_widths: tuple[int, int, int, int, int] = PAPER_WIDTHS
+    patch_points: Int = Field(700, ge=16)
+    global_points: Int = Field(1200, ge=8)
+    encode_knn: Int = Field(16, ge=1)
+    conv_channels: Int = Field(24, ge=1)
+    growth_rate: Int = Field(12, ge=1)
+    position_width: Int = Field(64, ge=1)
+    fusion_width: Int = Field(128, ge=1)
+    fusion_out: Int = Field(64, ge=1)
+    # the PileConvs' summaries halve these widths, so 1 would leave zero channels
+    encoder_width: Int = Field(128, ge=2)
+    decoder_width: Int = Field(128, ge=2)
+    attention_width: Int = Field(64, ge=1)
+    qstn_widths: tuple[Annotated[Int, Field(ge=1)], ...] = Field(PAPER_WIDTHS, min_length=5, max_length=5)
     global_branch: bool = True
     qstn: bool = True
 
-    def __post_init__(self):
-        minimum = {"patch_points": 16, "global_points": 8, "encoder_width": 2, "decoder_width": 2}
-        for field in dataclasses.fields(self):
-            value = getattr(self, field.name)
-            if field.type in ("bool", bool) and not isinstance(value, bool):
-                self._fail(field.name, "a bool", value)
-            if field.type in ("int", int) and (not isinstance(value, int) or isinstance(value, bool)
-                                        or value < minimum.get(field.name, 1)):
-                self._fail(field.name, f"an int >= {minimum.get(field.name, 1)}", value)
+    @model_validator(mode="after")
+    def _check_sizes(self) -> NetworkConfig:
         if self.encode_knn >= self.patch_points:
-            self._fail("encode_knn", f"an int in [1, patch_points = {self.patch_points})", self.encode_knn)
+            raise Invalid("encode_knn", f"< patch_points = {self.patch_points}", self.encode_knn)
         if self.fusion_width <= self.position_width + self.code_channels:
             bound = self.position_width + self.code_channels
-            self._fail("fusion_width", f"an int > position_width + code channels = {bound}", self.fusion_width)
-        widths = self.qstn_widths
-        if not isinstance(widths, tuple) or len(widths) != 5 or not all(
-                isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in widths):
-            self._fail("qstn_widths", "a tuple of 5 ints >= 1", widths)
-
-    @staticmethod
-    def _fail(name: str, expected: str, value: object) -> None:
-        raise ValueError(f"NetworkConfig.{name} must be {expected}; got {value!r}")
+            raise Invalid("fusion_width", f"> position_width + code channels = {bound}", self.fusion_width)
+        return self
 
     @classmethod
     def tiny(cls, **changes) -> NetworkConfig:

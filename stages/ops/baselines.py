@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.validation import Count, check, int_in
 from stages.ops._checks import check_float_rows
 
 __all__ = ["pca_normals", "jet_normals", "jet_coefficient_count"]
@@ -88,8 +89,7 @@ def jet_normals(
     of 1e-12 times the mean diagonal: negligible for a well-posed fit, and it keeps a degenerate neighbourhood
     (repeated or collinear points) solvable instead of failing the whole block.
     """
-    if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or not 1 <= degree <= _MAX_JET_DEGREE:
-        raise ValueError(f"degree must be an int in [1, {_MAX_JET_DEGREE}]; got {degree!r}")
+    check("degree", degree, int_in(1, _MAX_JET_DEGREE))
     n_coef = jet_coefficient_count(int(degree))
     points, idx, k, block_rows = _validate(points, idx, k, block_rows, min_k=n_coef, width=n_coef)
     out = np.empty((idx.shape[0], 3), dtype=np.float32)
@@ -161,8 +161,7 @@ def _validate(
     idx = np.asarray(idx)
     if idx.ndim != 2 or idx.dtype != np.int32:
         raise ValueError(f"idx must be int32 (Q, K); got {idx.dtype} {idx.shape}")
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not min_k <= k <= idx.shape[1]:
-        raise ValueError(f"k must be an int in [{min_k}, K={idx.shape[1]}]; got {k!r}")
+    check("k", k, int_in(min_k, idx.shape[1]), f" (K = {idx.shape[1]})")
     k = int(k)
     used = idx[:, :k]
     if used.size and (used.min() < 0 or used.max() >= points.shape[0]):
@@ -170,6 +169,6 @@ def _validate(
         raise ValueError(f"idx entries (first k={k} columns) must be in [0, N={points.shape[0]}); got {bad}")
     if block_rows is None:
         block_rows = max(1, _BLOCK_FLOATS // (k * width))
-    elif isinstance(block_rows, bool) or not isinstance(block_rows, (int, np.integer)) or block_rows < 1:
-        raise ValueError(f"block_rows must be a positive int or None; got {block_rows!r}")
+    else:
+        check("block_rows", block_rows, Count)
     return points, idx, k, int(block_rows)

@@ -3,17 +3,18 @@
 In:  noisy_points (N, 3) float, the training cloud; clean_points (M, 3) float, its noise-free twin (a clean cloud
      is its own twin); noisy_normals (N, 3) and clean_normals (M, 3) float, their annotated normals (any
      non-zero length; only directions count).
-Out: ``surface_confidence`` -> ``SurfaceConfidence(d_s, c_s, nearest)``:
+Out: ``surface_distance`` -> ``SurfaceMatch(d_s, nearest)``:
        d_s (N,) float32, Euclidean distance (not squared) from noisy point i to its nearest clean point;
-       c_s (N,) float32 = exp(-d_s / (scale * sigma_s)), scale = the clean cloud's bounding-box diagonal (§9.6);
        nearest (N,) int32. nearest[i] = j means clean point j is the nearest clean point to noisy point i.
-     ``normal_discrepancy`` -> ``NormalConfidence(d_n, c_n)``:
-       d_n (N,) float32 = (unoriented angle between noisy normal i and clean normal nearest[i]) / (pi / 2), in [0, 1];
-       c_n (N,) float32 = exp(-d_n / sigma_n).
+     ``normal_discrepancy`` -> d_n (N,) float32 = (unoriented angle between noisy normal i and clean normal
+       nearest[i]) / (pi / 2), in [0, 1].
+     ``confidence_from_distance`` -> c (N,) float32: c_s = exp(-d_s / (scale * sigma_s)), scale = the clean cloud's
+       bounding-box diagonal (§9.6); c_n = exp(-d_n / sigma_n).
      ``corrected_normals`` -> (N, 3), clean_normals[nearest]: the CND training target of every noisy point.
      ``index_correspondence`` -> ``Correspondence``, whether X_noisy[i] is X_clean[i] plus noise (a data check).
 
-The raw distances d_s and d_n are what a cache keeps; ``confidence_from_distance`` maps them for any sigma.
+The raw distances d_s and d_n are what a cache keeps, so the matching computes no confidence;
+``confidence_from_distance`` maps them for any sigma.
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from pipeline.validation import NonNegativeFloat, PositiveFloat, check
 from stages.ops._checks import check_points
 from stages.ops.knn import KnnIndex
 
@@ -34,19 +36,11 @@ CHI3_MEDIAN = 1.5381722544550522
 CORRESPONDENCE_FACTOR = 2.0
 
 
-class SurfaceConfidence(NamedTuple):
-    """d_s (N,) float32 distances, c_s (N,) float32 confidences, nearest (N,) int32 clean ids."""
+class SurfaceMatch(NamedTuple):
+    """d_s (N,) float32 distances, nearest (N,) int32 clean ids."""
 
     d_s: np.ndarray
-    c_s: np.ndarray
     nearest: np.ndarray
-
-
-class NormalConfidence(NamedTuple):
-    """d_n (N,) float32 normalised angles in [0, 1], c_n (N,) float32 confidences."""
-
-    d_n: np.ndarray
-    c_n: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -83,47 +77,37 @@ def confidence_from_distance(d: np.ndarray, sigma: float, scale: float = 1.0) ->
     good = np.isfinite(d) & (d >= 0)
     if not good.all():
         raise ValueError(f"d must be finite and >= 0; got {np.count_nonzero(~good)} bad values")
-    _check_positive("sigma", sigma)
-    _check_positive("scale", scale)
+    check("sigma", sigma, PositiveFloat)
+    check("scale", scale, PositiveFloat)
     return np.exp(-d.astype(np.float64) / (scale * sigma)).astype(np.float32)
 
 
-def surface_confidence(
-    noisy_points: np.ndarray, clean_points: np.ndarray, scale: float, sigma_s: float = 0.05
-) -> SurfaceConfidence:
-    """d_s, c_s and the nearest clean point of every noisy point (docs/method.md §7).
+def surface_distance(noisy_points: np.ndarray, clean_points: np.ndarray) -> SurfaceMatch:
+    """d_s and the nearest clean point of every noisy point (docs/method.md §7).
 
-    noisy_points: (N, 3) float, finite. clean_points: (M, 3) float, finite, M >= 1. scale: finite float > 0,
-    normally ``bbox_diagonal(clean_points)``. sigma_s: finite float > 0.
+    noisy_points: (N, 3) float, finite. clean_points: (M, 3) float, finite, M >= 1.
     """
     noisy_points = check_points(noisy_points, "noisy_points")
     clean_points = _check_cloud("clean_points", clean_points)
-    _check_positive("scale", scale)
-    _check_positive("sigma_s", sigma_s)
     # k = 1 through the shared kNN op, which picks the backend measured fastest at small k.
     found = KnnIndex(clean_points).query(np.asarray(noisy_points, dtype=np.float64), 1)
-    d_s = found.dist[:, 0]
-    return SurfaceConfidence(d_s, confidence_from_distance(d_s, sigma_s, scale), found.idx[:, 0])
+    return SurfaceMatch(found.dist[:, 0], found.idx[:, 0])
 
 
-def normal_discrepancy(
-    noisy_normals: np.ndarray, clean_normals: np.ndarray, nearest: np.ndarray, sigma_n: float = 0.06
-) -> NormalConfidence:
-    """d_n and c_n of every noisy point against the clean normal at its nearest clean point (docs/method.md §7).
+def normal_discrepancy(noisy_normals: np.ndarray, clean_normals: np.ndarray, nearest: np.ndarray) -> np.ndarray:
+    """d_n (N,) float32 of every noisy point against the clean normal at its nearest clean point (docs/method.md §7).
 
     noisy_normals: (N, 3) float, finite, non-zero rows. clean_normals: (M, 3) float, finite, non-zero rows.
-    nearest: (N,) integer ids in [0, M), from ``surface_confidence``. sigma_n: finite float > 0.
+    nearest: (N,) integer ids in [0, M), from ``surface_distance``.
     """
     noisy_normals = _check_normals("noisy_normals", noisy_normals)
     clean_normals = _check_normals("clean_normals", clean_normals)
     nearest = _check_nearest(nearest, len(clean_normals), n=len(noisy_normals))
-    _check_positive("sigma_n", sigma_n)
     a, b = noisy_normals.astype(np.float64), clean_normals[nearest].astype(np.float64)
     # atan2(|a x b|, |a . b|) is the unoriented angle in [0, pi/2] at full precision near 0 and 90 degrees, and
     # needs no unit lengths; arccos(|cos|) loses half the digits near 0.
     angle = np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.abs((a * b).sum(axis=1)))
-    d_n = (angle / (np.pi / 2)).astype(np.float32)
-    return NormalConfidence(d_n, confidence_from_distance(d_n, sigma_n))
+    return (angle / (np.pi / 2)).astype(np.float32)
 
 
 def corrected_normals(clean_normals: np.ndarray, nearest: np.ndarray) -> np.ndarray:
@@ -143,8 +127,7 @@ def index_correspondence(noisy_points: np.ndarray, clean_points: np.ndarray, noi
     """
     noisy_points = check_points(noisy_points, "noisy_points")
     clean_points = _check_cloud("clean_points", clean_points)
-    if not (isinstance(noise_std, (int, float, np.floating)) and np.isfinite(noise_std) and noise_std >= 0):
-        raise ValueError(f"noise_std must be a finite float >= 0; got {noise_std!r}")
+    check("noise_std", noise_std, NonNegativeFloat)
     expected = CHI3_MEDIAN * float(noise_std)
     if len(noisy_points) != len(clean_points):
         return Correspondence(len(noisy_points), len(clean_points), float("nan"), expected, False)
@@ -178,10 +161,3 @@ def _check_nearest(nearest: np.ndarray, m: int, n: int | None = None) -> np.ndar
     if len(nearest) and (nearest.min() < 0 or nearest.max() >= m):
         raise ValueError(f"nearest must be ids in [0, M); got values in [{nearest.min()}, {nearest.max()}] (M = {m})")
     return nearest
-
-
-def _check_positive(name: str, value: float) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not (
-        np.isfinite(value) and value > 0
-    ):
-        raise ValueError(f"{name} must be a finite float > 0; got {value!r}")

@@ -25,12 +25,18 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from typing import NamedTuple
+from typing import Annotated, Literal, NamedTuple
 
 import numpy as np
+from annotated_types import MinLen
 
 from pipeline.interrupts import check_interrupted
+from pipeline.validation import Count, NonNegativeFloat, NonNegativeInt, check, int_in
 from stages.ops._checks import check_points
+
+# -1 asks for one thread per core
+_WORKERS = Literal[-1] | Count
+_SEED_SEQUENCE = Annotated[tuple[NonNegativeInt, ...], MinLen(1)]
 
 # Queries per vectorised block of distances and weights: two (block, N) float64 arrays, 13 MB each at block = 16
 # and N = 100k. The draw itself runs row by row on 100k-element arrays, so wider blocks gain nothing.
@@ -60,9 +66,8 @@ def query_rng(seed: int | Sequence[int], draw: int, query: int) -> np.random.Gen
     seed: a non-negative int or a non-empty sequence of them. draw, query: ints >= 0.
     """
     entropy = _check_seed(seed)
-    for name, value in (("draw", draw), ("query", query)):
-        if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 0:
-            raise ValueError(f"{name} must be an int >= 0; got {value!r}")
+    check("draw", draw, NonNegativeInt)
+    check("query", query, NonNegativeInt)
     return _rng(entropy, draw, query)
 
 
@@ -86,10 +91,10 @@ def global_sample(
     points = check_points(points)
     n = len(points)
     queries = _check_ids("queries", queries, n)
-    for name, value in (("r", r), ("draws", draws), ("block", block)):
-        _check_count(name, value)
-    if workers != -1 and (not isinstance(workers, (int, np.integer)) or isinstance(workers, bool) or workers < 1):
-        raise ValueError(f"workers must be -1 or an int >= 1; got {workers!r}")
+    check("r", r, Count)
+    check("draws", draws, Count)
+    check("block", block, Count)
+    check("workers", workers, _WORKERS)
     entropy = _check_seed(seed)
     m = random_set_size(r)
     idx = np.full((draws, len(queries), r), -1, dtype=np.int32)
@@ -127,11 +132,9 @@ def sampling_weights(points: np.ndarray, query: int, dmax: float, r_set: np.ndar
     drawn id; later ids follow g renormalised over the ids not yet drawn.
     """
     points = check_points(points)
-    if not isinstance(query, (int, np.integer)) or isinstance(query, bool) or not 0 <= query < len(points):
-        raise ValueError(f"query must be a point id in [0, N); got {query!r} (N = {len(points)})")
+    check("query", query, int_in(0, len(points) - 1), f" (N = {len(points)})")
     r_set = _check_ids("r_set", r_set, len(points), allow_fill=True)
-    if not (np.ndim(dmax) == 0 and np.isfinite(dmax) and dmax >= 0):
-        raise ValueError(f"dmax must be a finite float >= 0; got {dmax!r}")
+    check("dmax", dmax, NonNegativeFloat)
     coords = np.asarray(points, dtype=np.float64).T
     weights = _weights(_distances(coords, coords[:, [query]]), np.asarray([dmax], dtype=np.float32))[0]
     weights[r_set[r_set >= 0]] = 1.0
@@ -208,14 +211,8 @@ def _check_ids(name: str, ids: np.ndarray, n: int, *, allow_fill: bool = False) 
     return ids
 
 
-def _check_count(name: str, value: int) -> None:
-    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
-        raise ValueError(f"{name} must be an int >= 1; got {value!r}")
-
-
 def _check_seed(seed: int | Sequence[int]) -> list[int]:
     """The seed's entropy as a list of ints."""
-    entropy = [seed] if np.ndim(seed) == 0 else list(seed)
-    if not entropy or not all(isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s >= 0 for s in entropy):
-        raise ValueError(f"seed must be an int >= 0 or a non-empty sequence of them; got {seed!r}")
-    return [int(s) for s in entropy]
+    if np.ndim(seed) == 0:
+        return [check("seed", seed, NonNegativeInt)]
+    return list(check("seed", tuple(seed), _SEED_SEQUENCE))

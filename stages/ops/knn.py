@@ -26,6 +26,7 @@ import numpy as np
 from pykdtree.kdtree import KDTree
 from scipy.spatial import cKDTree
 
+from pipeline.validation import Count, check, int_in
 from stages.ops._checks import check_points
 
 # Row block of queries per backend call: at k = 700 the backend's temporaries are 4096 * 700 * 16 B = 46 MB.
@@ -76,8 +77,8 @@ class KnnIndex:
         block: int >= 1, query rows per backend call (bounds memory, never changes the result).
         workers: threads of a scipy query (-1: every core); pykdtree always uses every OpenMP thread.
         """
-        _check_int("k", k, 1, self.n, f" (N = {self.n})")
-        _check_int("block", block, 1, None, "")
+        check("k", k, int_in(1, self.n), f" (N = {self.n})")
+        check("block", block, Count)
         ids, positions = self._check_queries(queries)
         backend = knn_backend(k)
         tree = self._tree(backend)
@@ -152,11 +153,3 @@ def _put_query_first(idx: np.ndarray, ids: np.ndarray) -> None:
     missing = rows[~found]
     idx[missing, 1:] = idx[missing, :-1]
     idx[missing, 0] = ids[missing]
-
-
-def _check_int(name: str, value: int, low: int, high: int | None, note: str) -> None:
-    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < low or (
-        high is not None and value > high
-    ):
-        allowed = f"in [{low}, {high}]" if high is not None else f">= {low}"
-        raise ValueError(f"{name} must be an int {allowed}; got {value!r}{note}")

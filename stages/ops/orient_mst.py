@@ -28,6 +28,7 @@ from scipy.sparse.csgraph import (
     minimum_spanning_tree,
 )
 
+from pipeline.validation import check, int_in
 from stages.ops._checks import check_float_rows, check_points
 from stages.ops.knn import KnnIndex
 
@@ -44,8 +45,7 @@ def graph_neighbours(points: np.ndarray, k: int) -> np.ndarray:
     of ``orient_mst`` on the same points."""
     points = check_points(points)
     n = points.shape[0]
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= n - 1:
-        raise ValueError(f"k must be an int in [1, N - 1 = {n - 1}]; got {k!r}")
+    check("k", k, int_in(1, n - 1), f" (N = {n})")
     # Column 0 of an id query is the point itself, so columns 1..k are the k neighbours proper.
     return KnnIndex(points).query(np.arange(n, dtype=np.int64), int(k) + 1).idx[:, 1:]
 

@@ -18,6 +18,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from pipeline.validation import check, int_in
+
 
 @dataclass(frozen=True)
 class ShapeArrays:
@@ -60,8 +62,7 @@ def assemble(shape: ShapeArrays, rows: np.ndarray, draws: np.ndarray, m: int) ->
         raise ValueError(f"rows must be in [0, Q={len(shape.ids)}); got [{rows.min()}, {rows.max()}]")
     if len(draws) and (draws.min() < 0 or draws.max() >= shape.global_idx.shape[0]):
         raise ValueError(f"draws must be in [0, D={shape.global_idx.shape[0]}); got [{draws.min()}, {draws.max()}]")
-    if not 1 <= m <= shape.knn.shape[1]:
-        raise ValueError(f"m must be in [1, K={shape.knn.shape[1]}]; got {m}")
+    check("m", m, int_in(1, shape.knn.shape[1]), f" (K = {shape.knn.shape[1]})")
     frames = shape.frames[rows].astype(np.float32)
     centre = shape.points[shape.ids[rows]][:, None, :]
     neighbours = shape.knn[rows]

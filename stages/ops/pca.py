@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.validation import Count, check
 from stages.ops._checks import check_points
 
 # Patches per block: the float64 gather of a block is block * k * 24 bytes, 34 MB at k = 700.
@@ -113,6 +114,5 @@ def _check_patches(
     good = np.isfinite(radius) & (radius > 0)
     if not good.all():
         raise ValueError(f"radius must be finite and > 0; got {np.count_nonzero(~good)} bad values")
-    if not isinstance(block, (int, np.integer)) or isinstance(block, bool) or block < 1:
-        raise ValueError(f"block must be an int >= 1; got {block!r}")
+    check("block", block, Count)
     return points, idx, radius

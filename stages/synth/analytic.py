@@ -24,6 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.validation import Count, PositiveFloat, check
+
 __all__ = [
     "AnalyticSpec",
     "ANALYTIC_SHAPES",
@@ -51,13 +53,11 @@ def sample_rounded_box(
     Returns:
         points (n, 3) float64 on the surface and normals (n, 3) float64, the exact outward unit normals.
     """
-    if isinstance(r, bool) or not isinstance(r, (int, float, np.number)) or not (np.isfinite(r) and r > 0):
-        raise ValueError(f"r must be a finite float > 0; got {r!r}")
+    check("r", r, PositiveFloat)
     side = np.asarray(L)
     if side.shape != (3,) or not np.issubdtype(side.dtype, np.number) or not np.all(np.isfinite(side) & (side >= 0)):
         raise ValueError(f"L must be a finite numeric array (3,) of side lengths >= 0; got {side.tolist()!r}")
-    if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
-        raise ValueError(f"n must be a positive int; got {n!r}")
+    check("n", n, Count)
     if not isinstance(rng, np.random.Generator):
         raise TypeError(f"rng must be a numpy.random.Generator; got {type(rng).__name__}")
     r = float(r)

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from pipeline.validation import Count, NonNegativeInt, check
 from stages.naming import ShapeName, parse_shape_name
 from stages.synth.analytic import ANALYTIC_SHAPES
 from stages.synth.mesh_sampling import sample_mesh
@@ -64,10 +65,8 @@ def generate_cloud(
         (noise moves the point, not its normal); pidx (P,) int32, distinct zero-based indices into the points.
     """
     shape = variant if isinstance(variant, ShapeName) else parse_shape_name(variant)
-    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
-        raise ValueError(f"seed must be a non-negative int; got {seed!r}")
-    if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
-        raise ValueError(f"n must be a positive int; got {n!r}")
+    check("seed", seed, NonNegativeInt)
+    check("n", n, Count)
     rng = np.random.default_rng([SAMPLING_SEED, int(seed)])
 
     if isinstance(source, str) and source in ANALYTIC_SHAPES:

@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from pipeline.validation import Count, check
 from stages.synth._checks import as_point_rows
 
 __all__ = ["MeshSample", "sample_mesh"]
@@ -65,8 +66,7 @@ def sample_mesh(
     """
     vertices = as_point_rows(vertices, "vertices", "V")
     faces = _as_faces(faces, len(vertices))
-    if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
-        raise ValueError(f"n must be a positive int; got {n!r}")
+    check("n", n, Count)
     if not isinstance(rng, np.random.Generator):
         raise TypeError(f"rng must be a numpy.random.Generator; got {type(rng).__name__}")
     areas, unit_normals = _areas_and_normals(vertices, faces)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.validation import Count, NonNegativeFloat, PositiveFloat, check, int_in
 from stages.synth._checks import as_point_rows
 
 __all__ = ["NOISE_LEVELS", "add_white_noise", "gradient_face_weights", "striped_face_weights", "pidx"]
@@ -101,8 +102,7 @@ def striped_face_weights(
         slab densities laid out as the module docstring says.
     """
     f = _l1_coordinate(face_centroids, bbmin, bbmax)
-    if not isinstance(layers, (int, np.integer)) or isinstance(layers, bool) or layers < 1:
-        raise ValueError(f"layers must be a positive int; got {layers!r}")
+    check("layers", layers, Count)
     lo = _positive_float(min_density, "min_density")
     hi = _positive_float(max_density, "max_density")
     slab = np.minimum(layers - 1, np.floor(f * layers).astype(np.int64))
@@ -120,10 +120,8 @@ def pidx(n_points: int, count: int = 5000, *, rng: np.random.Generator) -> np.nd
     Returns:
         (count,) int64; pidx[j] = i means point i is the j-th evaluation point. Zero-based, distinct, unsorted.
     """
-    if not isinstance(n_points, (int, np.integer)) or isinstance(n_points, bool) or n_points < 1:
-        raise ValueError(f"n_points must be a positive int; got {n_points!r}")
-    if not isinstance(count, (int, np.integer)) or isinstance(count, bool) or not 1 <= count <= n_points:
-        raise ValueError(f"count must be an int in [1, n_points={n_points}]; got {count!r}")
+    check("n_points", n_points, Count)
+    check("count", count, int_in(1, n_points), f" (n_points = {n_points})")
     _check_rng(rng)
     return rng.choice(int(n_points), size=int(count), replace=False).astype(np.int64)
 
@@ -165,19 +163,13 @@ def _as_corner(corner: np.ndarray, name: str) -> np.ndarray:
 
 
 def _nonnegative_float(value: float, name: str) -> float:
-    if not _is_real(value) or not (np.isfinite(value) and value >= 0):
-        raise ValueError(f"{name} must be a finite float >= 0; got {value!r}")
+    check(name, value, NonNegativeFloat)
     return float(value)
 
 
 def _positive_float(value: float, name: str) -> float:
-    if not _is_real(value) or not (np.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a finite float > 0; got {value!r}")
+    check(name, value, PositiveFloat)
     return float(value)
-
-
-def _is_real(value: object) -> bool:
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
 
 
 def _check_rng(rng: np.random.Generator) -> None:

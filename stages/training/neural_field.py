@@ -28,14 +28,17 @@ Fitting and evaluation check ``pipeline.interrupts.check_interrupted`` every ite
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from pydantic import Field, model_validator
 from torch import nn
 
 from pipeline.interrupts import check_interrupted
+from pipeline.validation import Float, Int, Invalid, NonNegativeInt, check, config_dataclass
 from stages.ops._checks import check_float_rows, check_points
 from stages.ops.knn import KnnIndex
 from stages.ops.orient_mst import sign_correct
@@ -59,17 +62,7 @@ _DIS_SCALE_REFERENCE_N = 20_000
 PAPER_SEED = 2023  # NeuralGF's default seed (docs/method.md §5.1)
 
 
-def _int_in(low: int) -> dict:
-    """Field constraint: an int >= low."""
-    return {"type": int, "low": low}
-
-
-def _float_above(low: float) -> dict:
-    """Field constraint: a finite float > low."""
-    return {"type": float, "low": low}
-
-
-@dataclass(frozen=True)
+@config_dataclass
 class NeuralGFConfig:
     """Settings of one fit; the defaults are docs/method.md §5.1's (``paper()``), meant for a GPU.
 
@@ -89,30 +82,28 @@ class NeuralGFConfig:
     threads: torch's CPU intra-op threads while fitting and evaluating, int >= 1, or None (default) to keep torch's
         setting. It is set for the call and restored after, for the calling thread (torch's OpenMP backend keeps
         the count per thread once that thread has run torch code, so concurrent fits in threads keep theirs).
+    A bad value raises ValueError (``pipeline.validation`` wording).
     """
 
-    hidden_layers: int = field(default=8, metadata=_int_in(2))
-    hidden_width: int = field(default=256, metadata=_int_in(8))
-    iterations: int = field(default=20_000, metadata=_int_in(1))
-    warmup_iterations: int = field(default=10_000, metadata=_int_in(0))
-    lr: float = field(default=1e-3, metadata=_float_above(0.0))
-    queries_per_iteration: int = field(default=5000, metadata=_int_in(1))
-    raw_per_iteration: int = field(default=2500, metadata=_int_in(1))
-    copies: int | None = field(default=None, metadata={**_int_in(1), "optional": True})
-    dis_k: int = field(default=25, metadata=_int_in(1))
-    dis_scale: float = field(default=0.15, metadata=_float_above(0.0))
-    inference_block: int = field(default=200_000, metadata=_int_in(1))
-    device: str = field(default="auto", metadata={"type": str, "options": ("auto", "cpu", "cuda")})
-    threads: int | None = field(default=None, metadata={**_int_in(1), "optional": True})
+    hidden_layers: Int = Field(8, ge=2)
+    hidden_width: Int = Field(256, ge=8)
+    iterations: Int = Field(20_000, ge=1)
+    warmup_iterations: Int = Field(10_000, ge=0)
+    lr: Float = Field(1e-3, gt=0, allow_inf_nan=False)
+    queries_per_iteration: Int = Field(5000, ge=1)
+    raw_per_iteration: Int = Field(2500, ge=1)
+    copies: Int | None = Field(None, ge=1)
+    dis_k: Int = Field(25, ge=1)
+    dis_scale: Float = Field(0.15, gt=0, allow_inf_nan=False)
+    inference_block: Int = Field(200_000, ge=1)
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    threads: Int | None = Field(None, ge=1)
 
-    def __post_init__(self) -> None:
-        for spec in fields(self):
-            _check_field(spec.name, getattr(self, spec.name), spec.metadata)
+    @model_validator(mode="after")
+    def _check_warmup(self) -> NeuralGFConfig:
         if self.warmup_iterations >= self.iterations:
-            raise ValueError(
-                f"NeuralGFConfig.warmup_iterations must be < iterations = {self.iterations}; "
-                f"got {self.warmup_iterations}"
-            )
+            raise Invalid("warmup_iterations", f"< iterations = {self.iterations}", self.warmup_iterations)
+        return self
 
     @classmethod
     def paper(cls) -> NeuralGFConfig:
@@ -168,8 +159,7 @@ def fit_neural_gf(points: np.ndarray, config: NeuralGFConfig, seed: int = PAPER_
     points = check_points(points)
     if not isinstance(config, NeuralGFConfig):
         raise ValueError(f"config must be a NeuralGFConfig; got {type(config).__name__}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative int; got {seed!r}")
+    check("seed", seed, NonNegativeInt)
     needed = max(config.dis_k + 1, _LOSS_NEIGHBOURS[0])
     if points.shape[0] < needed:
         raise ValueError(
@@ -389,23 +379,3 @@ def _device(name: str) -> torch.device:
     if name == "cuda" and not torch.cuda.is_available():
         raise ValueError("NeuralGFConfig.device is 'cuda' but torch finds no CUDA device; use 'auto' or 'cpu'")
     return torch.device(name)
-
-
-def _check_field(name: str, value, spec) -> None:
-    """One wording for every config failure: which field, what is allowed, what arrived."""
-    where = f"NeuralGFConfig.{name}"
-    if value is None and spec.get("optional"):
-        return
-    if spec["type"] is str:
-        if value not in spec["options"]:
-            raise ValueError(f"{where} must be one of {list(spec['options'])}; got {value!r}")
-        return
-    if spec["type"] is int:
-        ok_type = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-        allowed = f"an int >= {spec['low']}" + (" or None" if spec.get("optional") else "")
-        if not ok_type or value < spec["low"]:
-            raise ValueError(f"{where} must be {allowed}; got {value!r}")
-        return
-    ok_type = isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
-    if not ok_type or not math.isfinite(value) or value <= spec["low"]:
-        raise ValueError(f"{where} must be a float in ({spec['low']}, inf); got {value!r}")

@@ -18,12 +18,15 @@ import dataclasses
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import field
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
+from pydantic import Field
 
 from pipeline.interrupts import check_interrupted
+from pipeline.validation import Float, Int, config_dataclass
 from stages.model.losses import TERMS, LossConfig
 from stages.model.network import NetworkConfig
 from stages.training.stream import EpochSampler, PlannedBatches, TrainingShape
@@ -34,25 +37,26 @@ LOG_COLUMNS = ("epoch", "step", "lr", "loss", *TERMS, "patches_per_s", "data_wai
 REPRODUCIBLE_COLUMNS = LOG_COLUMNS[:4 + len(TERMS)]
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class TrainConfig:
     """Everything that decides a trained model (docs/method.md §4). milestones: epochs after which the LR is multiplied
     by ``gamma`` (not below ``lr_floor``); samples_per_shape: patches per shape per epoch (the epoch draws
     samples_per_shape x shapes samples uniformly without replacement from all shapes' queries, §2.2); threads:
-    torch intra-op threads on CPU (the reductions of a step split by it, so it decides the bits)."""
+    torch intra-op threads on CPU (the reductions of a step split by it, so it decides the bits). A bad value raises
+    ValueError (``pipeline.validation`` wording)."""
 
     network: NetworkConfig = field(default_factory=NetworkConfig)
     loss: LossConfig = field(default_factory=LossConfig)
-    epochs: int = 800
-    batch_size: int = 145
-    samples_per_shape: int = 1000
-    lr: float = 0.0009
-    milestones: tuple[int, ...] = (400, 600, 800)
-    gamma: float = 0.2
-    lr_floor: float = 1e-6
-    seed: int = 2022
-    workers: int = 0
-    threads: int = 1
+    epochs: Int = Field(800, ge=1)
+    batch_size: Int = Field(145, ge=1)
+    samples_per_shape: Int = Field(1000, ge=1)
+    lr: Float = Field(0.0009, gt=0, allow_inf_nan=False)
+    milestones: tuple[Annotated[Int, Field(ge=0)], ...] = (400, 600, 800)
+    gamma: Float = Field(0.2, gt=0, allow_inf_nan=False)
+    lr_floor: Float = Field(1e-6, ge=0, allow_inf_nan=False)
+    seed: Int = Field(2022, ge=0)
+    workers: Int = Field(0, ge=0)
+    threads: Int = Field(1, ge=1)
 
 
 # Measured here (2 CPU cores): the cpu network takes 0.50 s per batch of 64 (127 patches/s), so 50 epochs of

@@ -114,7 +114,7 @@ def test_unknown_stage_and_param_are_setup_errors_with_suggestions(ws):
         ws.plan(force=["dubble"])
     with pytest.raises(SetupError, match=r"-p gen.scal: unknown parameter of stage 'gen' \(did you mean 'scale'\?\)"):
         ws.plan(params={"gen": {"scal": 1}})
-    with pytest.raises(SetupError, match=r"-p gen.scale=-1: Input should be greater than 0"):
+    with pytest.raises(SetupError, match=r"-p gen.scale=-1: gen.scale must be > 0; got -1$"):
         ws.plan(params={"gen": {"scale": -1}})
 
 

@@ -49,15 +49,17 @@ def _write_set(root: Path, files: dict[str, list[str] | bytes | str | None], tra
             path.mkdir()
 
 
-def _manifest(tmp_path: Path, root: Path) -> Path:
+def _manifest(tmp_path: Path, root: Path, train_lists: str = "[train.txt]") -> Path:
     path = tmp_path / "m.yaml"
-    path.write_text(f"datasets:\n  bad:\n    kind: pcpnet_dir\n    root: {root}\n    train: [train.txt]\n"
+    path.write_text(f"datasets:\n  bad:\n    kind: pcpnet_dir\n    root: {root}\n    train: {train_lists}\n"
                     f"    test: {{None: test.txt}}\n")
     return path
 
 
-def _run(tmp_path: Path, capsys, only: str, *extra: str) -> tuple[int, list[str], str]:
-    code = main(["run", "--manifest", str(_manifest(tmp_path, tmp_path / "data")), "--dataset", "bad", "--only", only,
+def _run(tmp_path: Path, capsys, only: str, *extra: str,
+         train_lists: str = "[train.txt]") -> tuple[int, list[str], str]:
+    manifest = _manifest(tmp_path, tmp_path / "data", train_lists)
+    code = main(["run", "--manifest", str(manifest), "--dataset", "bad", "--only", only,
                  "--cache", str(tmp_path / "cache"), "--scheduler", "sync", *extra])
     out, err = capsys.readouterr()
     return code, [line for line in err.splitlines() if line.strip()], out
@@ -161,12 +163,14 @@ def _degenerate(kind: str) -> list[str]:
 @pytest.mark.parametrize("kind, message", [
     ("identical", "s100k: all 20 points are identical: no patch has a plane, so no frame is defined"),
     ("collinear", "s100k: all 20 points lie on one line: no patch has a plane, so no frame is defined"),
+    # the queries of a test shape are its pidx points; those in the first half all share one position
     ("duplicates", r"s100k: the 8 nearest neighbours of point \d+ all sit at its position \(duplicate points; "
-                   r"10 such queries\): its patch has no radius"),
+                   rf"{np.count_nonzero(GOOD_PIDX < N // 2)} such queries\): its patch has no radius"),
 ])
 def test_a_degenerate_cloud_fails_pca_frames_with_one_line(tmp_path, capsys, kind, message):
     _write_set(tmp_path / "data", {".xyz": _degenerate(kind)})
-    code, err, _ = _run(tmp_path, capsys, "pca_frames", "-p", "knn.k=8")
+    # no training shapes: the trainer then asks nothing of pca_frames, whose patches take all 8 cached neighbours
+    code, err, _ = _run(tmp_path, capsys, "pca_frames", "-p", "knn.k=8", train_lists="[]")
     assert len(err) == 1 and re.fullmatch("failed pca_frames:bad/s100k: " + message, err[0]), err
     assert code == 1
     assert len(_complete(tmp_path, "knn")) == 1 and _complete(tmp_path, "pca_frames") == []

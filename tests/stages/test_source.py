@@ -182,7 +182,7 @@ def test_cli_plan_json_status_inspect_verify_gc(tmp_path, capsys):
     info = json.loads(capsys.readouterr().out)
     assert info["arrays"]["points"]["shape"] == [20, 3] and info["arrays"]["pidx"]["dtype"] == "<i4"
     assert info["attrs"]["noise"] == 0.01 and info["attrs"]["clean_twin"] == "b100k"
-    assert main(["verify", *m]) == 0
+    assert main(["verify", *m[2:]]) == 0  # verify takes --cache only: it reads every store, whatever the manifests
     assert "verified 3 stores: 3 ok, 0 corrupt" in capsys.readouterr().out
     assert main(["run", "--scheduler", "sync", "-p", "source.normal_tolerance=0.01", *src, *m]) == 0
     capsys.readouterr()

@@ -173,12 +173,12 @@ def test_confidence_scales_each_samples_center_weight_and_consistency_terms():
 
 
 @pytest.mark.parametrize("changes, message", [
-    ({"lambda_z": -0.1}, r"LossConfig.lambda_z must be a finite float >= 0; got -0.1"),
-    ({"lambda_center": float("nan")}, r"LossConfig.lambda_center must be a finite float >= 0; got nan"),
-    ({"lambda_weight": True}, r"LossConfig.lambda_weight must be a finite float >= 0; got True"),
+    ({"lambda_z": -0.1}, r"LossConfig\.lambda_z must be >= 0; got -0\.1"),
+    ({"lambda_center": float("nan")}, r"LossConfig\.lambda_center must be finite; got nan"),
+    ({"lambda_weight": True}, r"LossConfig\.lambda_weight must be a float; got True"),
     ({"transform_form": "frobenius"},
-     r"LossConfig.transform_form must be one of \('elementwise', 'matrix'\); got 'frobenius'"),
-    ({"consistency": "cos"}, r"LossConfig.consistency must be one of \('sin', 'mse'\); got 'cos'"),
+     r"LossConfig\.transform_form must be one of 'elementwise', 'matrix'; got 'frobenius'"),
+    ({"consistency": "cos"}, r"LossConfig\.consistency must be one of 'sin', 'mse'; got 'cos'"),
 ])
 def test_bad_loss_configs_are_refused(changes, message):
     with pytest.raises(ValueError, match=message):

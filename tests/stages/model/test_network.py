@@ -128,13 +128,13 @@ def test_qstn_rotation_comes_from_the_patch_and_turns_both_inputs():
 
 
 @pytest.mark.parametrize("changes, message", [
-    ({"patch_points": 15}, r"NetworkConfig.patch_points must be an int >= 16; got 15"),
-    ({"global_points": 7}, r"NetworkConfig.global_points must be an int >= 8; got 7"),
-    ({"growth_rate": 0}, r"NetworkConfig.growth_rate must be an int >= 1; got 0"),
-    ({"encoder_width": True}, r"NetworkConfig.encoder_width must be an int >= 2; got True"),
-    ({"encode_knn": 64}, r"NetworkConfig.encode_knn must be an int in \[1, patch_points = 64\); got 64"),
-    ({"fusion_width": 28}, r"NetworkConfig.fusion_width must be an int > position_width \+ code channels = 28"),
-    ({"qstn_widths": (8, 16)}, r"NetworkConfig.qstn_widths must be a tuple of 5 ints >= 1; got \(8, 16\)"),
+    ({"patch_points": 15}, r"NetworkConfig\.patch_points must be >= 16; got 15"),
+    ({"global_points": 7}, r"NetworkConfig\.global_points must be >= 8; got 7"),
+    ({"growth_rate": 0}, r"NetworkConfig\.growth_rate must be >= 1; got 0"),
+    ({"encoder_width": True}, r"NetworkConfig\.encoder_width must be an int; got True"),
+    ({"encode_knn": 64}, r"NetworkConfig\.encode_knn must be < patch_points = 64; got 64"),
+    ({"fusion_width": 28}, r"NetworkConfig\.fusion_width must be > position_width \+ code channels = 28; got 28"),
+    ({"qstn_widths": (8, 16)}, r"NetworkConfig\.qstn_widths must be a tuple of at least 5 items; got \(8, 16\)"),
     ({"qstn": 1}, r"NetworkConfig.qstn must be a bool; got 1"),
 ])
 def test_bad_configs_are_refused(changes, message):

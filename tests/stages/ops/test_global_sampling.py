@@ -173,15 +173,15 @@ def test_far_points_get_the_floor_and_coincident_clouds_weigh_one():
         ({"queries": np.zeros((1, 1), dtype=int)}, r"queries must be integer ids \(Q,\); got int64 \(1, 1\)"),
         ({"queries": np.array([0, 5])}, r"queries must be ids in \[0, N\); got values in \[0, 5\] \(N = 5\)"),
         ({"queries": np.array([-1])}, r"queries must be ids in \[0, N\); got values in \[-1, -1\] \(N = 5\)"),
-        ({"r": 0}, r"r must be an int >= 1; got 0"),
-        ({"r": 3.0}, r"r must be an int >= 1; got 3.0"),
-        ({"draws": 0}, r"draws must be an int >= 1; got 0"),
-        ({"block": 0}, r"block must be an int >= 1; got 0"),
-        ({"workers": 0}, r"workers must be -1 or an int >= 1; got 0"),
-        ({"seed": -1}, r"seed must be an int >= 0 or a non-empty sequence of them; got -1"),
-        ({"seed": (1, -2)}, r"seed must be an int >= 0 or a non-empty sequence of them; got \(1, -2\)"),
-        ({"seed": ()}, r"seed must be an int >= 0 or a non-empty sequence of them; got \(\)"),
-        ({"seed": 1.5}, r"seed must be an int >= 0 or a non-empty sequence of them; got 1.5"),
+        ({"r": 0}, r"r must be >= 1; got 0"),
+        ({"r": 3.0}, r"r must be an int; got 3\.0"),
+        ({"draws": 0}, r"draws must be >= 1; got 0"),
+        ({"block": 0}, r"block must be >= 1; got 0"),
+        ({"workers": 0}, r"workers must be -1 or >= 1; got 0"),
+        ({"seed": -1}, r"seed must be >= 0; got -1"),
+        ({"seed": (1, -2)}, r"seed\.1 must be >= 0; got -2"),
+        ({"seed": ()}, r"seed must be a tuple of at least 1 items; got \(\)"),
+        ({"seed": 1.5}, r"seed must be an int; got 1\.5"),
     ],
 )
 def test_bad_sampling_arguments_are_refused(kwargs, match):
@@ -193,9 +193,9 @@ def test_bad_sampling_arguments_are_refused(kwargs, match):
 @pytest.mark.parametrize(
     ("seed", "draw", "query", "match"),
     [
-        (-3, 0, 0, r"seed must be an int >= 0 or a non-empty sequence of them; got -3"),
-        (1, -1, 0, r"draw must be an int >= 0; got -1"),
-        (1, 0, 2.0, r"query must be an int >= 0; got 2.0"),
+        (-3, 0, 0, r"seed must be >= 0; got -3"),
+        (1, -1, 0, r"draw must be >= 0; got -1"),
+        (1, 0, 2.0, r"query must be an int; got 2\.0"),
     ],
 )
 def test_bad_generator_arguments_are_refused(seed, draw, query, match):
@@ -206,10 +206,10 @@ def test_bad_generator_arguments_are_refused(seed, draw, query, match):
 @pytest.mark.parametrize(
     ("query", "dmax", "r_set", "match"),
     [
-        (5, 1.0, np.array([0]), r"query must be a point id in \[0, N\); got 5 \(N = 5\)"),
-        (1.0, 1.0, np.array([0]), r"query must be a point id in \[0, N\); got 1.0 \(N = 5\)"),
-        (1, -1.0, np.array([0]), r"dmax must be a finite float >= 0; got -1.0"),
-        (1, np.nan, np.array([0]), r"dmax must be a finite float >= 0; got nan"),
+        (5, 1.0, np.array([0]), r"query must be <= 4; got 5 \(N = 5\)"),
+        (1.0, 1.0, np.array([0]), r"query must be an int; got 1\.0 \(N = 5\)"),
+        (1, -1.0, np.array([0]), r"dmax must be >= 0; got -1\.0"),
+        (1, np.nan, np.array([0]), r"dmax must be finite; got nan"),
         (1, 1.0, np.array([-2]), r"r_set must be ids in \[-1, N\); got values in \[-2, -2\] \(N = 5\)"),
         (1, 1.0, np.array([[0]]), r"r_set must be integer ids \(Q,\); got int64 \(1, 1\)"),
     ],

@@ -157,11 +157,11 @@ def test_bad_points_are_refused(points, match):
 @pytest.mark.parametrize(
     ("queries", "k", "block", "match"),
     [
-        (np.arange(3), 0, 8, r"k must be an int in \[1, 10\]; got 0 \(N = 10\)"),
-        (np.arange(3), 11, 8, r"k must be an int in \[1, 10\]; got 11 \(N = 10\)"),
-        (np.arange(3), 2.0, 8, r"k must be an int in \[1, 10\]; got 2.0 \(N = 10\)"),
-        (np.arange(3), True, 8, r"k must be an int in \[1, 10\]; got True \(N = 10\)"),
-        (np.arange(3), 2, 0, r"block must be an int >= 1; got 0"),
+        (np.arange(3), 0, 8, r"k must be >= 1; got 0 \(N = 10\)"),
+        (np.arange(3), 11, 8, r"k must be <= 10; got 11 \(N = 10\)"),
+        (np.arange(3), 2.0, 8, r"k must be an int; got 2\.0 \(N = 10\)"),
+        (np.arange(3), True, 8, r"k must be an int; got True \(N = 10\)"),
+        (np.arange(3), 2, 0, r"block must be >= 1; got 0"),
         (np.array([0, 10]), 2, 8, r"queries must be point ids in \[0, N\); got values in \[0, 10\] \(N = 10\)"),
         (np.array([-1, 3]), 2, 8, r"queries must be point ids in \[0, N\); got values in \[-1, 3\] \(N = 10\)"),
         (np.zeros((4, 2)), 2, 8,

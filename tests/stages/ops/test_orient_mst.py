@@ -211,10 +211,10 @@ def test_sign_correct_takes_only_the_sign():
         (np.zeros((10, 3)), np.ones((10, 4)), 3, r"normals must be a float array \(N, 3\)"),
         (np.zeros((10, 3)), np.r_[np.ones((9, 3)), [[np.inf, 0, 0]]], 3, r"normals must be finite; row 9"),
         (np.zeros((10, 3)), np.r_[np.ones((4, 3)), np.zeros((6, 3))], 3, r"non-zero rows.*row 4 is zero \(6 zero"),
-        (np.zeros((10, 3)), np.ones((10, 3)), 0, r"k must be an int in \[1, N - 1 = 9\]; got 0"),
-        (np.zeros((10, 3)), np.ones((10, 3)), 10, r"k must be an int in \[1, N - 1 = 9\]; got 10"),
-        (np.zeros((10, 3)), np.ones((10, 3)), 2.0, r"k must be an int in \[1, N - 1 = 9\]; got 2.0"),
-        (np.zeros((10, 3)), np.ones((10, 3)), True, r"k must be an int .*; got True"),
+        (np.zeros((10, 3)), np.ones((10, 3)), 0, r"k must be >= 1; got 0 \(N = 10\)"),
+        (np.zeros((10, 3)), np.ones((10, 3)), 10, r"k must be <= 9; got 10 \(N = 10\)"),
+        (np.zeros((10, 3)), np.ones((10, 3)), 2.0, r"k must be an int; got 2\.0 \(N = 10\)"),
+        (np.zeros((10, 3)), np.ones((10, 3)), True, r"k must be an int; got True \(N = 10\)"),
     ],
 )
 def test_orient_mst_rejects(points, normals, k, message):

@@ -125,7 +125,7 @@ GOOD = {"points": np.random.default_rng(0).random((6, 3)), "idx": np.array([[0, 
         ({"radius": np.array([1, 2])}, r"radius must be float \(Q,\) with Q = 2; got int64 \(2,\)"),
         ({"radius": np.array([0.0, np.nan])}, r"radius must be finite and > 0; got 2 bad values"),
         ({"radius": np.array([np.inf, 1.0])}, r"radius must be finite and > 0; got 1 bad values"),
-        ({"block": 0}, r"block must be an int >= 1; got 0"),
+        ({"block": 0}, r"block must be >= 1; got 0"),
     ],
 )
 @pytest.mark.parametrize("op", ["pca_frames", "normalise_patch"])

@@ -74,10 +74,10 @@ def test_same_generator_state_same_points_other_state_differs():
 @pytest.mark.parametrize(
     ("args", "error", "match"),
     [
-        ((0.0, np.zeros(3), 10), ValueError, r"r must be a finite float > 0; got 0.0"),
+        ((0.0, np.zeros(3), 10), ValueError, r"r must be > 0; got 0\.0"),
         ((1.0, np.zeros(2), 10), ValueError, r"L must be a finite numeric array \(3,\) of side lengths >= 0"),
         ((1.0, np.array([1.0, -1.0, 0.0]), 10), ValueError, r"side lengths >= 0; got \[1.0, -1.0, 0.0\]"),
-        ((1.0, np.zeros(3), 0), ValueError, r"n must be a positive int; got 0"),
+        ((1.0, np.zeros(3), 0), ValueError, r"n must be >= 1; got 0"),
     ],
 )
 def test_invalid_arguments_are_named(args, error, match):

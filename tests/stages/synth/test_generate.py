@@ -93,11 +93,11 @@ def test_density_variants_need_a_mesh_and_names_are_checked():
         generate_cloud("sphere_analytic", "sphere_analytic100k_ddist_minmax", n=100, seed=0, pidx_count=10)
     with pytest.raises(ValueError, match=r"source must be a trimesh.Trimesh or a shape name \(.*\); got 'bunny'"):
         generate_cloud("bunny", "bunny100k", n=100, seed=0, pidx_count=10)
-    with pytest.raises(ValueError, match=r"seed must be a non-negative int; got -1"):
+    with pytest.raises(ValueError, match=r"seed must be >= 0; got -1"):
         generate_cloud("ball", "ball100k", n=100, seed=-1, pidx_count=10)
-    with pytest.raises(ValueError, match=r"n must be a positive int; got 0"):
+    with pytest.raises(ValueError, match=r"n must be >= 1; got 0"):
         generate_cloud("ball", "ball100k", n=0, seed=0)
-    with pytest.raises(ValueError, match=r"count must be an int in \[1, n_points=100\]; got 5000"):
+    with pytest.raises(ValueError, match=r"count must be <= 100; got 5000 \(n_points = 100\)"):
         generate_cloud("ball", "ball100k", n=100, seed=0)
 
 

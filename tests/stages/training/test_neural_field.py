@@ -119,25 +119,6 @@ def test_profiles():
     assert (cpu.dis_k, cpu.dis_scale) == (paper.dis_k, paper.dis_scale)
 
 
-def _bad_values(spec: dataclasses.Field) -> list:
-    """Invalid values derived from a field's declared constraint."""
-    meta = spec.metadata
-    if meta["type"] is str:
-        return ["tpu", None, 1]
-    if meta["type"] is int:
-        return [meta["low"] - 1, 2.5, True, "3"] + ([] if meta.get("optional") else [None])
-    return [meta["low"], -1.0, math.nan, math.inf, None, True]
-
-
-@pytest.mark.parametrize(
-    "name, value",
-    [(spec.name, value) for spec in dataclasses.fields(NeuralGFConfig) for value in _bad_values(spec)],
-)
-def test_config_rejects_declared_violations(name, value):
-    with pytest.raises(ValueError, match=rf"^NeuralGFConfig\.{name} must be .*; got {value!r}"):
-        NeuralGFConfig(**{name: value})
-
-
 def test_config_accepts_optional_none_and_rejects_long_warmup():
     assert NeuralGFConfig(copies=None, threads=None).copies is None
     with pytest.raises(ValueError, match=r"warmup_iterations must be < iterations = 100; got 100"):
@@ -148,7 +129,7 @@ def test_fit_rejects():
     points = sphere_with_normals(50, seed=15)[0]
     with pytest.raises(ValueError, match=r"at least max\(dis_k \+ 1, 8\) = 11 points; got 10"):
         fit_neural_gf(points[:10], TINY)
-    with pytest.raises(ValueError, match=r"seed must be a non-negative int; got -1"):
+    with pytest.raises(ValueError, match=r"seed must be >= 0; got -1"):
         fit_neural_gf(points, TINY, seed=-1)
     with pytest.raises(ValueError, match=r"config must be a NeuralGFConfig; got dict"):
         fit_neural_gf(points, {"iterations": 3})

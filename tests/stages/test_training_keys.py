@@ -1,0 +1,99 @@
+"""What decides the keys of train and what reads it, on the tiny generated dataset (plans only, except one cheap run
+of the confidences): the profile alone sets the patch size, only the sigma the weighting reads enters the model's key,
+and the keys of every stage are the ones the formula without these declarations gives at default sigmas."""
+import numpy as np
+import pytest
+
+from pipeline.api import Workspace
+from pipeline.errors import SetupError
+from pipeline.keys import key_of
+from stages.app import PIPELINE, SHIPPED_MANIFEST
+from tests.tiny import tiny_workspace
+
+FIELDS = "points: 2000\npidx: 80\ntrain: [torus]\ntest: [d20]\nanalytic: []\ntrain_noise: [0.0, 0.05]"
+BASE = {"knn": {"k": 120}, "global_sampling": {"r": 64}, "queries": {"pool": 100}, "train": {"epochs": 1}}
+READERS = ("train", "predict", "evaluate")
+CPU = {**BASE, "train": {**BASE["train"], "profile": "cpu"}, "global_sampling": {"r": 192}, "knn": {"k": 128}}
+
+
+@pytest.fixture(scope="module")
+def ws(tmp_path_factory) -> Workspace:
+    root = tmp_path_factory.mktemp("keys")
+    manifest = root / "tiny.yaml"
+    fields = "".join(f"    {line}\n" for line in FIELDS.splitlines())
+    manifest.write_text("datasets:\n  tiny:\n    kind: generated\n" + fields)
+    return Workspace(PIPELINE, [SHIPPED_MANIFEST, manifest], root / "cache")
+
+
+def _keys(ws: Workspace, params: dict, stages=None) -> dict[str, str]:
+    return {str(i.unit): i.key for i in ws.plan(["tiny"], params=params) if stages is None or i.unit.stage in stages}
+
+
+def _with(params: dict, stage: str, **values) -> dict:
+    return {**params, stage: {**params.get(stage, {}), **values}}
+
+
+@pytest.mark.parametrize("weighting", ["c_s", "none"])
+def test_a_sigma_the_weighting_does_not_read_keeps_the_model_and_its_readers(ws, weighting):
+    params = _with(BASE, "train", weighting=weighting)
+    before, after = _keys(ws, params), _keys(ws, _with(params, "confidence", sigma_n=0.03))
+    readers = [u for u in before if u.split(":")[0] in READERS]
+    assert readers and all(before[u] == after[u] for u in readers)
+    assert any(before[u] != after[u] for u in before if u.startswith("confidence:"))
+
+
+@pytest.mark.parametrize(("weighting", "sigma"), [("c_n", "sigma_n"), ("c_s", "sigma_s")])
+def test_the_sigma_the_weighting_reads_changes_the_model_and_its_readers(ws, weighting, sigma):
+    params = _with(BASE, "train", weighting=weighting)
+    before, after = _keys(ws, params, READERS), _keys(ws, _with(params, "confidence", **{sigma: 0.03}), READERS)
+    assert before and all(before[u] != after[u] for u in before)
+
+
+def test_the_profile_alone_sets_the_patch_size_plan_wide(ws):
+    plan = ws.plan(["tiny"], params=CPU)
+    frames = [i for i in plan if i.unit.stage == "pca_frames"]
+    assert {i.unit.member for i in frames} >= {"torus2k", "d202k_noise_white_1.00e-01"}  # training and test shapes
+    assert all(i.params.k == 128 and i.derived == {"k": "train.profile=cpu"} for i in frames)
+    explicit = _with(CPU, "pca_frames", k=128)
+    assert _keys(ws, explicit) == {str(i.unit): i.key for i in plan}  # dropping the now-derived flag keeps every key
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    ({"pca_frames": {"k": 112}}, "-p pca_frames.k=112 conflicts with train.profile=cpu, which needs pca_frames.k=128"),
+    ({"global_sampling": {"r": 100}},
+     "-p global_sampling.r=100 conflicts with train.profile=cpu, which needs global_sampling.r >= 192"),
+    ({"knn": {"k": 100}},
+     "-p knn.k=100 conflicts with pca_frames.k=128 (from train.profile=cpu), which needs knn.k >= 128"),
+])
+def test_a_setting_the_profile_cannot_read_is_refused_at_plan_time(ws, extra, message):
+    params = {**CPU, **{stage: {**CPU.get(stage, {}), **values} for stage, values in extra.items()}}
+    with pytest.raises(SetupError) as err:
+        ws.plan(["tiny"], params=params)
+    assert str(err.value) == message
+
+
+def test_at_default_sigmas_every_key_is_the_formula_without_keyed_by(ws):
+    """Stores cached before train declared keyed_by stay valid: for each weighting at default sigmas every unit's
+    provenance names exactly the keys of the stores it loads, so train, predict and evaluate keep their keys."""
+    for weighting in ("c_s", "c_n", "none"):
+        for item in ws.plan(["tiny"], params=_with(BASE, "train", weighting=weighting)):
+            loaded = {alias: {m: k for m, (_, k) in by.items()} for alias, by in item.deps.items()}
+            assert item.provenance["deps"] == loaded and item.key == key_of(item.provenance)
+            assert set(item.provenance) == {"stage", "version", "params", "shape", "deps", "inputs", "extra"}
+
+
+def test_a_sigma_decides_only_its_own_confidence(tmp_path):
+    """What train's keyed_by declares: c_s does not depend on sigma_n, nor c_n on sigma_s."""
+    params = {"queries": {"pool": 100}}
+    ws, _ = tiny_workspace(tmp_path, FIELDS, params, only=("confidence",))
+    other = {**params, "confidence": {"sigma_s": 0.02, "sigma_n": 0.03}}
+    assert ws.run(datasets=["tiny"], params=other, only=["confidence"], scheduler="sync").ok
+    for member in ("torus2k", "torus2k_noise_white_5.00e-02"):
+        first, second = ws.open("confidence", "tiny", member, params=params), ws.open("confidence", "tiny", member,
+                                                                                       params=other)
+        for name, sigma, changed in (("c_s", 0.05, 0.02), ("c_n", 0.06, 0.03)):
+            match = ws.open("twin_match", "tiny", member, params=params)
+            d = match["d_s"] if name == "c_s" else match["d_n"]
+            scale = match.attrs["scale_diag"] if name == "c_s" else 1.0
+            np.testing.assert_allclose(first[name], np.exp(-d / (scale * sigma)), rtol=1e-5)
+            np.testing.assert_allclose(second[name], np.exp(-d / (scale * changed)), rtol=1e-5)
