@@ -23,7 +23,7 @@ from filelock import Timeout
 from pipeline.cache import Cache
 from pipeline.datasets import DatasetView
 from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault, SetupError, StoreError
-from pipeline.graph import PlanItem, Selection, Unit, build_plan, stage_units
+from pipeline.graph import PlanItem, Selection, Unit, build_plan, build_plans, stage_units
 from pipeline.keys import canonical_json
 from pipeline.manifest import Manifest, load_manifest
 from pipeline.runner import RunReport, run_plan
@@ -112,6 +112,16 @@ class Workspace:
         views = [self.view(n) for n in self.dataset_names(datasets)]
         selection = Selection(frozenset(only), frozenset(force), params or {})
         return build_plan(self._planning_pipeline(), views, self.cache, selection)
+
+    def plan_many(self, datasets: Iterable[str] | None,
+                  settings: Sequence[tuple[Iterable[str], Mapping[str, Mapping[str, Any]] | None]],
+                  force: Iterable[str] = ()) -> list[list[PlanItem]]:
+        """``[self.plan(datasets, only, force, params) for only, params in settings]``, made together: the cache is
+        looked at once, and the units that two settings resolve alike (a stage whose parameters and upstream
+        stages' parameters agree) are planned once. The plans describe the cache as it was when this was called."""
+        views = [self.view(n) for n in self.dataset_names(datasets)]
+        selections = [Selection(frozenset(only), frozenset(force), params or {}) for only, params in settings]
+        return build_plans(self._planning_pipeline(), views, self.cache, selections)
 
     def _planning_pipeline(self) -> Pipeline:
         """The pipeline whose stages' ``key_extra`` are computed once per (dataset, member, params) in this

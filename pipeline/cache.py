@@ -224,6 +224,43 @@ class Cache:
         return removed
 
 
+class StoreListing:
+    """What a cache's store folders hold, for planning: one directory listing per stage folder (taken when that
+    stage is first asked about) instead of a lookup or glob per key, and each present store's completion record
+    read at most once. It answers as ``Cache.is_complete`` / ``is_incomplete`` / ``has_corrupt`` did when it was
+    taken: a snapshot, like the plan made from it (the runner checks a store again before computing its unit)."""
+
+    def __init__(self, cache: Cache):
+        self.cache = cache
+        self._names: dict[str, tuple[frozenset[str], frozenset[str]]] = {}
+        self._records: dict[tuple[str, str], bool] = {}
+
+    def _listing(self, stage: str) -> tuple[frozenset[str], frozenset[str]]:
+        """(the names in the stage's folder, the keys with a store set aside as corrupt)."""
+        if stage not in self._names:
+            try:
+                names = frozenset(os.listdir(self.cache.root / "stores" / stage))
+            except (FileNotFoundError, NotADirectoryError):
+                names = frozenset()
+            corrupt = frozenset(n.partition(".zarr.corrupt-")[0] for n in names if ".zarr.corrupt-" in n)
+            self._names[stage] = (names, corrupt)
+        return self._names[stage]
+
+    def _sealed(self, stage: str, key: str) -> bool:
+        if (stage, key) not in self._records:
+            self._records[stage, key] = read_record(self.cache.store_path(stage, key), key) is not None
+        return self._records[stage, key]
+
+    def is_complete(self, stage: str, key: str) -> bool:
+        return f"{key}.zarr" in self._listing(stage)[0] and self._sealed(stage, key)
+
+    def is_incomplete(self, stage: str, key: str) -> bool:
+        return f"{key}.zarr" in self._listing(stage)[0] and not self._sealed(stage, key)
+
+    def has_corrupt(self, stage: str, key: str) -> bool:
+        return key in self._listing(stage)[1]
+
+
 class FileDigests:
     """sha256 of input files, remembered by (size, mtime_ns, inode) so an unchanged file is not re-read."""
 

@@ -22,17 +22,21 @@ import datetime
 import json
 import os
 import sys
+import time
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from pipeline.api import Workspace, default_cache_dir
 from pipeline.errors import EXIT_CODES, EXIT_MEANINGS, SetupError, classify, describe, worst
 from pipeline.graph import PlanItem
 from pipeline.manifest import DATASETS_ENV, DATASETS_FILE, manifests_in_effect
-from pipeline.stage import Pipeline
+from pipeline.stage import Pipeline, RunSummary
+
+if TYPE_CHECKING:
+    from pipeline.runner import RunReport
 
 EXIT_OK, EXIT_FAILED = EXIT_CODES["ok"], EXIT_CODES["input"]
 ERROR_LOG = Path("logs") / "errors.log"
@@ -178,22 +182,22 @@ def cmd_run(args: argparse.Namespace, ws: Workspace) -> int:
         if item.action == "run":
             to_run[item.unit.stage] = to_run.get(item.unit.stage, 0) + 1
     progress = Progress(TextColumn("{task.description:<16}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                        console=err, disable=args.no_progress or not err.is_terminal or not to_run)
+                        console=err, disable=args.no_progress or args.quiet or args.json or not err.is_terminal
+                        or not to_run)
     tasks = {stage: progress.add_task(stage, total=n) for stage, n in to_run.items()}
+    started = time.monotonic()
     with progress:
         report = ws.run(scheduler=args.scheduler, workers=args.workers, keep_going=args.keep_going, plan=plan,
                         on_done=lambda r: progress.advance(tasks[r.unit.stage]) if r.unit.stage in tasks else None)
-    for result in report.results:
-        if result.status == "computed":
-            print(f"computed {result.unit}  ({result.seconds:.2f} s)")
-    for stage, counts in report.counts_by_stage().items():
-        print(f"{stage}: " + ", ".join(f"{counts[s]} {s}" for s in ("computed", "reused", "failed", "skipped",
-                                                                         "not run") if counts[s]))
-    not_run = sum(r.status == "not run" for r in report.results)
-    if not_run:
-        print(f"{not_run} units not run: stopped after the first failure (--keep-going runs every unit that does not "
-              f"need a failed one)")
+    seconds = time.monotonic() - started
     failures = report.failures
+    summary = None
+    if not failures and ws.pipeline.summarise is not None:
+        summary = ws.pipeline.summarise(ws, sorted({i.unit.dataset for i in plan}), parse_overrides(args.params))
+    if args.json:
+        print(json.dumps(_run_json(report, seconds, summary), indent=1))
+    elif not args.quiet:
+        _print_run(report, seconds, summary, units=args.units)
     log = _log_tracebacks(ws.cache.root, [(f"{r.unit} (key {r.key})", r.traceback) for r in failures if r.traceback])
     for r in failures:
         # plain prints: each failure stays one unwrapped line that a user can grep
@@ -201,6 +205,45 @@ def cmd_run(args: argparse.Namespace, ws: Workspace) -> int:
         if r.traceback and _debug(args):
             print(r.traceback, file=sys.stderr, end="")
     return EXIT_CODES[worst(r.kind or "internal" for r in failures)]
+
+
+_STATUSES = ("computed", "reused", "failed", "skipped", "not run")
+
+
+def _counts(report: RunReport) -> dict[str, int]:
+    return {s: n for s in _STATUSES if (n := sum(r.status == s for r in report.results))}
+
+
+def _print_run(report: RunReport, seconds: float, summary: RunSummary | None, units: bool) -> None:
+    """The run's screen: per unit and per stage only with ``units``; then one line of counts, and the domain's
+    result and the files it wrote."""
+    if units:
+        for result in report.results:
+            if result.status == "computed":
+                print(f"computed {result.unit}  ({result.seconds:.2f} s)")
+        for stage, counts in report.counts_by_stage().items():
+            print(f"{stage}: " + ", ".join(f"{counts[s]} {s}" for s in _STATUSES if counts[s]))
+    counts = _counts(report)
+    minutes, rest = divmod(round(seconds), 60)
+    took = f"{minutes} min {rest} s" if minutes else f"{seconds:.1f} s"
+    print(f"{len(report.results)} units: " + ", ".join(f"{n} {s}" for s, n in counts.items()) + f" in {took}"
+          + ("" if units else " (--units lists them)"))
+    not_run = counts.get("not run", 0)
+    if not_run:
+        print(f"{not_run} units not run: stopped after the first failure (--keep-going runs every unit that does not "
+              f"need a failed one)")
+    if summary is not None:
+        print(summary.text.rstrip("\n"))
+        for path in summary.files:
+            print(f"  {path}")
+
+
+def _run_json(report: RunReport, seconds: float, summary: RunSummary | None) -> dict[str, Any]:
+    return {"counts": _counts(report), "seconds": round(seconds, 3),
+            "by_stage": {stage: dict(c) for stage, c in report.counts_by_stage().items()},
+            "failed": [{"unit": str(r.unit), "kind": r.kind, "error": r.error} for r in report.failures],
+            "result": None if summary is None else dict(summary.data),
+            "files": [] if summary is None else [str(p) for p in summary.files]}
 
 
 def cmd_status(args: argparse.Namespace, ws: Workspace) -> int:
@@ -284,6 +327,11 @@ def _run_args(parser: argparse.ArgumentParser) -> None:
     _targets(parser)
     parser.add_argument("--keep-going", action="store_true", help="after a failure, finish every unit that can be")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    shown = parser.add_mutually_exclusive_group()
+    shown.add_argument("--units", action="store_true", help="also list every computed unit and each stage's counts")
+    shown.add_argument("--quiet", action="store_true", help="print nothing but failures (the exit code tells)")
+    shown.add_argument("--json", action="store_true",
+                       help="one JSON object: counts, failures, the result and the files written")
 
 
 def _status_args(parser: argparse.ArgumentParser) -> None:

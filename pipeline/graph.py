@@ -23,7 +23,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from pipeline.cache import GLOBAL_MEMBER, Cache, FileDigests
+from pipeline.cache import GLOBAL_MEMBER, Cache, FileDigests, StoreListing
 from pipeline.datasets import DatasetView
 from pipeline.errors import SetupError
 from pipeline.keys import key_of, normalise
@@ -306,100 +306,156 @@ def _keyed_params(pipeline: Pipeline, stage: Stage, dep: Dep, params: Mapping[st
     return normalise(type(upstream)(**{n: getattr(upstream, n) for n in names}))
 
 
-def build_plan(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache, selection: Selection) -> list[PlanItem]:
-    """Every selected unit, in dependency order, with its key, action and reasons."""
-    stages = topological_stages(pipeline)
-    for name in selection.only | selection.force:
-        if name not in pipeline.stage_names:
-            raise SetupError(f"unknown stage {name!r}{_did_you_mean(name, pipeline.stage_names)}")
-    digests = FileDigests(cache)
-    items: dict[Unit, PlanItem] = {}
-    for view in views:
-        units_of = {s.name: stage_units(s, view) for s in stages}
-        given = merge_params(getattr(view.entry, "params", None) or {}, selection.overrides)
-        params = build_params(pipeline, given)
-
-        def given_as(stage_name: str, param: str) -> str:
-            value = getattr(params[stage_name], param)
-            if param in selection.overrides.get(stage_name, {}):
-                return f"-p {stage_name}.{param}={value}"
-            where = getattr(view.entry, "where", None)
-            return f"{where + ': ' if where else ''}dataset {view.name!r} params {stage_name}.{param}={value}"
-
-        def reads(stage: Stage, dep: Dep) -> bool:
-            return any(_dep_members(pipeline, stage, dep, view, m, units_of) for m in units_of[stage.name])
-
-        derived = derive_params(stages, params, given, given_as, reads)
-        for stage in stages:
-            stage_params = params[stage.name]
-            params_json = normalise(stage_params)
-            keyed = {dep.name: _keyed_params(pipeline, stage, dep, params) for dep in stage.deps
-                     if dep.keyed_by is not None}
-            for member in units_of[stage.name]:
-                unit = Unit(stage.name, view.name, member)
-                deps: dict[str, dict[str, tuple[Unit, str]]] = {}
-                dep_keys: dict[str, dict[str, str]] = {}
-                for dep in stage.deps:
-                    entry, key_entry = {}, {}
-                    for dep_member in _dep_members(pipeline, stage, dep, view, member, units_of):
-                        if dep_member not in units_of[dep.stage]:
-                            raise SetupError(f"{unit} needs {Unit(dep.stage, view.name, dep_member)}, "
-                                             f"which dataset {view.name!r} does not have")
-                        dep_item = items[Unit(dep.stage, view.name, dep_member)]
-                        entry[dep_member or GLOBAL_MEMBER] = (dep_item.unit, dep_item.key)
-                        key_entry[dep_member or GLOBAL_MEMBER] = (
-                            key_of({**dep_item.provenance, "params": keyed[dep.name]}) if dep.name in keyed
-                            else dep_item.key)
-                    deps[dep.name], dep_keys[dep.name] = entry, key_entry
-                inputs: dict[str, str] = {}
-                if stage.input_files is not None:
-                    files = stage.input_files(view, member, stage_params)
-                    labelled = files.items() if isinstance(files, Mapping) else ((p.name, p) for p in files)
-                    for label, path in labelled:
-                        if label in inputs:
-                            raise SetupError(f"{unit}: two input files are named {label!r}")
-                        try:
-                            inputs[label] = digests.digest(path)
-                        except OSError as exc:
-                            raise SetupError(f"{path}: cannot read ({exc.strerror or exc})") from None
-                provenance = {
-                    "stage": stage.name, "version": stage.version, "params": params_json,
-                    "shape": member,  # the field kept its first name: renaming it would change every key
-                    "deps": dep_keys,
-                    "inputs": inputs,
-                    "extra": normalise(stage.key_extra(view, member, stage_params)) if stage.key_extra else None,
-                }
-                key = key_of(provenance)
-                stage_derived = derived.get(stage.name, {})
-                if stage.name in selection.force:
-                    action, reasons = "run", [Reason("forced", "--force " + stage.name)]
-                elif cache.is_complete(stage.name, key):
-                    action, reasons = "reuse", [Reason("cached", "complete store for this key")]
-                elif cache.is_incomplete(stage.name, key):
-                    action, reasons = "run", [Reason("corrupt", "incomplete store (no completion record)")]
-                elif cache.has_corrupt(stage.name, key):
-                    action, reasons = "run", [Reason("corrupt", "damaged store set aside (by verify or a reader)")]
-                else:
-                    record = cache.read_unit_record(view.name, stage.name, member)
-                    action, reasons = "run", _reasons_for_run(provenance, record, unit, items, deps, stage_derived)
-                items[unit] = PlanItem(unit, key, action, tuple(reasons), stage_params, deps, provenance,
-                                       dict(stage_derived))
-    digests.save()
-    plan = list(items.values())
-    if selection.only:
-        plan = _restrict_to_targets(plan, selection.only)
-    return plan
-
-
-def _restrict_to_targets(plan: list[PlanItem], only: frozenset[str]) -> list[PlanItem]:
-    """Keep the units of the target stages and, transitively, the units they read."""
-    by_unit = {item.unit: item for item in plan}
-    keep: set[Unit] = set()
-    stack = [item.unit for item in plan if item.unit.stage in only]
+def _closure(pipeline: Pipeline, stages: Sequence[Stage], view: DatasetView, units_of: Mapping[str, list[str | None]],
+             only: frozenset[str]) -> set[tuple[str, str | None]]:
+    """(stage, member) of the units of ``only`` in ``view`` and, transitively, of the units they read. A member an
+    upstream stage has no unit for is kept too, so that building its reader names it (a SetupError)."""
+    by_name = {s.name: s for s in stages}
+    keep: set[tuple[str, str | None]] = set()
+    stack = [(name, member) for name in only for member in units_of[name]]
     while stack:
         unit = stack.pop()
         if unit in keep:
             continue
         keep.add(unit)
-        stack.extend(dep_unit for by_member in by_unit[unit].deps.values() for dep_unit, _ in by_member.values())
-    return [item for item in plan if item.unit in keep]
+        stage = by_name[unit[0]]
+        if unit[1] not in units_of[stage.name]:
+            continue
+        for dep in stage.deps:
+            stack.extend((dep.stage, m) for m in _dep_members(pipeline, stage, dep, view, unit[1], units_of))
+    return keep
+
+
+def build_plan(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache, selection: Selection) -> list[PlanItem]:
+    """Every selected unit, in dependency order, with its key, action and reasons.
+
+    With ``selection.only`` only the targets' units and their upstream units are built (their closure); parameter
+    derivation still sees every stage of the pipeline, so each unit's key, action and reasons are those it has in
+    the plan of every stage, restricted to that closure.
+    """
+    return build_plans(pipeline, views, cache, [selection])[0]
+
+
+def build_plans(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache,
+                selections: Sequence[Selection]) -> list[list[PlanItem]]:
+    """One plan per selection (``build_plan``'s), made together: the cache's store folders are listed once, and a
+    unit whose stage and upstream stages resolve to the same parameters (and derivations, and forcing) in two
+    selections is built once, its item shared by both plans."""
+    stages = topological_stages(pipeline)
+    for selection in selections:
+        for name in selection.only | selection.force:
+            if name not in pipeline.stage_names:
+                raise SetupError(f"unknown stage {name!r}{_did_you_mean(name, pipeline.stage_names)}")
+    digests = FileDigests(cache)
+    listing = StoreListing(cache)
+    shared: dict[tuple[str, str, str], dict[str | None, PlanItem]] = {}
+    plans = []
+    for selection in selections:
+        items: dict[Unit, PlanItem] = {}
+        for view in views:
+            _plan_view(pipeline, stages, view, selection, digests, listing, items, shared)
+        plans.append(list(items.values()))
+    digests.save()
+    return plans
+
+
+def _plan_view(pipeline: Pipeline, stages: Sequence[Stage], view: DatasetView, selection: Selection,
+               digests: FileDigests, listing: StoreListing, items: dict[Unit, PlanItem],
+               shared: dict[tuple[str, str, str], dict[str | None, PlanItem]]) -> None:
+    """Add the items of ``view``'s selected units to ``items``. shared: (dataset, stage, the setting of it and its
+    upstream stages) -> member -> the item already built for it under that setting (in another selection)."""
+    units_of = {s.name: stage_units(s, view) for s in stages}
+    given = merge_params(getattr(view.entry, "params", None) or {}, selection.overrides)
+    params = build_params(pipeline, given)
+
+    def given_as(stage_name: str, param: str) -> str:
+        value = getattr(params[stage_name], param)
+        if param in selection.overrides.get(stage_name, {}):
+            return f"-p {stage_name}.{param}={value}"
+        where = getattr(view.entry, "where", None)
+        return f"{where + ': ' if where else ''}dataset {view.name!r} params {stage_name}.{param}={value}"
+
+    def reads(stage: Stage, dep: Dep) -> bool:
+        return any(_dep_members(pipeline, stage, dep, view, m, units_of) for m in units_of[stage.name])
+
+    # every stage, in the closure or not: a derived value holds plan-wide
+    derived = derive_params(stages, params, given, given_as, reads)
+    wanted = _closure(pipeline, stages, view, units_of, selection.only) if selection.only else None
+    settings: dict[str, str] = {}
+    for stage in stages:
+        stage_params = params[stage.name]
+        params_json = normalise(stage_params)
+        stage_derived = derived.get(stage.name, {})
+        # what decides this stage's items besides the cache: its own setting and its upstream stages'
+        settings[stage.name] = key_of([params_json, stage_derived, stage.name in selection.force,
+                                       sorted({settings[d.stage] for d in stage.deps})])
+        members = (units_of[stage.name] if wanted is None
+                   else [m for m in units_of[stage.name] if (stage.name, m) in wanted])
+        if not members:
+            continue
+        built = shared.setdefault((view.name, stage.name, settings[stage.name]), {})
+        keyed = None
+        for member in members:
+            unit = Unit(stage.name, view.name, member)
+            if member in built:
+                items[unit] = built[member]
+                continue
+            if keyed is None:
+                keyed = {dep.name: _keyed_params(pipeline, stage, dep, params) for dep in stage.deps
+                         if dep.keyed_by is not None}
+            items[unit] = built[member] = _plan_item(pipeline, stage, view, unit, stage_params, params_json,
+                                                     stage_derived, keyed, units_of, selection, digests, listing,
+                                                     items)
+
+
+def _plan_item(pipeline: Pipeline, stage: Stage, view: DatasetView, unit: Unit, stage_params: Any, params_json: Any,
+               stage_derived: Mapping[str, str], keyed: Mapping[str, Any], units_of: Mapping[str, list[str | None]],
+               selection: Selection, digests: FileDigests, listing: StoreListing,
+               items: Mapping[Unit, PlanItem]) -> PlanItem:
+    """The item of one unit, whose upstream units' items are in ``items``."""
+    member = unit.member
+    deps: dict[str, dict[str, tuple[Unit, str]]] = {}
+    dep_keys: dict[str, dict[str, str]] = {}
+    for dep in stage.deps:
+        entry, key_entry = {}, {}
+        for dep_member in _dep_members(pipeline, stage, dep, view, member, units_of):
+            if dep_member not in units_of[dep.stage]:
+                raise SetupError(f"{unit} needs {Unit(dep.stage, view.name, dep_member)}, "
+                                 f"which dataset {view.name!r} does not have")
+            dep_item = items[Unit(dep.stage, view.name, dep_member)]
+            entry[dep_member or GLOBAL_MEMBER] = (dep_item.unit, dep_item.key)
+            key_entry[dep_member or GLOBAL_MEMBER] = (
+                key_of({**dep_item.provenance, "params": keyed[dep.name]}) if dep.name in keyed
+                else dep_item.key)
+        deps[dep.name], dep_keys[dep.name] = entry, key_entry
+    inputs: dict[str, str] = {}
+    if stage.input_files is not None:
+        files = stage.input_files(view, member, stage_params)
+        labelled = files.items() if isinstance(files, Mapping) else ((p.name, p) for p in files)
+        for label, path in labelled:
+            if label in inputs:
+                raise SetupError(f"{unit}: two input files are named {label!r}")
+            try:
+                inputs[label] = digests.digest(path)
+            except OSError as exc:
+                raise SetupError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    provenance = {
+        "stage": stage.name, "version": stage.version, "params": params_json,
+        "shape": member,  # the field kept its first name: renaming it would change every key
+        "deps": dep_keys,
+        "inputs": inputs,
+        "extra": normalise(stage.key_extra(view, member, stage_params)) if stage.key_extra else None,
+    }
+    key = key_of(provenance)
+    if stage.name in selection.force:
+        action, reasons = "run", [Reason("forced", "--force " + stage.name)]
+    elif listing.is_complete(stage.name, key):
+        action, reasons = "reuse", [Reason("cached", "complete store for this key")]
+    elif listing.is_incomplete(stage.name, key):
+        action, reasons = "run", [Reason("corrupt", "incomplete store (no completion record)")]
+    elif listing.has_corrupt(stage.name, key):
+        action, reasons = "run", [Reason("corrupt", "damaged store set aside (by verify or a reader)")]
+    else:
+        record = listing.cache.read_unit_record(view.name, stage.name, member)
+        action, reasons = "run", _reasons_for_run(provenance, record, unit, items, deps, stage_derived)
+    return PlanItem(unit, key, action, tuple(reasons), stage_params, deps, provenance, dict(stage_derived))

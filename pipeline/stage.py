@@ -147,6 +147,16 @@ class Stage:
 
 
 @dataclass(frozen=True)
+class RunSummary:
+    """A domain's account of a finished run: ``text`` for the screen (e.g. a results table), ``files`` it wrote
+    (tables, figures), ``data`` the same results as JSON for ``run --json``."""
+
+    text: str
+    files: tuple[Path, ...] = ()
+    data: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
 class ProvidedMembers:
     """The members a reader of a kind reads of one provider: the same member where the provider has a unit for it
     (none where it has not), every unit of the provider for a global reader, the one unit of a global provider."""
@@ -167,11 +177,14 @@ class Pipeline:
     """The stages of one domain, in any order (the graph sorts them), and how its datasets resolve.
 
     resolve_dataset: (manifest dataset entry, name) -> DatasetView.
+    summarise: what ``run`` shows once its units are done, the domain's result rather than the units':
+        ``summarise(workspace, datasets, params) -> RunSummary`` (called after a run without failures).
     """
 
     stages: tuple[Stage, ...]
     resolve_dataset: Callable[[Any, str], "DatasetView"]
     dataset_kinds: Mapping[str, type[BaseModel]]
+    summarise: Callable[[Any, list[str], Mapping[str, Mapping[str, Any]]], "RunSummary"] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stages", tuple(self._with_kind_deps(stage) for stage in self.stages))

@@ -9,6 +9,7 @@ import dataclasses
 from pathlib import Path
 
 from pipeline.api import Workspace
+from pipeline.manifest import manifests_in_effect
 from pipeline.stage import Pipeline
 from stages.commands import estimate, experiments, export, model, reconstruct, report
 from stages.commands.inspect_confidence import inspect_confidence
@@ -30,8 +31,9 @@ PIPELINE = Pipeline(
 
 
 def workspace(cache: Path | str | None = None, manifests: list[Path | str] = ()) -> Workspace:
-    """The notebook entry: this pipeline, the shipped manifest plus ``manifests``, and a cache folder."""
-    return Workspace(PIPELINE, [SHIPPED_MANIFEST, *map(Path, manifests)], cache)
+    """The notebook entry: this pipeline, the manifests a command would merge (the shipped one, the project's
+    datasets file if there is one) plus ``manifests``, and a cache folder."""
+    return Workspace(PIPELINE, manifests_in_effect(SHIPPED_MANIFEST, [Path(m) for m in manifests]), cache)
 
 
 # the domain's commands beside the engine's own (pipeline.cli.ENGINE_COMMANDS), in the order --help lists them

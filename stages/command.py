@@ -1,6 +1,6 @@
 """The ``normals`` command's entry point: it takes over Ctrl-C and SIGTERM before the application's imports (numpy,
-torch, zarr, dask: about 2.7 s on 2 cores), so a signal at any moment ends the command with exit 130 and one line
-instead of an import traceback."""
+scipy, zarr, pandas: about 1 s on 2 cores; torch and dask load later, when a command computes), so a signal at any
+moment ends the command with exit 130 and one line instead of an import traceback."""
 from __future__ import annotations
 
 import os

@@ -1,5 +1,5 @@
 """Shared fixtures: where the read-only benchmark files live (skipping cleanly without them), and no stray project
-datasets file."""
+datasets file, no writes to the user's own cache folder."""
 from pathlib import Path
 
 import pytest
@@ -29,4 +29,13 @@ def _no_project_datasets_file(tmp_path_factory):
     by `normals add-meshes` never joins the tests' manifests (a test of that file sets its own)."""
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("NORMALS_DATASETS", str(tmp_path_factory.mktemp("project") / "normals_datasets.yaml"))
+        yield
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _private_user_cache(tmp_path_factory):
+    """Point $XDG_CACHE_HOME at a folder of the test session, so the torch-build memo (stages/training/threads.py)
+    that plans write is never the user's own."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("XDG_CACHE_HOME", str(tmp_path_factory.mktemp("user-cache")))
         yield

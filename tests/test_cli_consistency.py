@@ -127,3 +127,12 @@ def test_the_datasets_file_can_be_named_by_the_environment(tmp_path, monkeypatch
     monkeypatch.setenv("NORMALS_DATASETS", str(tmp_path / "elsewhere.yaml"))
     assert main(["status", "--dataset", "far", "--json", "--cache", str(tmp_path / "c")]) == 0
     assert json.loads(capsys.readouterr().out)["source"]["missing"] == 6
+
+
+def test_the_notebook_workspace_merges_the_datasets_file_as_commands_do(tmp_path, monkeypatch):
+    from stages.app import workspace
+
+    (tmp_path / "elsewhere.yaml").write_text(f"datasets:\n  far:\n    kind: mesh_dir\n    root: {tmp_path}\n")
+    assert "far" not in workspace(cache=tmp_path / "c").manifest.datasets
+    monkeypatch.setenv("NORMALS_DATASETS", str(tmp_path / "elsewhere.yaml"))
+    assert "far" in workspace(cache=tmp_path / "c").manifest.datasets

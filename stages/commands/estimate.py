@@ -16,7 +16,6 @@ from stages.ops.estimate import BLOCK, estimate_normals
 from stages.ops.orient_mst import orient_mst
 from stages.ops.pca import cloud_degeneracy
 from stages.training.inference import cloud_normals
-from stages.training.neural_field import NeuralGFConfig, orient_neural_gf
 
 
 def _args(parser: argparse.ArgumentParser) -> None:
@@ -66,6 +65,8 @@ def cmd_estimate(args: argparse.Namespace, ws: None) -> int:
     if args.orient == "mst":
         normals = orient_mst(points, normals)
     elif args.orient == "neural_gf":
+        from stages.training.neural_field import NeuralGFConfig, orient_neural_gf
+
         normals = orient_neural_gf(points, normals, NeuralGFConfig.cpu())
     files = write_normals(out, points, normals)
     how = (model.label if model else f"{args.method}, k={args.k}") + (

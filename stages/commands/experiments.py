@@ -85,22 +85,39 @@ def resolved_params(ws: Any, dataset: str, params: dict[str, dict[str, Any]]) ->
     return canonical_json(build_params(ws.pipeline, merge_params(entry, params)))
 
 
-def trained_experiments(ws: Any, dataset: str, base: dict[str, dict[str, Any]]) -> list[tuple[Experiment, str]]:
-    """(experiment, its model's label) for every experiment whose ``train`` unit is complete in the cache for base +
-    overrides, in ``EXPERIMENTS`` order; one plan per distinct parameter setting."""
-    labels: dict[str, str | None] = {}
-    trained = []
+def experiment_settings(ws: Any, dataset: str, base: dict[str, dict[str, Any]]
+                        ) -> tuple[dict[str, str], dict[str, dict[str, dict[str, Any]]]]:
+    """(experiment name -> its resolved setting (``resolved_params``), resolved setting -> the parameters of the
+    first experiment with it), in ``EXPERIMENTS`` order: experiments that resolve alike share one model."""
+    of, settings = {}, {}
     for experiment in EXPERIMENTS.values():
         params = experiment.params(base)
-        same = resolved_params(ws, dataset, params)
-        if same not in labels:
-            plan = ws.plan([dataset], only=["train"], params=params)
-            complete = all(item.action == "reuse" for item in plan if item.unit.stage == "train")
-            labels[same] = ws.open_many("train", dataset, params=params, plan=plan)[None].attrs["label"] if complete \
-                else None
-        if labels[same] is not None:
-            trained.append((experiment, labels[same]))
-    return trained
+        of[experiment.name] = same = resolved_params(ws, dataset, params)
+        settings.setdefault(same, params)
+    return of, settings
+
+
+def train_checks(ws: Any, dataset: str, settings: dict[str, dict[str, dict[str, Any]]]) -> dict[str, list]:
+    """resolved setting -> its plan of the ``train`` closure (the training shapes' units and ``train``), all from
+    one ``Workspace.plan_many``."""
+    plans = ws.plan_many([dataset], [(["train"], params) for params in settings.values()])
+    return dict(zip(settings, plans))
+
+
+def trained_experiments(ws: Any, dataset: str, base: dict[str, dict[str, Any]],
+                        plans: dict[str, list] | None = None) -> list[tuple[Experiment, str]]:
+    """(experiment, its model's label) for every experiment whose ``train`` unit is complete in the cache for base +
+    overrides, in ``EXPERIMENTS`` order. plans: resolved setting -> a plan containing its ``train`` unit, made for
+    the cache as it is now (``train_checks``' by default: one plan of the train closures of every distinct
+    setting)."""
+    of, settings = experiment_settings(ws, dataset, base)
+    plans = plans if plans is not None else train_checks(ws, dataset, settings)
+    labels: dict[str, str | None] = {}
+    for same, params in settings.items():
+        item = next(i for i in plans[same] if i.unit.stage == "train" and i.unit.dataset == dataset)
+        labels[same] = (ws.open_many("train", dataset, params=params, plan=[item])[None].attrs["label"]
+                        if item.action == "reuse" else None)
+    return [(e, labels[of[e.name]]) for e in EXPERIMENTS.values() if labels[of[e.name]] is not None]
 
 
 def _experiments_args(parser: argparse.ArgumentParser) -> None:

@@ -1,9 +1,10 @@
 """``normals report``: the paper's tables from the ``tables`` store of a dataset, under ``reports/<dataset>/``.
 
-The ``tables`` stage (stages/dag/tables.py) keeps every test shape's per-method RMSE and PGP; a report plans once
-per parameter setting (the base one and each trained experiment's), runs only what is missing and renders from those
-stores, so a second report with nothing changed computes nothing. Figures carry a digest of what they were drawn
-from (a PNG text chunk) and are drawn again only when it changed.
+The ``tables`` stage (stages/dag/tables.py) keeps every test shape's per-method RMSE and PGP; a report plans the
+``tables`` closure of the base setting together with the ``train`` closure of every distinct experiment setting (one
+``Workspace.plan_many``: is it trained?), then the ``tables`` closure of each trained setting other than the base, runs
+only what is missing and renders from those stores, so a second report with nothing changed computes nothing.
+Figures carry a digest of what they were drawn from (a PNG text chunk) and are drawn again only when it changed.
 
 - table1_unoriented / table2_oriented / table3_cnd (.md and .csv): one row per method, the columns None, 0.12%,
   0.6%, 1.2%, Striped, Gradient (the mean over a column's shapes of the per-shape RMSE) and Average (the mean of
@@ -33,6 +34,7 @@ from stages.commands.experiments import (
     EXPERIMENTS,
     TABLE_TITLES,
     Experiment,
+    experiment_settings,
     in_table,
     resolved_params,
     trained_experiments,
@@ -83,9 +85,10 @@ class Evaluated:
 
 
 def evaluate_tables(ws: Any, name: str, params: dict, scheduler: str = "threads",
-                    workers: int | None = None) -> Evaluated:
-    """The ``tables`` store of dataset ``name`` under ``params``, computing what is missing; one plan."""
-    plan = ws.plan([name], only=["tables"], params=params)
+                    workers: int | None = None, plan: list | None = None) -> Evaluated:
+    """The ``tables`` store of dataset ``name`` under ``params``, computing what is missing; from ``plan`` (the
+    ``tables`` closure's for ``params``) or one new plan."""
+    plan = plan if plan is not None else ws.plan([name], only=["tables"], params=params)
     if any(item.action == "run" for item in plan):
         report = ws.run(plan=plan, scheduler=scheduler, workers=workers, keep_going=True)
         if report.failures:
@@ -262,16 +265,20 @@ def write_report(ws: Any, dataset: str | None, out: Path | None, params: dict, m
     """Evaluate (or reuse) every test shape of ``dataset`` under ``params`` and under each trained experiment, and
     write the tables and figures; returns the files."""
     name = ws.dataset_names([dataset] if dataset else None)[0]
-    base = evaluate_tables(ws, name, params, scheduler, workers)
-    trained = trained_experiments(ws, name, params)
+    # one plan_many: the base setting's tables closure and every distinct experiment setting's train closure
+    of, settings = experiment_settings(ws, name, params)
+    base_plan, *train_plans = ws.plan_many([name], [(["tables"], params)]
+                                           + [(["train"], p) for p in settings.values()])
+    base = evaluate_tables(ws, name, params, scheduler, workers, plan=base_plan)
+    ran = any(item.action == "run" for item in base_plan)  # the checks' plans describe the cache before that run
+    trained = trained_experiments(ws, name, params, None if ran else dict(zip(settings, train_plans)))
     untrained = [e.name for e in EXPERIMENTS.values() if e not in [t[0] for t in trained]]
-    results, evaluated = [], {}
-    for experiment, label in trained:
-        exp_params = experiment.params(params)
-        same = resolved_params(ws, name, exp_params)  # the same parameters share one model: evaluate it once
-        if same not in evaluated:
-            evaluated[same] = evaluate_tables(ws, name, exp_params, scheduler, workers)
-        results.append((experiment, label, evaluated[same]))
+    # the same parameters share one model: evaluate it once, and the base setting's is the base's
+    evaluated = {resolved_params(ws, name, params): base}
+    todo = {of[e.name]: settings[of[e.name]] for e, _ in trained if of[e.name] not in evaluated}
+    for same, plan in zip(todo, ws.plan_many([name], [(["tables"], p) for p in todo.values()]) if todo else []):
+        evaluated[same] = evaluate_tables(ws, name, todo[same], scheduler, workers, plan=plan)
+    results = [(experiment, label, evaluated[of[experiment.name]]) for experiment, label in trained]
     folder = out or Path("reports") / name
     folder.mkdir(parents=True, exist_ok=True)
     sets = [base, *(r[2] for r in results if r[0].table == "table1")]

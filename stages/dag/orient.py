@@ -27,7 +27,6 @@ from stages.normal_rows import KIND, OUTPUT, matches, parse_selector, rows_of, r
 from stages.ops.estimate import estimate_normals
 from stages.ops.orient_mst import graph_neighbours, orient_mst, orient_through_cloud, sign_correct
 from stages.selectors import is_test_shape
-from stages.training.neural_field import NeuralGFConfig, fit_neural_gf, outward_normals
 from stages.training.threads import torch_build
 
 NAME = "orient"
@@ -64,6 +63,8 @@ def compute(ctx: Context, params: OrientParams) -> Result:
             if any(matches(row, selector) for selector in params.sources)]
     field = None
     if "neural_gf" in params.methods:
+        from stages.training.neural_field import NeuralGFConfig, fit_neural_gf, outward_normals
+
         config = NeuralGFConfig.cpu() if params.neural_gf_profile == "cpu" else NeuralGFConfig.paper()
         config = dataclasses.replace(config, threads=1)
         model = fit_neural_gf(source["points"], config, seed=params.seed)

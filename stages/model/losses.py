@@ -14,41 +14,17 @@ the sine losses |a x b| = |sin angle| are sign-free.
 """
 from __future__ import annotations
 
-from typing import Literal, NamedTuple
+from typing import NamedTuple
 
 import torch
-from pydantic import Field
 
-from pipeline.validation import Float, config_dataclass
+from stages.model.config import TERMS, LossConfig
 from stages.model.network import NetworkOutput, to_pca_frame
-
-TERMS = ("transform", "z", "center", "weight", "consistency")
 
 # Weight-loss bandwidth delta = max(floor, gamma * mean_k e_k + eps), e_k the squared plane distances (§9.2).
 _DELTA_FLOOR = 0.05**2
 _DELTA_GAMMA = 0.3
 _DELTA_EPS = 1e-5
-
-
-@config_dataclass
-class LossConfig:
-    """Lambdas and variants of the losses (docs/method.md §3.3, §9.3, §9.4); defaults are the seed's final model.
-
-    lambda_transform, lambda_z, lambda_center, lambda_weight, lambda_consistency: finite floats >= 0, default
-    0.1, 0.5, 0.1, 1, 0.25 (lambda_z = 0 is Table 4 without "+ z-loss"). transform_form: "elementwise", ZTEE /
-    DeepFit's mean over the 9 entries of (R * R.T - I)^2 (§9.3), or "matrix", the seed's |I - R R.T|_F^2, which
-    is ~0 for any rotation. consistency: "sin", D = |n_pred x n_gt| (the final "+ neighbor-sin" model), or
-    "mse", D = |n_pred - n_gt|^2 (the SHS default, which SHS weights by 0.5, the Table 4 baseline).
-    A bad value raises ValueError (``pipeline.validation`` wording).
-    """
-
-    lambda_transform: Float = Field(0.1, ge=0, allow_inf_nan=False)
-    lambda_z: Float = Field(0.5, ge=0, allow_inf_nan=False)
-    lambda_center: Float = Field(0.1, ge=0, allow_inf_nan=False)
-    lambda_weight: Float = Field(1.0, ge=0, allow_inf_nan=False)
-    lambda_consistency: Float = Field(0.25, ge=0, allow_inf_nan=False)
-    transform_form: Literal["elementwise", "matrix"] = "elementwise"
-    consistency: Literal["sin", "mse"] = "sin"
 
 
 class LossTargets(NamedTuple):

@@ -17,80 +17,14 @@ n // 2, M, M with M = n // 4 (43 at K = 700); the global encoder does the same w
 """
 from __future__ import annotations
 
-from typing import Annotated, NamedTuple
+from typing import NamedTuple
 
 import torch
-from pydantic import Field, model_validator
 from torch import nn
 from torch.nn import functional as F
 
-from pipeline.validation import Int, Invalid, config_dataclass
-from stages.model.qstn import PAPER_WIDTHS, QSTN
-
-# EncodeNet's densely connected GraphConv: 3 layers of growth_rate channels on top of conv_channels.
-_DENSE_LAYERS = 3
-
-
-@config_dataclass
-class NetworkConfig:
-    """Widths and point counts of ``Network``; defaults are the paper's (docs/method.md §3.1, §3.2, §4).
-
-    patch_points: K, points per local patch, >= 16 (so that M >= 1). global_points: R, points per global sample,
-    >= 8. encode_knn: graph neighbours per patch point in the local EncodeNet, in [1, K); 1 makes it per-point.
-    conv_channels, growth_rate: EncodeNet block width and dense growth (code = conv + 3 growth channels).
-    position_width, fusion_width, fusion_out: FusionNet position embedding, hidden and output widths;
-    fusion_width > position_width + code. encoder_width: PointEncoder output width (its PileConvs run at twice
-    it). decoder_width, attention_width: fusion/decoder width and the attention query/value width.
-    qstn_widths: ``QSTN`` widths, 5 ints >= 1. global_branch: False drops the global encoder (Table 4 "single
-    branch"). qstn: False replaces the QSTN by the identity (Table 4 without "+ QSTN").
-    Every width and count is an int >= 1 unless a larger minimum is given; a bad value raises ValueError
-    (``pipeline.validation`` wording).
-    """
-
-    patch_points: Int = Field(700, ge=16)
-    global_points: Int = Field(1200, ge=8)
-    encode_knn: Int = Field(16, ge=1)
-    conv_channels: Int = Field(24, ge=1)
-    growth_rate: Int = Field(12, ge=1)
-    position_width: Int = Field(64, ge=1)
-    fusion_width: Int = Field(128, ge=1)
-    fusion_out: Int = Field(64, ge=1)
-    # the PileConvs' summaries halve these widths, so 1 would leave zero channels
-    encoder_width: Int = Field(128, ge=2)
-    decoder_width: Int = Field(128, ge=2)
-    attention_width: Int = Field(64, ge=1)
-    qstn_widths: tuple[Annotated[Int, Field(ge=1)], ...] = Field(PAPER_WIDTHS, min_length=5, max_length=5)
-    global_branch: bool = True
-    qstn: bool = True
-
-    @model_validator(mode="after")
-    def _check_sizes(self) -> NetworkConfig:
-        if self.encode_knn >= self.patch_points:
-            raise Invalid("encode_knn", f"< patch_points = {self.patch_points}", self.encode_knn)
-        if self.fusion_width <= self.position_width + self.code_channels:
-            bound = self.position_width + self.code_channels
-            raise Invalid("fusion_width", f"> position_width + code channels = {bound}", self.fusion_width)
-        return self
-
-    @classmethod
-    def tiny(cls, **changes) -> NetworkConfig:
-        """A 65k-parameter network on 64-point patches and global samples (M = 4), for tests; ``changes``
-        override fields (an ablation flag, say)."""
-        small = {"patch_points": 64, "global_points": 64, "encode_knn": 4, "conv_channels": 8, "growth_rate": 4,
-                 "position_width": 8, "fusion_width": 32, "fusion_out": 8, "encoder_width": 16,
-                 "decoder_width": 16, "attention_width": 8, "qstn_widths": (8, 16, 32, 16, 8)}
-        return cls(**{**small, **changes})
-
-    @property
-    def code_channels(self) -> int:
-        """Channels of the EncodeNet code: conv_channels + 3 growth_rate (60 by default)."""
-        return self.conv_channels + _DENSE_LAYERS * self.growth_rate
-
-    @property
-    def neighbours(self) -> int:
-        """M, the patch rows 0..M-1 that get a weight and a normal: (K // 4) // 4 (43 by default)."""
-        return self.patch_points // 4 // 4
-
+from stages.model.config import DENSE_LAYERS, NetworkConfig
+from stages.model.qstn import QSTN
 
 class NetworkOutput(NamedTuple):
     """normal (B, 3) and neighbour_normals (B, M, 3), unit, QSTN frame; rotation (B, 3, 3), p'' = p' @ rotation;
@@ -247,8 +181,8 @@ class _GraphConv(nn.Module):
         self.relative = relative
         first_in = channels if knn == 1 else channels + 3 if relative else 3 * channels
         self.first = _unit(first_in, growth)
-        self.dense = nn.ModuleList(_unit(channels + i * growth, growth) for i in range(1, _DENSE_LAYERS))
-        out = channels + _DENSE_LAYERS * growth
+        self.dense = nn.ModuleList(_unit(channels + i * growth, growth) for i in range(1, DENSE_LAYERS))
+        out = channels + DENSE_LAYERS * growth
         self.out = _unit(out, out, norm=False, relu=False)
 
     def forward(self, x: torch.Tensor, pos: torch.Tensor, idx: torch.Tensor | None) -> torch.Tensor:

@@ -20,8 +20,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-# Per-point widths 3 -> 64 -> 128 -> 1024, then FC 1024 -> 512 -> 256 -> 4 (PCPNet QSTN, docs/method.md §3.2).
-PAPER_WIDTHS = (64, 128, 1024, 512, 256)
+from stages.model.config import PAPER_WIDTHS
 
 
 class QSTNOutput(NamedTuple):

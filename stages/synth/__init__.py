@@ -1,4 +1,6 @@
 """PCPNet-protocol point-cloud generation from meshes and procedural shapes."""
+import functools
+from collections.abc import Callable
 from importlib import metadata
 
 __all__ = ["GENERATOR_VERSION", "GEOMETRY_LIBRARIES", "generator_identity"]
@@ -14,5 +16,12 @@ versions."""
 
 
 def generator_identity() -> dict[str, int | str]:
-    """What, besides its settings, decides a generated cloud: the code version and each geometry library's version."""
-    return {"version": GENERATOR_VERSION, **{name: metadata.version(name) for name in GEOMETRY_LIBRARIES}}
+    """What, besides its settings, decides a generated cloud: the code version and each geometry library's version.
+    A fresh dict each call; the versions are looked up once per process (each metadata lookup scans sys.path)."""
+    return {"version": GENERATOR_VERSION, **_versions(metadata.version)}
+
+
+@functools.cache
+def _versions(lookup: Callable[[str], str]) -> dict[str, str]:
+    """{library: version} by ``lookup``, remembered per lookup function (a test swaps ``metadata`` for its own)."""
+    return {name: lookup(name) for name in GEOMETRY_LIBRARIES}

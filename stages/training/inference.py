@@ -33,7 +33,7 @@ def load_network(store):
 
 def network_from_parts(network: dict, weights: np.ndarray, layout: list[dict]):
     """The network of config ``network`` (TrainConfig.network as JSON) with the flat weights (W,) of ``layout``."""
-    from stages.model.network import NetworkConfig
+    from stages.model.config import NetworkConfig
     from stages.training.trainer import TrainConfig, build_model, load_state
 
     network = dict(network)

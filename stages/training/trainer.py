@@ -27,8 +27,7 @@ from pydantic import Field
 
 from pipeline.interrupts import check_interrupted
 from pipeline.validation import Float, Int, config_dataclass
-from stages.model.losses import TERMS, LossConfig
-from stages.model.network import NetworkConfig
+from stages.model.config import TERMS, LossConfig, NetworkConfig
 from stages.training.stream import EpochSampler, PlannedBatches, TrainingShape
 from stages.training.threads import fixed_threads
 

@@ -71,7 +71,7 @@ def test_two_runs_started_together_both_succeed_and_compute_each_unit_once(tmp_p
     toy_workspace(tmp_path, shapes={"a": 10, "b": 10, "c": 10, "d": 10})
     log = tmp_path / "log"
     env = {**os.environ, "PYTHONPATH": str(REPO), "TOY_LOG": str(log)}
-    args = [sys.executable, "-m", "tests.pipeline.toy", "run", "--manifest", str(tmp_path / "toy.yaml"),
+    args = [sys.executable, "-m", "tests.pipeline.toy", "run", "--units", "--manifest", str(tmp_path / "toy.yaml"),
             "--cache", str(tmp_path / "cache"), "-p", "gen.sleep=0.3", "--scheduler", "threads", "--no-progress"]
     procs = [subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for _ in range(2)]
@@ -79,7 +79,7 @@ def test_two_runs_started_together_both_succeed_and_compute_each_unit_once(tmp_p
     assert [p.returncode for p in procs] == [0, 0], outs
     lines = toy_log(log)
     assert sorted(lines) == sorted(set(lines)) and len(lines) == 9  # 4 gen + 4 double + 1 total, each once
-    computed = sum(out.count("computed ") for out, _ in outs)
+    computed = sum(line.startswith("computed ") for out, _ in outs for line in out.splitlines())
     assert computed == 9
 
 

@@ -353,7 +353,7 @@ def test_a_run_exits_with_its_worst_failure_class(tmp_path, capsys, monkeypatch)
         (root / f"b100k{suffix}").write_bytes((root / f"{SHAPE}{suffix}").read_bytes() if suffix != ".xyz" else
                                               "".join(f"{x}\n" for x in XYZ).encode())
     code, err, out = _run(tmp_path, capsys, "source", "--keep-going")
-    assert code == 4 and len(err) == 2 and "source: 2 failed" in out
+    assert code == 4 and len(err) == 2 and "2 units: 2 failed in " in out
     assert {line.split(": ", 1)[0] for line in err} == {"failed source:bad/s100k", "failed source:bad/b100k"}
 
 

@@ -344,3 +344,13 @@ def test_exported_model_estimates_a_users_cloud_as_the_predict_stage_does(tiny, 
     err = capsys.readouterr().err
     assert "junk.pt: not a readable torch file" in err and "\n" not in err.strip()
     assert main(["estimate", str(tmp_path / "c.xyz"), "--method", "model"]) == 2
+
+
+def test_a_plan_restricted_to_a_stage_is_the_full_plan_of_that_stages_closure(tiny):
+    """Every stage of the real pipeline, with what the fixture's run cached (evaluate and upstream reused, tables and
+    orient missing), also under changed parameters and forcing."""
+    from tests.pipeline.test_plan_closure import assert_restricted_plans_match
+
+    ws = tiny[0]
+    assert_restricted_plans_match(ws, ["tiny"], PARAMS)
+    assert_restricted_plans_match(ws, ["tiny"], {**PARAMS, "confidence": {"sigma_n": 0.03}}, force=["knn"])

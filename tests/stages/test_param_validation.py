@@ -23,8 +23,7 @@ from pipeline.errors import SetupError
 from pipeline.graph import build_params
 from pipeline.validation import Count, NonNegativeFloat, PositiveFloat, check, int_in
 from stages.app import PIPELINE
-from stages.model.losses import LossConfig
-from stages.model.network import NetworkConfig
+from stages.model.config import LossConfig, NetworkConfig
 from stages.training.neural_field import NeuralGFConfig
 from stages.training.trainer import PROFILES, TrainConfig
 

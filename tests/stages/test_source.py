@@ -118,7 +118,7 @@ def test_bad_input_corpus_gives_precise_errors_and_commits_nothing(tmp_path, cap
     _corrupt(root, "renorm100k", ".normals", _set(0, "0 0 1.0004"))
     manifest = _manifest(tmp_path, root, shapes, "    checksums: {checksum100k.xyz: '" + "0" * 64 + "'}\n")
     cache = tmp_path / "cache"
-    code = main(["run", "--manifest", str(manifest), "--cache", str(cache), "--keep-going", "--scheduler", "sync",
+    code = main(["run", "--units", "--manifest", str(manifest), "--cache", str(cache), "--keep-going", "--scheduler", "sync",
                  "--only", "source"])
     out, err = capsys.readouterr()
     assert code == 1
@@ -148,7 +148,7 @@ def test_every_error_is_one_line(tmp_path, capsys):
     _cloud(root, "a100k")
     _corrupt(root, "a100k", ".xyz", _set(2, "1 2 3 4 5"))
     manifest = _manifest(tmp_path, root, ["a100k"])
-    assert main(["run", "--manifest", str(manifest), "--cache", str(tmp_path / "c"), "--scheduler", "sync",
+    assert main(["run", "--units", "--manifest", str(manifest), "--cache", str(tmp_path / "c"), "--scheduler", "sync",
                  "--only", "source"]) == 1
     err = capsys.readouterr().err
     failed = [line for line in err.splitlines() if "a100k.xyz" in line]
@@ -168,7 +168,7 @@ def test_cli_plan_json_status_inspect_verify_gc(tmp_path, capsys):
     plan = json.loads(capsys.readouterr().out)
     assert [(p["stage"], p["action"], p["reason"]) for p in plan] == [("source", "run", "missing")] * 3
     assert {"stage", "unit", "action", "reason"} <= set(plan[0])
-    assert main(["run", "--scheduler", "sync", *src, *m]) == 0
+    assert main(["run", "--units", "--scheduler", "sync", *src, *m]) == 0
     assert "source: 3 computed" in capsys.readouterr().out
     assert main(["plan", "--json", *src, *m]) == 0
     assert {p["action"] for p in json.loads(capsys.readouterr().out)} == {"reuse"}
@@ -184,7 +184,7 @@ def test_cli_plan_json_status_inspect_verify_gc(tmp_path, capsys):
     assert info["attrs"]["noise"] == 0.01 and info["attrs"]["clean_twin"] == "b100k"
     assert main(["verify", *m[2:]]) == 0  # verify takes --cache only: it reads every store, whatever the manifests
     assert "verified 3 stores: 3 ok, 0 corrupt" in capsys.readouterr().out
-    assert main(["run", "--scheduler", "sync", "-p", "source.normal_tolerance=0.01", *src, *m]) == 0
+    assert main(["run", "--units", "--scheduler", "sync", "-p", "source.normal_tolerance=0.01", *src, *m]) == 0
     capsys.readouterr()
     assert main(["gc", *m]) == 0
     assert "3 stores removed" in capsys.readouterr().out

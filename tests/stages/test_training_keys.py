@@ -97,3 +97,14 @@ def test_a_sigma_decides_only_its_own_confidence(tmp_path):
             scale = match.attrs["scale_diag"] if name == "c_s" else 1.0
             np.testing.assert_allclose(first[name], np.exp(-d / (scale * sigma)), rtol=1e-5)
             np.testing.assert_allclose(second[name], np.exp(-d / (scale * changed)), rtol=1e-5)
+
+
+def test_a_plan_of_pca_frames_alone_keeps_the_patch_size_trains_profile_derives(ws):
+    """train is outside pca_frames' closure, yet its profile decides pca_frames.k for the whole plan."""
+    from stages.dag.train import patch_points
+
+    alone = ws.plan(["tiny"], only=["pca_frames"], params=CPU)
+    full = [i for i in ws.plan(["tiny"], params=CPU) if i.unit.stage == "pca_frames"]
+    assert {i.unit.stage for i in alone} == {"source", "queries", "knn", "pca_frames"}
+    assert [(i.unit, i.key) for i in alone if i.unit.stage == "pca_frames"] == [(i.unit, i.key) for i in full]
+    assert {i.params.k for i in alone if i.unit.stage == "pca_frames"} == {patch_points("cpu")} != {None}

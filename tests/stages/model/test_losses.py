@@ -4,9 +4,8 @@ import math
 import pytest
 import torch
 
+from stages.model.config import TERMS, LossConfig
 from stages.model.losses import (
-    TERMS,
-    LossConfig,
     LossTargets,
     consistency_loss,
     per_sample_losses,

@@ -14,7 +14,8 @@ import pytest
 import torch
 
 from stages.model.losses import LossTargets, total_loss
-from stages.model.network import Network, NetworkConfig, to_pca_frame, to_world
+from stages.model.config import NetworkConfig
+from stages.model.network import Network, to_pca_frame, to_world
 from stages.model.qstn import quat_to_rotmat
 
 

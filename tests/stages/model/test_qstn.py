@@ -6,7 +6,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from stages.model.qstn import PAPER_WIDTHS, QSTN, quat_to_rotmat
+from stages.model.config import PAPER_WIDTHS
+from stages.model.qstn import QSTN, quat_to_rotmat
 
 
 def _random_quaternions(n: int, seed: int = 0) -> torch.Tensor:
