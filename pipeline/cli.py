@@ -193,7 +193,7 @@ def cmd_run(args: argparse.Namespace, ws: Workspace) -> int:
     failures = report.failures
     summary = None
     if not failures and ws.pipeline.summarise is not None:
-        summary = ws.pipeline.summarise(ws, sorted({i.unit.dataset for i in plan}), parse_overrides(args.params))
+        summary = ws.pipeline.summarise(ws, plan, parse_overrides(args.params))
     if args.json:
         print(json.dumps(_run_json(report, seconds, summary), indent=1))
     elif not args.quiet:

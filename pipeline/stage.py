@@ -178,13 +178,14 @@ class Pipeline:
 
     resolve_dataset: (manifest dataset entry, name) -> DatasetView.
     summarise: what ``run`` shows once its units are done, the domain's result rather than the units':
-        ``summarise(workspace, datasets, params) -> RunSummary`` (called after a run without failures).
+        ``summarise(workspace, plan, params) -> RunSummary`` (called after a run of ``plan``, a list of PlanItems,
+        without failures; ``params`` the run's overrides).
     """
 
     stages: tuple[Stage, ...]
     resolve_dataset: Callable[[Any, str], "DatasetView"]
     dataset_kinds: Mapping[str, type[BaseModel]]
-    summarise: Callable[[Any, list[str], Mapping[str, Mapping[str, Any]]], "RunSummary"] | None = None
+    summarise: Callable[[Any, list[Any], Mapping[str, Mapping[str, Any]]], "RunSummary"] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stages", tuple(self._with_kind_deps(stage) for stage in self.stages))

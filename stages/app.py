@@ -14,6 +14,7 @@ from pipeline.stage import Pipeline
 from stages.commands import estimate, experiments, export, model, reconstruct, report
 from stages.commands.inspect_confidence import inspect_confidence
 from stages.commands.inspect_training import inspect_training
+from stages.commands.run_summary import summarise_run
 from stages.dag import (baseline, confidence, evaluate, global_sampling, imported, knn, orient, pca_frames, predict,
                         queries, source, tables, train, twin_match)
 from stages.datasets import KINDS, resolve_dataset
@@ -27,6 +28,7 @@ PIPELINE = Pipeline(
             imported.STAGE, evaluate.STAGE, tables.STAGE),
     resolve_dataset=resolve_dataset,
     dataset_kinds=KINDS,
+    summarise=summarise_run,
 )
 
 

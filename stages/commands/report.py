@@ -261,18 +261,19 @@ def _error_maps(ws: Any, name: str, evaluated: Evaluated, folder: Path, maps: in
 
 
 def write_report(ws: Any, dataset: str | None, out: Path | None, params: dict, maps: int = 3,
-                 scheduler: str = "threads", workers: int | None = None) -> list[Path]:
-    """Evaluate (or reuse) every test shape of ``dataset`` under ``params`` and under each trained experiment, and
-    write the tables and figures; returns the files."""
+                 scheduler: str = "threads", workers: int | None = None, experiments: bool = True) -> list[Path]:
+    """Evaluate (or reuse) every test shape of ``dataset`` under ``params`` and, with ``experiments``, under each
+    trained experiment, and write the tables and figures; returns the files."""
     name = ws.dataset_names([dataset] if dataset else None)[0]
     # one plan_many: the base setting's tables closure and every distinct experiment setting's train closure
-    of, settings = experiment_settings(ws, name, params)
+    of, settings = experiment_settings(ws, name, params) if experiments else ({}, {})
     base_plan, *train_plans = ws.plan_many([name], [(["tables"], params)]
                                            + [(["train"], p) for p in settings.values()])
     base = evaluate_tables(ws, name, params, scheduler, workers, plan=base_plan)
     ran = any(item.action == "run" for item in base_plan)  # the checks' plans describe the cache before that run
-    trained = trained_experiments(ws, name, params, None if ran else dict(zip(settings, train_plans)))
-    untrained = [e.name for e in EXPERIMENTS.values() if e not in [t[0] for t in trained]]
+    trained = (trained_experiments(ws, name, params, None if ran else dict(zip(settings, train_plans)))
+               if experiments else [])
+    untrained = [e.name for e in EXPERIMENTS.values() if e not in [t[0] for t in trained]] if experiments else []
     # the same parameters share one model: evaluate it once, and the base setting's is the base's
     evaluated = {resolved_params(ws, name, params): base}
     todo = {of[e.name]: settings[of[e.name]] for e, _ in trained if of[e.name] not in evaluated}

@@ -9,9 +9,10 @@ from tests.pipeline.helpers import toy_workspace
 from tests.pipeline.toy import MANIFEST, PIPELINE
 
 
-def _summarise(ws, datasets, params):
-    store = ws.open("total", datasets[0], params=params)
-    return RunSummary(f"total of {datasets[0]}: {store['sums'][:].sum():g}", (ws.cache.root / "made.txt",),
+def _summarise(ws, plan, params):
+    dataset = next(item.unit.dataset for item in plan if item.unit.stage == "total")
+    store = ws.open("total", dataset, params=params)
+    return RunSummary(f"total of {dataset}: {store['sums'][:].sum():g}", (ws.cache.root / "made.txt",),
                       {"total": float(store["sums"][:].sum())})
 
 

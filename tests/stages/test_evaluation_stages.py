@@ -1,5 +1,7 @@
 """Baselines, evaluation and the paper tables on a tiny generated dataset, checked against independent numpy; and
 `normals estimate` / `import-normals` on users' files."""
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -354,3 +356,34 @@ def test_a_plan_restricted_to_a_stage_is_the_full_plan_of_that_stages_closure(ti
     ws = tiny[0]
     assert_restricted_plans_match(ws, ["tiny"], PARAMS)
     assert_restricted_plans_match(ws, ["tiny"], {**PARAMS, "confidence": {"sigma_n": 0.03}}, force=["knn"])
+
+
+def test_the_main_job_ends_with_table_1_of_the_rows_that_exist(tiny, tmp_path, capsys, monkeypatch):
+    """``normals run``'s result: the measured rows of Table 1 (column means of the evaluate stage's per-shape RMSE,
+    no quoted rows, no oriented rows), the same in --json, and the report files under reports/<dataset>."""
+    import json
+
+    ws, manifest, _ = tiny
+    monkeypatch.chdir(tmp_path)
+    argv = ["run", "--manifest", str(manifest), "--dataset", "tiny", "--cache", str(ws.cache.root), *P]
+    assert main([*argv, "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    table = result["result"]["tiny"]
+    per_column: dict[tuple[str, str], list[float]] = {}
+    for unit in ws.units("evaluate", "tiny"):
+        store = ws.open("evaluate", "tiny", unit.member, params=PARAMS)
+        for method, value in store.attrs["rmse"].items():
+            for column in store.attrs["columns"]:
+                per_column.setdefault((method, column), []).append(value)
+    unoriented = {m for m, _ in per_column if not m.endswith(" + MST")}
+    assert set(table) == unoriented
+    for (method, column), values in per_column.items():
+        if method in unoriented:
+            assert table[method][column] == pytest.approx(np.mean(values), abs=1e-3)
+    assert {Path(f).name for f in result["files"]} >= {"table1_unoriented.md", "pgp.png"}
+    assert (tmp_path / "reports" / "tiny" / "table1_unoriented.md").is_file()
+    assert main(argv) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert " reused in " in lines[0] and "computed" not in lines[0]
+    assert lines[1].startswith("tiny: unoriented normal RMSE") and "Average" in lines[2]
+    assert any(line.startswith("PCA (k=112) ") for line in lines) and not any("quoted" in line for line in lines)
