@@ -13,6 +13,12 @@ Two declarations on a ``Dep`` shape a dataset's plan before any key is made (``p
 - ``keyed_by``: the upstream parameters that decide what the consumer reads. The consumer's provenance records, for
   that upstream, the key of the upstream's provenance with every other parameter at its default, so a parameter it
   does not read cannot change its key; the store it loads is still the upstream unit's own.
+- ``when``: whether the consumer reads the upstream at all, from the consumer's (settled) params; a Dep whose
+  ``when`` is false is left out everywhere: members, key, derivation, closure.
+
+A stage declared ``on_demand`` has only the units its consumers read (of those ``applies`` admits). Consumers are
+settled before their upstreams, so its units are known once its consumers' params are final: ``_Units`` works them
+out then, consumer first.
 """
 from __future__ import annotations
 
@@ -130,6 +136,10 @@ def build_params(pipeline: Pipeline, overrides: Mapping[str, Mapping[str, Any]])
         given = dict(overrides.get(stage.name, {}))
         fields = stage.params.model_fields
         for field_name in given:
+            if field_name in stage.retired_params:
+                moved = stage.retired_params[field_name].moved_to
+                raise SetupError(f"-p {stage.name}.{field_name}: stage {stage.name!r} no longer takes {field_name!r}"
+                                 + (f"; set {moved} instead" if moved else ""))
             if field_name not in fields:
                 hint = _did_you_mean(field_name, fields) or f" (it has {', '.join(sorted(fields)) or 'none'})"
                 raise SetupError(f"-p {stage.name}.{field_name}: unknown parameter of stage {stage.name!r}{hint}")
@@ -284,7 +294,8 @@ def _settle(stage: Stage, params: dict[str, Any], asks: Mapping[str, list[_Ask]]
 
 def _dep_members(pipeline: Pipeline, stage: Stage, dep: Dep, view: DatasetView, member: str | None,
                  units_of: Mapping[str, list[str | None]]) -> list[str | None]:
-    """The members of ``dep.stage`` that ``stage``'s unit for ``member`` reads."""
+    """The members of ``dep.stage`` that ``stage``'s unit for ``member`` reads (``dep`` taken: its ``when`` holds).
+    ``units_of``: the members each stage may have a unit for (an on-demand stage's candidates)."""
     if dep.members is not None:
         return list(dep.members(view, member))
     if pipeline.stage(dep.stage).scope == "global":
@@ -294,21 +305,59 @@ def _dep_members(pipeline: Pipeline, stage: Stage, dep: Dep, view: DatasetView, 
     return sorted(units_of[dep.stage])
 
 
+def active_deps(stage: Stage, params: Mapping[str, Any]) -> tuple[Dep, ...]:
+    """The Deps ``stage`` takes under ``params`` (stage -> Params): those without ``when`` or whose ``when`` holds."""
+    return tuple(d for d in stage.deps if d.when is None or d.when(params[stage.name]))
+
+
+class _Units:
+    """stage name -> the members of ``view`` it has units for: ``stage_units``, or for an on-demand stage those its
+    consumers' units read through the Deps they take. An on-demand stage's units are worked out (and kept) the first
+    time they are asked for, which must be once its consumers' params are final (``derive_params`` asks for a
+    stage's units only after settling it and every consumer)."""
+
+    def __init__(self, pipeline: Pipeline, stages: Sequence[Stage], view: DatasetView, params: Mapping[str, Any]):
+        self.pipeline, self.view, self.params = pipeline, view, params
+        self.by_name = {s.name: s for s in stages}
+        self.candidates = {s.name: stage_units(s, view) for s in stages}
+        self.consumers: dict[str, list[tuple[Stage, Dep]]] = {}
+        for stage in stages:
+            for dep in stage.deps:
+                self.consumers.setdefault(dep.stage, []).append((stage, dep))
+        self.demanded: dict[str, list[str | None]] = {}
+
+    def reads(self, stage: Stage, dep: Dep, member: str | None) -> list[str | None]:
+        """The members of ``dep.stage`` that ``stage``'s unit for ``member`` reads; none where ``dep`` is not taken."""
+        if dep.when is not None and not dep.when(self.params[stage.name]):
+            return []
+        return _dep_members(self.pipeline, stage, dep, self.view, member, self.candidates)
+
+    def __getitem__(self, name: str) -> list[str | None]:
+        if not self.by_name[name].on_demand:
+            return self.candidates[name]
+        if name not in self.demanded:
+            wanted = {m for consumer, dep in self.consumers.get(name, ())
+                      for unit in self[consumer.name] for m in self.reads(consumer, dep, unit)}
+            self.demanded[name] = [m for m in self.candidates[name] if m in wanted]
+        return self.demanded[name]
+
+
 def _keyed_params(pipeline: Pipeline, stage: Stage, dep: Dep, params: Mapping[str, Any]) -> Any:
     """The upstream params ``stage``'s key carries for ``dep`` (which has ``keyed_by``): those it names, the others
     at their defaults, as key JSON."""
     upstream = params[dep.stage]
     names = list(dep.keyed_by(params[stage.name]))
-    fields = pipeline.stage(dep.stage).params.model_fields
+    upstream_stage = pipeline.stage(dep.stage)
+    fields = upstream_stage.params.model_fields
     unknown = [n for n in names if n not in fields]
     if unknown:
         raise SetupError(f"stage {stage.name!r} keys {dep.stage!r} by {unknown[0]!r}, which is no parameter of it")
-    return normalise(type(upstream)(**{n: getattr(upstream, n) for n in names}))
+    return {**normalise(upstream_stage.retired_values),
+            **normalise(type(upstream)(**{n: getattr(upstream, n) for n in names}))}
 
 
-def _closure(pipeline: Pipeline, stages: Sequence[Stage], view: DatasetView, units_of: Mapping[str, list[str | None]],
-             only: frozenset[str]) -> set[tuple[str, str | None]]:
-    """(stage, member) of the units of ``only`` in ``view`` and, transitively, of the units they read. A member an
+def _closure(stages: Sequence[Stage], units_of: _Units, only: frozenset[str]) -> set[tuple[str, str | None]]:
+    """(stage, member) of the units of ``only`` in the view and, transitively, of the units they read. A member an
     upstream stage has no unit for is kept too, so that building its reader names it (a SetupError)."""
     by_name = {s.name: s for s in stages}
     keep: set[tuple[str, str | None]] = set()
@@ -322,7 +371,7 @@ def _closure(pipeline: Pipeline, stages: Sequence[Stage], view: DatasetView, uni
         if unit[1] not in units_of[stage.name]:
             continue
         for dep in stage.deps:
-            stack.extend((dep.stage, m) for m in _dep_members(pipeline, stage, dep, view, unit[1], units_of))
+            stack.extend((dep.stage, m) for m in units_of.reads(stage, dep, unit[1]))
     return keep
 
 
@@ -364,9 +413,9 @@ def _plan_view(pipeline: Pipeline, stages: Sequence[Stage], view: DatasetView, s
                shared: dict[tuple[str, str, str], dict[str | None, PlanItem]]) -> None:
     """Add the items of ``view``'s selected units to ``items``. shared: (dataset, stage, the setting of it and its
     upstream stages) -> member -> the item already built for it under that setting (in another selection)."""
-    units_of = {s.name: stage_units(s, view) for s in stages}
     given = merge_params(getattr(view.entry, "params", None) or {}, selection.overrides)
     params = build_params(pipeline, given)
+    units_of = _Units(pipeline, stages, view, params)  # reads params as derivation settles them
 
     def given_as(stage_name: str, param: str) -> str:
         value = getattr(params[stage_name], param)
@@ -376,19 +425,21 @@ def _plan_view(pipeline: Pipeline, stages: Sequence[Stage], view: DatasetView, s
         return f"{where + ': ' if where else ''}dataset {view.name!r} params {stage_name}.{param}={value}"
 
     def reads(stage: Stage, dep: Dep) -> bool:
-        return any(_dep_members(pipeline, stage, dep, view, m, units_of) for m in units_of[stage.name])
+        return any(units_of.reads(stage, dep, m) for m in units_of[stage.name])
 
     # every stage, in the closure or not: a derived value holds plan-wide
     derived = derive_params(stages, params, given, given_as, reads)
-    wanted = _closure(pipeline, stages, view, units_of, selection.only) if selection.only else None
+    wanted = _closure(stages, units_of, selection.only) if selection.only else None
     settings: dict[str, str] = {}
     for stage in stages:
         stage_params = params[stage.name]
-        params_json = normalise(stage_params)
+        params_json = {**normalise(stage.retired_values), **normalise(stage_params)}
         stage_derived = derived.get(stage.name, {})
-        # what decides this stage's items besides the cache: its own setting and its upstream stages'
+        taken = active_deps(stage, params)
+        # what decides this stage's items besides the cache: its own setting and its upstream stages' (an
+        # on-demand stage's members are decided by its consumers, whose settings name its own)
         settings[stage.name] = key_of([params_json, stage_derived, stage.name in selection.force,
-                                       sorted({settings[d.stage] for d in stage.deps})])
+                                       sorted({settings[d.stage] for d in taken})])
         members = (units_of[stage.name] if wanted is None
                    else [m for m in units_of[stage.name] if (stage.name, m) in wanted])
         if not members:
@@ -401,24 +452,24 @@ def _plan_view(pipeline: Pipeline, stages: Sequence[Stage], view: DatasetView, s
                 items[unit] = built[member]
                 continue
             if keyed is None:
-                keyed = {dep.name: _keyed_params(pipeline, stage, dep, params) for dep in stage.deps
+                keyed = {dep.name: _keyed_params(pipeline, stage, dep, params) for dep in taken
                          if dep.keyed_by is not None}
             items[unit] = built[member] = _plan_item(pipeline, stage, view, unit, stage_params, params_json,
-                                                     stage_derived, keyed, units_of, selection, digests, listing,
-                                                     items)
+                                                     stage_derived, keyed, taken, units_of, selection, digests,
+                                                     listing, items)
 
 
 def _plan_item(pipeline: Pipeline, stage: Stage, view: DatasetView, unit: Unit, stage_params: Any, params_json: Any,
-               stage_derived: Mapping[str, str], keyed: Mapping[str, Any], units_of: Mapping[str, list[str | None]],
+               stage_derived: Mapping[str, str], keyed: Mapping[str, Any], taken: Sequence[Dep], units_of: _Units,
                selection: Selection, digests: FileDigests, listing: StoreListing,
                items: Mapping[Unit, PlanItem]) -> PlanItem:
-    """The item of one unit, whose upstream units' items are in ``items``."""
+    """The item of one unit, whose upstream units' items are in ``items``; ``taken``: the Deps it takes."""
     member = unit.member
     deps: dict[str, dict[str, tuple[Unit, str]]] = {}
     dep_keys: dict[str, dict[str, str]] = {}
-    for dep in stage.deps:
+    for dep in taken:
         entry, key_entry = {}, {}
-        for dep_member in _dep_members(pipeline, stage, dep, view, member, units_of):
+        for dep_member in units_of.reads(stage, dep, member):
             if dep_member not in units_of[dep.stage]:
                 raise SetupError(f"{unit} needs {Unit(dep.stage, view.name, dep_member)}, "
                                  f"which dataset {view.name!r} does not have")

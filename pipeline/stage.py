@@ -90,6 +90,9 @@ class Dep:
         this unit, and where the others are at their defaults it is the upstream unit's own key, so stores keyed
         before the declaration stay valid. (Naming parameters rather than arrays keeps it one declaration, in the
         consumer, next to the code that reads.)
+    when: (this stage's params) -> whether this stage reads the upstream at all; None: always. Where it is false
+        the Dep is absent, as if undeclared: no upstream units read, no entry in the key, no derivation, so adding
+        a conditional Dep leaves the keys of the units that do not take it unchanged.
     """
 
     stage: str
@@ -97,10 +100,20 @@ class Dep:
     members: MemberSelector | None = None
     derive: tuple[Derived, ...] = ()
     keyed_by: Callable[[Any], Sequence[str]] | None = None
+    when: Callable[[Any], bool] | None = None
 
     @property
     def name(self) -> str:
         return self.alias or self.stage
+
+
+@dataclass(frozen=True)
+class Retired:
+    """A parameter a stage no longer takes: the ``value`` its keys carried, and ``moved_to`` (``STAGE.PARAM``) where
+    it is set now, if anywhere."""
+
+    value: Any
+    moved_to: str | None = None
 
 
 @dataclass(frozen=True)
@@ -122,6 +135,13 @@ class Stage:
     reads: kinds this stage reads from every stage that provides them (itself excepted). The Pipeline turns each
         into one ordinary Dep per provider, known by the provider's name, that reads the provider's unit of the same
         member, or none where the provider has no unit for it; ``ctx.load_kind(kind)`` returns those stores.
+    on_demand: the stage's units are only those some consumer's unit reads (through a Dep whose ``when`` holds):
+        of the members ``applies`` admits, a plan holds none that nobody asks for, so nothing computes them (e.g. a
+        costly per-member input that only some settings of a consumer use).
+    retired_params: parameters the stage no longer takes (name -> ``Retired``: the value every key made before its
+        removal carried, its last default, and where it went): they enter the key's params as constants, so moving
+        a parameter to another stage keeps the stores keyed before valid, and ``-p`` of one names its new place. A
+        retired name cannot also be a parameter.
     """
 
     name: str
@@ -138,6 +158,18 @@ class Stage:
     description: str = ""
     provides: tuple[str, ...] = ()
     reads: tuple[str, ...] = ()
+    on_demand: bool = False
+    retired_params: Mapping[str, Retired] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        clash = sorted(set(self.retired_params) & set(self.params.model_fields))
+        if clash:
+            raise SetupError(f"stage {self.name!r}: {clash[0]!r} is both a parameter and a retired parameter")
+
+    @property
+    def retired_values(self) -> dict[str, Any]:
+        """name -> value of each retired parameter, as it enters the key."""
+        return {name: retired.value for name, retired in self.retired_params.items()}
 
     def output(self, name: str) -> Output:
         for out in self.outputs:

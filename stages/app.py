@@ -15,8 +15,8 @@ from stages.commands import estimate, experiments, export, model, reconstruct, r
 from stages.commands.inspect_confidence import inspect_confidence
 from stages.commands.inspect_training import inspect_training
 from stages.commands.run_summary import summarise_run
-from stages.dag import (baseline, confidence, evaluate, global_sampling, imported, knn, orient, pca_frames, predict,
-                        queries, source, tables, train, twin_match)
+from stages.dag import (baseline, confidence, evaluate, global_sampling, imported, knn, neural_field, orient,
+                        pca_frames, predict, queries, source, tables, train, twin_match)
 from stages.datasets import KINDS, resolve_dataset
 
 SHIPPED_MANIFEST = Path(__file__).resolve().parents[1] / "data_manifest.yaml"
@@ -24,8 +24,8 @@ SHIPPED_MANIFEST = Path(__file__).resolve().parents[1] / "data_manifest.yaml"
 PIPELINE = Pipeline(
     stages=(source.STAGE, queries.STAGE, knn.STAGE, global_sampling.STAGE, pca_frames.STAGE, twin_match.STAGE,
             dataclasses.replace(confidence.STAGE, inspector=inspect_confidence), baseline.STAGE,
-            dataclasses.replace(train.STAGE, inspector=inspect_training), predict.STAGE, orient.STAGE,
-            imported.STAGE, evaluate.STAGE, tables.STAGE),
+            dataclasses.replace(train.STAGE, inspector=inspect_training), predict.STAGE, neural_field.STAGE,
+            orient.STAGE, imported.STAGE, evaluate.STAGE, tables.STAGE),
     resolve_dataset=resolve_dataset,
     dataset_kinds=KINDS,
     summarise=summarise_run,

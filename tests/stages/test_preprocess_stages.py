@@ -29,6 +29,9 @@ def test_each_stage_writes_exactly_its_declared_arrays_deterministically(tiny, t
     if stage == "imported":
         assert units == []
         pytest.skip("imported has units only where a dataset names imported methods (test_evaluation_stages.py)")
+    if stage == "neural_field":
+        assert units == []
+        pytest.skip("neural_field has units only where orient's methods hold neural_gf (test_neural_field_stage.py)")
     assert units
     for item in units:
         store = ws.open(stage, "tiny", item.unit.member, params=PARAMS)

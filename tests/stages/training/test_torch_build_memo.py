@@ -1,4 +1,4 @@
-"""``torch_build`` (the torch part of train, predict and orient keys) without importing torch at plan time: the
+"""``torch_build`` (the torch part of train, predict and neural_field keys) without importing torch at plan time: the
 answer memoised per fingerprint under $XDG_CACHE_HOME/normals gives the keys a probe gives, a second plan in a fresh
 process reads it instead of importing torch, and a changed input of the probe (ATEN_CPU_CAPABILITY) probes afresh."""
 import json
@@ -24,7 +24,7 @@ from stages.app import PIPELINE, SHIPPED_MANIFEST
 from stages.training.threads import torch_build
 ws = Workspace(PIPELINE, [SHIPPED_MANIFEST, sys.argv[1]], sys.argv[2])
 keys = {{str(i.unit): i.key for i in ws.plan(["tiny"], params={PARAMS!r})
-        if i.unit.stage in ("train", "predict", "orient")}}
+        if i.unit.stage in ("train", "predict", "neural_field", "orient")}}
 print(json.dumps({{"torch": "torch" in sys.modules, "keys": keys, "build": torch_build(True)}}))
 """
 
@@ -49,8 +49,8 @@ def test_a_second_plan_reads_the_memo_and_a_changed_input_probes_again(root):
     first = _plan(root)
     assert first["torch"]  # nothing memoised yet: torch is asked
     memos = sorted((root / "xdg" / "normals").glob("torch-build-*.json"))
-    assert len(memos) == 2  # one for the CPU-only build (predict), one with the device (train, orient)
-    assert {k.split(":")[0] for k in first["keys"]} == {"train", "predict", "orient"}
+    assert len(memos) == 2  # one for the CPU-only build (predict), one with the device (train, neural_field)
+    assert {k.split(":")[0] for k in first["keys"]} == {"train", "predict", "neural_field", "orient"}
 
     second = _plan(root)
     assert not second["torch"]
