@@ -232,7 +232,7 @@ def _print_run(report: RunReport, seconds: float, summary: RunSummary | None, un
     if not_run:
         print(f"{not_run} units not run: stopped after the first failure (--keep-going runs every unit that does not "
               f"need a failed one)")
-    if summary is not None:
+    if summary is not None and summary.text:
         print(summary.text.rstrip("\n"))
         for path in summary.files:
             print(f"  {path}")

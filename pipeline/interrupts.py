@@ -92,13 +92,20 @@ def _on_signal(signum, frame) -> None:
 
 
 def _exit_now(why: str) -> None:
+    exit_at_once(EXIT_CODE, why)
+
+
+def exit_at_once(code: int, why: str | None = None) -> None:
+    """Flush stdout and stderr, say ``why`` on stderr if given, and end the process with ``code`` without the
+    interpreter's shutdown (which waits for busy threads)."""
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
         except (OSError, ValueError, RuntimeError):  # closed, or held by the thread this signal interrupted
             pass
-    os.write(2, f"{why}: exiting now\n".encode())
-    os._exit(EXIT_CODE)
+    if why is not None:
+        os.write(2, f"{why}: exiting now\n".encode())
+    os._exit(code)
 
 
 def cores() -> int:

@@ -4,17 +4,18 @@ moment ends the command with exit 130 and one line instead of an import tracebac
 from __future__ import annotations
 
 import os
+import signal
 import sys
 
 
 def main() -> int:
-    from pipeline.interrupts import EXIT_CODE, install
+    from pipeline.interrupts import EXIT_CODE, exit_at_once, install
 
     install()
     try:
         from stages.app import main as app_main
 
-        return app_main()
+        code = app_main()
     except KeyboardInterrupt:  # a signal during the imports, before the CLI's own error boundary exists
         print("normals: interrupted", file=sys.stderr)
         sys.stderr.flush()
@@ -22,7 +23,12 @@ def main() -> int:
         # re-raising SIGINT (status -2 in 3 of 8 runs of tests/stages/test_command.py although 130 was returned).
         # Nothing has been written yet, so nothing is lost by skipping the interpreter's shutdown.
         os._exit(EXIT_CODE)
-
+    # The command is done and its output written: a signal during the interpreter's shutdown (joining the thread
+    # pools) would otherwise end the process by SIGINT (status -2, 1 of 8 runs of the kill campaign); it ends it
+    # at once with the command's own status instead.
+    signal.signal(signal.SIGINT, lambda signum, frame: exit_at_once(code))
+    signal.signal(signal.SIGTERM, lambda signum, frame: exit_at_once(code))
+    return code
 
 if __name__ == "__main__":
     sys.exit(main())

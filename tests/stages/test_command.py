@@ -18,3 +18,17 @@ def test_a_signal_during_start_up_is_one_line_and_exit_130(tmp_path, delay_s):
         pytest.skip(f"the plan finished within {delay_s} s, before the signal")
     assert proc.returncode == 130, err
     assert err.strip().splitlines() == ["normals: interrupted"]
+
+
+def test_a_signal_after_the_command_is_done_exits_with_the_commands_own_status():
+    """Once the command returned, a signal during the interpreter's shutdown ends the process with the command's
+    status (here 3), neither by SIGINT (-2) nor with 130: its work and output are complete."""
+    code = ("import os, signal, sys, time\n"
+            "import stages.app, stages.command\n"
+            "stages.app.main = lambda: (print('done'), 3)[1]\n"
+            "status = stages.command.main()\n"
+            "os.kill(os.getpid(), signal.SIGINT)\n"
+            "time.sleep(5)\n"
+            "sys.exit(99)\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 3 and proc.stdout == "done\n", proc.stderr
