@@ -17,7 +17,9 @@ def test_a_signal_during_start_up_is_one_line_and_exit_130(tmp_path, delay_s):
     if proc.returncode == 0:
         pytest.skip(f"the plan finished within {delay_s} s, before the signal")
     assert proc.returncode == 130, err
-    assert err.strip().splitlines() == ["normals: interrupted"]
+    # one line: the entry point's, or the hard exit's where an import swallowed the signal and went on past 1.5 s
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and (lines[0] == "normals: interrupted" or lines[0].endswith(": exiting now")), err
 
 
 def test_a_signal_after_the_command_is_done_exits_with_the_commands_own_status():
