@@ -15,7 +15,8 @@ ALLOWED = {
     "formats": {"pipeline.errors"},
     "naming": set(),
     "synth": {"naming", "ops", "pipeline.errors", "pipeline.validation"},
-    "training": {"ops", "model", "formats", "pipeline.interrupts", "pipeline.errors", "pipeline.validation"},
+    "training": {"ops", "model", "formats", "pipeline.interrupts", "pipeline.errors", "pipeline.validation",
+                 "pipeline.store"},  # pipeline.store: its atomic JSON write, for the torch-build memo
     "selectors": {"naming", "pipeline"},
     "normal_rows": {"pipeline"},
     "datasets": {"formats", "naming", "synth", "pipeline"},

@@ -14,7 +14,6 @@ import importlib.util
 import json
 import os
 import sys
-import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -226,17 +225,9 @@ def _read_memo(path: Path, fingerprint: dict, uses_cuda: bool) -> dict | None:
 
 
 def _write_memo(path: Path, memo: dict) -> None:
-    """Write ``memo`` whole or not at all (a temporary file renamed over the name); a folder that cannot be
-    written only means the next process probes again."""
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    except OSError:
-        return
-    try:
-        with os.fdopen(handle, "w", encoding="utf-8") as out:
-            json.dump(memo, out)
-        os.replace(temporary, path)
-    except OSError:
-        with contextlib.suppress(OSError):
-            os.unlink(temporary)
+    """Write ``memo`` whole or not at all (the store's atomic JSON write); a folder that cannot be written only
+    means the next process probes again."""
+    from pipeline.store import write_json_atomic
+
+    with contextlib.suppress(OSError):
+        write_json_atomic(path, memo)
