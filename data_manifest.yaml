@@ -4,14 +4,18 @@ default: synth-mini
 # (merged over this one: an entry of the same name replaces this file's).
 #
 # kind pcpnet_dir: a folder of PCPNet files (X.xyz, X.normals, X.pidx) and list files. `train` names the training
-# list files; `test` maps the table columns None / 0.12% / 0.6% / 1.2% / Striped / Gradient to list files.
-# `checksums` (file -> sha256) are verified when the files are read.
+# list files (`[]`: a test-only dataset, whose `params: {predict: {model: NAME}}` names the dataset whose network
+# predicts it); `test` maps table columns, in table order, to list files (default the PCPNet columns None / 0.12% /
+# 0.6% / 1.2% / Striped / Gradient and their lists). `checksums` (file -> sha256) are verified when the files are read.
+# `paper_block` (any kind): the block of the paper's tables whose quoted rows the report shows beside the dataset's
+# (PCPNet, FamousShape or SceneNN).
 datasets:
   pcpnet:
     kind: pcpnet_dir
     description: the official PCPNet benchmark (Guerrero et al. 2018), from its download
     root: ${PCPNET_ROOT}
     hint: set PCPNET_ROOT to the folder of the official PCPNet download (the one holding testset_all.txt)
+    paper_block: PCPNet
     train: [trainingset_whitenoise.txt]
     test:
       None: testset_no_noise.txt
@@ -25,6 +29,39 @@ datasets:
       armadillo100k.normals: 84e6349df3c3c736dada8939066bc3809e0e332826403f9778edce6765b0bdd1
       armadillo100k.pidx: 93822252eaa15678bec0db8ea79a8c8e645656bab32459fed5a61270d3bf3c55
 
+  # Test only, predicted by the network trained on pcpnet (Table 1's second and third blocks). FamousShape: famous
+  # meshes put through the PCPNet protocol (from SHS-Net); SceneNN: real indoor depth scans, clean and noisy. List
+  # names as SHS-Net's run.py names them.
+  famous:
+    kind: pcpnet_dir
+    description: FamousShape (Li et al., SHS-Net), test only
+    root: ${FAMOUS_ROOT}
+    hint: set FAMOUS_ROOT to the FamousShape folder (its .xyz/.normals/.pidx files and testset_noise_clean.txt ...)
+    paper_block: FamousShape
+    train: []
+    test:
+      None: testset_noise_clean.txt
+      "0.12%": testset_noise_low.txt
+      "0.6%": testset_noise_med.txt
+      "1.2%": testset_noise_high.txt
+      Striped: testset_density_stripe.txt
+      Gradient: testset_density_gradient.txt
+    params:
+      predict: {model: pcpnet}
+
+  scenenn:
+    kind: pcpnet_dir
+    description: SceneNN depth scans (Hua et al. 2016), test only
+    root: ${SCENENN_ROOT}
+    hint: set SCENENN_ROOT to the SceneNN folder (its .xyz/.normals/.pidx files and testset_SceneNN_clean.txt ...)
+    paper_block: SceneNN
+    train: []
+    test:
+      Clean: testset_SceneNN_clean.txt
+      Noise: testset_SceneNN_noise.txt
+    params:
+      predict: {model: pcpnet}
+
   # The PCPNet protocol on the project's procedural shapes: 100k points; train = 9 shapes x {clean, 3 noise levels};
   # test = the six table columns with PCPNet's list structure (16 shapes + 3 analytic; density variants for meshes).
   synth:
@@ -32,6 +69,7 @@ datasets:
     description: PCPNet-protocol benchmark of the procedural shape library
     points: 100000
     seed: 0
+    paper_block: PCPNet
 
   # The same structure at 20k points with fewer shapes: the quick default job and what tests use.
   synth-mini:
@@ -40,6 +78,7 @@ datasets:
     points: 20000
     pidx: 1000
     seed: 0
+    paper_block: PCPNet
     params:
       queries: {pool: 2000}
     train: [machined_part, blob, cross_boxes, torus]

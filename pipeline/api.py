@@ -111,7 +111,7 @@ class Workspace:
              params: Mapping[str, Mapping[str, Any]] | None = None) -> list[PlanItem]:
         views = [self.view(n) for n in self.dataset_names(datasets)]
         selection = Selection(frozenset(only), frozenset(force), params or {})
-        return build_plan(self._planning_pipeline(), views, self.cache, selection)
+        return build_plan(self._planning_pipeline(), views, self.cache, selection, self.view)
 
     def plan_many(self, datasets: Iterable[str] | None,
                   settings: Sequence[tuple[Iterable[str], Mapping[str, Mapping[str, Any]] | None]],
@@ -121,7 +121,7 @@ class Workspace:
         stages' parameters agree) are planned once. The plans describe the cache as it was when this was called."""
         views = [self.view(n) for n in self.dataset_names(datasets)]
         selections = [Selection(frozenset(only), frozenset(force), params or {}) for only, params in settings]
-        return build_plans(self._planning_pipeline(), views, self.cache, selections)
+        return build_plans(self._planning_pipeline(), views, self.cache, selections, self.view)
 
     def _planning_pipeline(self) -> Pipeline:
         """The pipeline whose stages' ``key_extra`` are computed once per (dataset, member, params) in this

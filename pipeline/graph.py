@@ -33,7 +33,7 @@ from pipeline.cache import GLOBAL_MEMBER, Cache, FileDigests, StoreListing
 from pipeline.datasets import DatasetView
 from pipeline.errors import SetupError
 from pipeline.keys import key_of, normalise
-from pipeline.stage import Dep, Pipeline, Stage
+from pipeline.stage import Dep, Pipeline, ProvidedMembers, Stage
 
 REASON_KINDS = ("missing", "params", "version", "upstream", "input", "forced", "corrupt", "cached")
 
@@ -162,10 +162,13 @@ def merge_params(base: Mapping[str, Mapping[str, Any]], over: Mapping[str, Mappi
     return merged
 
 
-def stage_units(stage: Stage, view: DatasetView) -> list[str | None]:
-    """The members of ``view`` that ``stage`` makes a unit for ([None] for a global stage)."""
+def stage_units(stage: Stage, view: DatasetView, params: Any = None) -> list[str | None]:
+    """The members of ``view`` that ``stage`` makes a unit for ([None] for a global stage) under its ``params``
+    (None: the stage's defaults)."""
+    if stage.enabled is not None and not stage.enabled(view, stage.params() if params is None else params):
+        return []
     if stage.scope == "global":
-        return [None]
+        return [None] if stage.applies is None or stage.applies(view, None) else []
     return [s for s in view.members if stage.applies is None or stage.applies(view, s)]
 
 
@@ -234,8 +237,21 @@ def derive_params(stages: Sequence[Stage], params: dict[str, Any], given: Mappin
     by_name = {s.name: s for s in stages}
     asks: dict[str, dict[str, list[_Ask]]] = {}
     derived: dict[str, dict[str, str]] = {}
+    referenced: dict[str, str] = {}  # stage -> a consumer whose derivation read one of its fields
+
+    def field_of(consumer: str, name: str) -> tuple[str, str]:
+        owner, _, field = name.rpartition(".")
+        if owner and owner not in by_name:
+            raise SetupError(f"stage {consumer!r} derives from {name!r}, which names no stage")
+        if owner and owner != consumer:
+            referenced.setdefault(owner, consumer)
+        return owner or consumer, field
+
     for stage in reversed(stages):
         if stage.name in asks:
+            if stage.name in referenced:
+                raise SetupError(f"stage {referenced[stage.name]!r} derives from the parameters of stage "
+                                 f"{stage.name!r}, which are themselves derived")
             derived[stage.name] = _settle(stage, params, asks[stage.name], given.get(stage.name, {}), given_as)
         for dep in stage.deps:
             if not dep.derive or not reads(stage, dep):
@@ -244,13 +260,14 @@ def derive_params(stages: Sequence[Stage], params: dict[str, Any], given: Mappin
                 if rule.param not in by_name[dep.stage].params.model_fields:
                     raise SetupError(f"stage {stage.name!r} derives {dep.stage}.{rule.param}, which is no parameter "
                                      f"of stage {dep.stage!r}")
-                values = [getattr(params[stage.name], f) for f in rule.of]
+                fields = [field_of(stage.name, f) for f in rule.of]
+                values = [getattr(params[owner], f) for owner, f in fields]
                 value = rule.value(*values)
                 if value is None:
                     continue
                 ours = derived.get(stage.name, {})
-                by = ", ".join(f"{stage.name}.{f}={v}" + (f" (from {ours[f]})" if f in ours else "")
-                               for f, v in zip(rule.of, values))
+                by = ", ".join(f"{owner}.{f}={v}" + (f" (from {ours[f]})" if owner == stage.name and f in ours else "")
+                               for (owner, f), v in zip(fields, values))
                 asks.setdefault(dep.stage, {}).setdefault(rule.param, []).append(_Ask(value, rule.at_least, by))
     return derived
 
@@ -316,21 +333,43 @@ class _Units:
     time they are asked for, which must be once its consumers' params are final (``derive_params`` asks for a
     stage's units only after settling it and every consumer)."""
 
-    def __init__(self, pipeline: Pipeline, stages: Sequence[Stage], view: DatasetView, params: Mapping[str, Any]):
+    def __init__(self, pipeline: Pipeline, stages: Sequence[Stage], view: DatasetView, params: Mapping[str, Any],
+                 others: Mapping[str, "_Units"] | None = None):
         self.pipeline, self.view, self.params = pipeline, view, params
+        self.others = others if others is not None else {}
         self.by_name = {s.name: s for s in stages}
-        self.candidates = {s.name: stage_units(s, view) for s in stages}
+        self.candidates = {s.name: stage_units(s, view, params[s.name]) for s in stages}
         self.consumers: dict[str, list[tuple[Stage, Dep]]] = {}
         for stage in stages:
             for dep in stage.deps:
                 self.consumers.setdefault(dep.stage, []).append((stage, dep))
         self.demanded: dict[str, list[str | None]] = {}
 
+    def dataset_of(self, stage: Stage, dep: Dep) -> str:
+        """The dataset whose units of ``dep.stage`` the Dep reads under ``stage``'s params."""
+        other = dep.dataset(self.params[stage.name]) if dep.dataset is not None else None
+        return other or self.view.name
+
     def reads(self, stage: Stage, dep: Dep, member: str | None) -> list[str | None]:
-        """The members of ``dep.stage`` that ``stage``'s unit for ``member`` reads; none where ``dep`` is not taken."""
+        """The members of ``dep.stage`` in this dataset that ``stage``'s unit for ``member`` reads; none where
+        ``dep`` is not taken or reads another dataset's units."""
         if dep.when is not None and not dep.when(self.params[stage.name]):
             return []
-        return _dep_members(self.pipeline, stage, dep, self.view, member, self.candidates)
+        if self.dataset_of(stage, dep) != self.view.name:
+            return []
+        members = _dep_members(self.pipeline, stage, dep, self.view, member, self.candidates)
+        if isinstance(dep.members, ProvidedMembers):  # a provider disabled in this dataset provides nothing
+            return [m for m in members if m in self.candidates[dep.stage]]
+        return members
+
+    def target(self, stage: Stage, dep: Dep, member: str | None) -> tuple["_Units", list[str | None]]:
+        """(the units of the dataset ``dep`` reads, the members of ``dep.stage`` there that ``stage``'s unit for
+        ``member`` reads); another dataset must have been planned (in ``others``)."""
+        name = self.dataset_of(stage, dep)
+        if name == self.view.name:
+            return self, self.reads(stage, dep, member)
+        other = self.others[name]
+        return other, _dep_members(self.pipeline, stage, dep, other.view, member, other.candidates)
 
     def __getitem__(self, name: str) -> list[str | None]:
         if not self.by_name[name].on_demand:
@@ -375,21 +414,27 @@ def _closure(stages: Sequence[Stage], units_of: _Units, only: frozenset[str]) ->
     return keep
 
 
-def build_plan(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache, selection: Selection) -> list[PlanItem]:
+def build_plan(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache, selection: Selection,
+               resolve: Callable[[str], DatasetView] | None = None) -> list[PlanItem]:
     """Every selected unit, in dependency order, with its key, action and reasons.
 
     With ``selection.only`` only the targets' units and their upstream units are built (their closure); parameter
     derivation still sees every stage of the pipeline, so each unit's key, action and reasons are those it has in
     the plan of every stage, restricted to that closure.
     """
-    return build_plans(pipeline, views, cache, [selection])[0]
+    return build_plans(pipeline, views, cache, [selection], resolve)[0]
 
 
 def build_plans(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache,
-                selections: Sequence[Selection]) -> list[list[PlanItem]]:
+                selections: Sequence[Selection],
+                resolve: Callable[[str], DatasetView] | None = None) -> list[list[PlanItem]]:
     """One plan per selection (``build_plan``'s), made together: the cache's store folders are listed once, and a
     unit whose stage and upstream stages resolve to the same parameters (and derivations, and forcing) in two
-    selections is built once, its item shared by both plans."""
+    selections is built once, its item shared by both plans.
+
+    A Dep that reads another dataset (``Dep.dataset``) adds the closure of that dataset's upstream stage to the plan,
+    resolved by ``resolve(name)`` (the views given are used first) and planned under the same selection's
+    parameters, before the unit that reads it."""
     stages = topological_stages(pipeline)
     for selection in selections:
         for name in selection.only | selection.force:
@@ -398,24 +443,65 @@ def build_plans(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache,
     digests = FileDigests(cache)
     listing = StoreListing(cache)
     shared: dict[tuple[str, str, str], dict[str | None, PlanItem]] = {}
+    known = {view.name: view for view in views}
+
+    def view_of(name: str) -> DatasetView:
+        if name not in known:
+            if resolve is None:
+                raise SetupError(f"a dependency reads dataset {name!r}, which this plan cannot resolve")
+            known[name] = resolve(name)
+        return known[name]
+
     plans = []
     for selection in selections:
-        items: dict[Unit, PlanItem] = {}
+        state = _PlanState(selection, digests, listing, {}, shared, view_of)
         for view in views:
-            _plan_view(pipeline, stages, view, selection, digests, listing, items, shared)
-        plans.append(list(items.values()))
+            _plan_view(pipeline, stages, view, selection, state)
+        plans.append(list(state.items.values()))
     digests.save()
     return plans
 
 
+@dataclass
+class _PlanState:
+    """One selection's planning: its items so far, each planned dataset's units, the (dataset, stage) closures planned
+    for other datasets' readers, and what all selections share. shared: (dataset, stage, the setting of it and its upstream stages) -> member -> the item
+    already built for it under that setting (in another selection)."""
+
+    selection: Selection
+    digests: FileDigests
+    listing: StoreListing
+    items: dict[Unit, PlanItem]
+    shared: dict[tuple[str, str, str], dict[str | None, PlanItem]]
+    view_of: Callable[[str], DatasetView]
+    units: dict[str, "_Units"] = field(default_factory=dict)
+    planned: set[tuple[str, str]] = field(default_factory=set)
+
+
+def _plan_other(pipeline: Pipeline, stages: Sequence[Stage], name: str, stage: str, state: _PlanState) -> None:
+    """Plan the closure of ``stage`` in dataset ``name`` (once per selection), for a Dep that reads it from another
+    dataset. This ends: a Dep reads an earlier stage of the stage graph, whichever dataset it reads it from, so the
+    datasets' reads cannot go round in a cycle (a dataset partly planned has its earlier stages' items already)."""
+    if (name, stage) in state.planned:
+        return
+    selection = state.selection
+    _plan_view(pipeline, stages, state.view_of(name), Selection(frozenset({stage}), selection.force,
+                                                                selection.overrides), state)
+    state.planned.add((name, stage))
+
+
 def _plan_view(pipeline: Pipeline, stages: Sequence[Stage], view: DatasetView, selection: Selection,
-               digests: FileDigests, listing: StoreListing, items: dict[Unit, PlanItem],
-               shared: dict[tuple[str, str, str], dict[str | None, PlanItem]]) -> None:
-    """Add the items of ``view``'s selected units to ``items``. shared: (dataset, stage, the setting of it and its
-    upstream stages) -> member -> the item already built for it under that setting (in another selection)."""
+               state: _PlanState) -> None:
+    """Add the items of ``view``'s selected units to ``state.items``, after those of the other datasets' units they
+    read."""
+    digests, listing, items, shared = state.digests, state.listing, state.items, state.shared
     given = merge_params(getattr(view.entry, "params", None) or {}, selection.overrides)
     params = build_params(pipeline, given)
-    units_of = _Units(pipeline, stages, view, params)  # reads params as derivation settles them
+    for stage in stages:
+        if stage.in_dataset is not None:
+            params[stage.name] = stage.in_dataset(view, params[stage.name])
+    units_of = _Units(pipeline, stages, view, params, state.units)  # reads params as derivation settles them
+    state.units.setdefault(view.name, units_of)
 
     def given_as(stage_name: str, param: str) -> str:
         value = getattr(params[stage_name], param)
@@ -444,6 +530,10 @@ def _plan_view(pipeline: Pipeline, stages: Sequence[Stage], view: DatasetView, s
                    else [m for m in units_of[stage.name] if (stage.name, m) in wanted])
         if not members:
             continue
+        for dep in taken:
+            other = units_of.dataset_of(stage, dep)
+            if other != view.name:
+                _plan_other(pipeline, stages, other, dep.stage, state)
         built = shared.setdefault((view.name, stage.name, settings[stage.name]), {})
         keyed = None
         for member in members:
@@ -469,11 +559,12 @@ def _plan_item(pipeline: Pipeline, stage: Stage, view: DatasetView, unit: Unit, 
     dep_keys: dict[str, dict[str, str]] = {}
     for dep in taken:
         entry, key_entry = {}, {}
-        for dep_member in units_of.reads(stage, dep, member):
-            if dep_member not in units_of[dep.stage]:
-                raise SetupError(f"{unit} needs {Unit(dep.stage, view.name, dep_member)}, "
-                                 f"which dataset {view.name!r} does not have")
-            dep_item = items[Unit(dep.stage, view.name, dep_member)]
+        there, dep_members = units_of.target(stage, dep, member)
+        for dep_member in dep_members:
+            if dep_member not in there[dep.stage]:
+                raise SetupError(f"{unit} needs {Unit(dep.stage, there.view.name, dep_member)}, which dataset "
+                                 f"{there.view.name!r} does not have")
+            dep_item = items[Unit(dep.stage, there.view.name, dep_member)]
             entry[dep_member or GLOBAL_MEMBER] = (dep_item.unit, dep_item.key)
             key_entry[dep_member or GLOBAL_MEMBER] = (
                 key_of({**dep_item.provenance, "params": keyed[dep.name]}) if dep.name in keyed

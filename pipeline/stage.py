@@ -69,6 +69,9 @@ class Derived:
     The plan applies an exact value to every unit of the upstream stage in the dataset (another consumer of the same
     stores reads them at that value too); a given value (``-p`` or a manifest's params) that differs, a bound the
     upstream's value misses, and two consumers asking different values are refused when the plan is made.
+
+    A name in ``of`` may be ``STAGE.FIELD``: that field of another stage of the same dataset, which nothing may derive
+    (e.g. a predictor whose network comes from another dataset sizes its inputs by the trainer's profile).
     """
 
     param: str
@@ -93,6 +96,10 @@ class Dep:
     when: (this stage's params) -> whether this stage reads the upstream at all; None: always. Where it is false
         the Dep is absent, as if undeclared: no upstream units read, no entry in the key, no derivation, so adding
         a conditional Dep leaves the keys of the units that do not take it unchanged.
+    dataset: (this stage's params) -> the dataset whose units of the upstream stage this Dep reads; None (or no
+        callable): this unit's own. The other dataset's units are planned with its own manifest entry under the
+        same command-line parameters, so, e.g., a test dataset's predictions read a network trained on another
+        dataset and are keyed by that network and the test side's own stores.
     """
 
     stage: str
@@ -101,6 +108,7 @@ class Dep:
     derive: tuple[Derived, ...] = ()
     keyed_by: Callable[[Any], Sequence[str]] | None = None
     when: Callable[[Any], bool] | None = None
+    dataset: Callable[[Any], str | None] | None = None
 
     @property
     def name(self) -> str:
@@ -121,7 +129,13 @@ class Stage:
     """A declared stage.
 
     scope: ``member`` (one unit per member the stage applies to) or ``global`` (one unit per dataset).
-    applies: which members of a dataset get a unit (per-member stages; default all).
+    applies: which members of a dataset get a unit (default all); for a global stage, called with member None,
+        whether the dataset gets its one unit.
+    enabled: (dataset, this stage's params) -> whether the dataset has any unit of this stage (default: it has);
+        e.g. no predictions where no network can be had. It may read only parameters that nothing derives.
+    in_dataset: (dataset, this stage's params) -> the params as they apply in that dataset, applied before anything
+        else reads them, so two spellings of one setting share a key (e.g. a model named by the dataset's own name
+        is the dataset's own model).
     input_files: files whose content decides the result (their checksums enter the key), e.g. a source's text files:
         a sequence of paths, keyed by file name, or a mapping label -> path where names can repeat. Labels, not
         paths, enter the key, so moving a dataset folder keeps its cache.
@@ -152,6 +166,8 @@ class Stage:
     deps: tuple[Dep, ...] = ()
     scope: Literal["member", "global"] = "member"
     applies: Callable[["DatasetView", str], bool] | None = None
+    enabled: Callable[["DatasetView", Any], bool] | None = None
+    in_dataset: Callable[["DatasetView", Any], Any] | None = None
     input_files: Callable[["DatasetView", str | None, Any], Sequence[Path] | Mapping[str, Path]] | None = None
     key_extra: Callable[["DatasetView", str | None, Any], Any] | None = None
     inspector: Callable[..., str] | None = None
@@ -198,7 +214,7 @@ class ProvidedMembers:
 
     def __call__(self, view: "DatasetView", member: str | None) -> list[str | None]:
         if self.scope == "global":
-            return [None]
+            return [None] if self.applies is None or self.applies(view, None) else []
         if member is None:
             return sorted(m for m in view.members if self.applies is None or self.applies(view, m))
         return [member] if self.applies is None or self.applies(view, member) else []

@@ -1,17 +1,25 @@
 """Dataset kinds of the manifest and how each resolves into the engine's DatasetView.
 
-- ``pcpnet_dir``: a folder of PCPNet files (``X.xyz``, ``X.normals``, ``X.pidx``) and the PCPNet list files naming
-  the training shapes and the six test columns.
-- ``mesh_dir`` and ``generated``: PCPNet-protocol clouds made by the generator (see ``stages/synth``).
+- ``pcpnet_dir``: a folder of PCPNet files (``X.xyz``, ``X.normals``, ``X.pidx``) and list files: ``train`` names the
+  training lists (may be empty: a test-only dataset such as FamousShape or SceneNN, predicted by another dataset's
+  network, ``params: {predict: {model: NAME}}``); ``test`` maps table columns to list files, any column names in
+  the order given (default the six PCPNet columns and lists; SceneNN has Clean and Noise).
+- ``mesh_dir`` and ``generated``: PCPNet-protocol clouds made by the generator (see ``stages/synth``). A
+  ``mesh_dir`` takes its meshes from ``root`` (every mesh in that folder) and/or ``meshes`` (files, or folders of
+  meshes, in place): each is a shape named by its file name without suffix.
 
-Groups of a view: ``train`` and ``test/<column>`` for the table columns None, 0.12%, 0.6%, 1.2%, Striped, Gradient.
+Groups of a view: ``train`` (possibly empty) and ``test/<column>``, one per table column (``table_columns``); the
+generated kinds have the PCPNet columns None, 0.12%, 0.6%, 1.2%, Striped, Gradient.
+
+Every kind takes ``paper_block``: the block of the paper's tables whose quoted rows the report puts beside this
+dataset's (PCPNet, FamousShape or SceneNN; none for a dataset the paper has no numbers for).
 """
 from __future__ import annotations
 
 import os
 import re
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -36,6 +44,8 @@ class _Entry(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     description: str = ""
+    paper_block: Literal["PCPNet", "FamousShape", "SceneNN"] | None = Field(
+        None, description="block of the paper's tables whose quoted rows stand beside this dataset's (none: no quotes)")
     imported: dict[str, str] = Field(default_factory=dict,
                                      description="method name -> folder of that method's <shape>.normals files")
 
@@ -45,10 +55,13 @@ class PcpnetDir(_Entry):
 
     kind: Literal["pcpnet_dir"]
     root: str
-    train: list[str] = Field(default_factory=lambda: ["trainingset_whitenoise.txt"])
-    test: dict[Literal[COLUMNS], str] = Field(default_factory=lambda: dict(PCPNET_TEST_LISTS))  # type: ignore[valid-type]
+    train: list[str] = Field(default_factory=lambda: ["trainingset_whitenoise.txt"],
+                             description="training list files; empty for a test-only dataset")
+    test: dict[Annotated[str, Field(min_length=1)], str] = Field(
+        default_factory=lambda: dict(PCPNET_TEST_LISTS), min_length=1,
+        description="table column -> list file, in table order")
     checksums: dict[str, str] = Field(default_factory=dict)
-    hint: str = ""
+    hint: str = Field("", description="what to set when root is missing (appended to that error)")
 
 
 NOISE_COLUMNS = {"None": 0.0, "0.12%": 0.01, "0.6%": 0.05, "1.2%": 0.1}
@@ -63,12 +76,15 @@ class _GeneratedBase(_Entry):
 
 
 class MeshDir(_GeneratedBase):
-    """A folder of the user's meshes (OBJ, OFF, PLY, STL) turned into a PCPNet-protocol benchmark: every mesh is a
-    test shape in all six columns, except those named in ``train``, which get the training noise levels."""
+    """The user's meshes (OBJ, OFF, PLY, STL) turned into a PCPNet-protocol benchmark: every mesh of ``root`` and
+    ``meshes`` is a test shape in all six columns, except those named in ``train``, which get the training noise
+    levels. Paths may use ``${VAR}``; relative ones are from the manifest file."""
 
     kind: Literal["mesh_dir"]
-    root: str
-    train: list[str] = Field(default_factory=list)
+    root: str | None = Field(None, description="a folder: every mesh in it is a shape")
+    meshes: list[str] = Field(default_factory=list,
+                              description="more shapes, read in place: mesh files, or folders (every mesh in each)")
+    train: list[str] = Field(default_factory=list, description="shapes (file names without suffix) to train on")
 
 
 class Generated(_GeneratedBase):
@@ -178,20 +194,44 @@ def resolve_generated(entry: ManifestEntry) -> DatasetView:
     return _generated_view(entry, model, train, test, analytic, sources)
 
 
+def _mesh_files(where: str, path: Path) -> list[Path]:
+    """The meshes ``path`` names: itself if it is a mesh file, else every mesh file in the folder."""
+    if path.is_file() and path.suffix.lower() in MESH_SUFFIXES:
+        return [path]
+    if not path.is_dir():
+        raise SetupError(f"{where}: {path} is neither a folder nor a mesh file ({', '.join(MESH_SUFFIXES)})")
+    found = [p for p in sorted(path.iterdir()) if p.suffix.lower() in MESH_SUFFIXES]
+    if not found:
+        raise SetupError(f"{where}: {path} has no mesh files ({', '.join(MESH_SUFFIXES)})")
+    return found
+
+
 def resolve_mesh_dir(entry: ManifestEntry) -> DatasetView:
     model: MeshDir = entry.model  # type: ignore[assignment]
-    root = expand_root(entry, model.root)
-    if not root.is_dir():
-        raise SetupError(f"{entry.where}: dataset {entry.name!r}: root {root} is not a folder")
-    meshes = {p.stem: p for p in sorted(root.iterdir()) if p.suffix.lower() in MESH_SUFFIXES}
-    if not meshes:
-        raise SetupError(f"{entry.where}: dataset {entry.name!r}: {root} has no mesh files ({', '.join(MESH_SUFFIXES)})")
+    where = f"{entry.where}: dataset {entry.name!r}"
+    if model.root is None and not model.meshes:
+        raise SetupError(f"{where}: names no meshes (give root, a folder of meshes, and/or meshes, a list of files)")
+    roots = [] if model.root is None else [expand_root(entry, model.root)]
+    if roots and not roots[0].is_dir():
+        raise SetupError(f"{where}: root {roots[0]} is not a folder")
+    meshes: dict[str, Path] = {}
+    for path in [*roots, *(expand_root(entry, spec) for spec in model.meshes)]:
+        for mesh in _mesh_files(where, path):
+            # the shape is named by the file's stem, so two files of one stem would be one shape
+            if meshes.setdefault(mesh.stem, mesh) != mesh:
+                raise SetupError(f"{where}: {meshes[mesh.stem]} and {mesh} would both be shape {mesh.stem!r}")
     unknown = [name for name in model.train if name not in meshes]
     if unknown:
-        raise SetupError(f"{entry.where}: dataset {entry.name!r}: train names {unknown[0]!r}, which {root} lacks")
+        raise SetupError(f"{where}: train names {unknown[0]!r}, which is none of its meshes")
     test = [name for name in meshes if name not in model.train]
     return _generated_view(entry, model, list(model.train), test, [],
                            {name: f"file:{path}" for name, path in meshes.items()})
+
+
+def table_columns(view: DatasetView) -> tuple[str, ...]:
+    """The table columns of ``view``, in its order: the names of its ``test/<column>`` groups (the six PCPNet
+    columns for a PCPNet-protocol dataset; e.g. Clean and Noise for SceneNN)."""
+    return tuple(name.split("/", 1)[1] for name in view.groups if name.startswith("test/"))
 
 
 def resolve_dataset(entry: ManifestEntry, name: str) -> DatasetView:

@@ -19,11 +19,12 @@ ALLOWED = {
                  "pipeline.store"},  # pipeline.store: its atomic JSON write, for the torch-build memo
     "selectors": {"naming", "pipeline"},
     "normal_rows": {"pipeline"},
+    "pretrained": {"pipeline.errors"},
     "datasets": {"formats", "naming", "synth", "pipeline"},
     "dag": {"ops", "model", "training", "formats", "synth", "naming", "selectors", "datasets", "normal_rows",
-            "pipeline"},
+            "pretrained", "pipeline"},
     "commands": {"ops", "model", "training", "formats", "synth", "naming", "selectors", "datasets", "normal_rows",
-                 "dag", "pipeline"},
+                 "pretrained", "dag", "pipeline"},
     "app": {"commands", "dag", "datasets", "pipeline"},
     "command": {"app", "pipeline.interrupts"},
 }

@@ -1,5 +1,6 @@
 """``normals export``, ``add-meshes`` and ``import-normals``: clouds out as PCPNet files, a user's meshes in as a
-benchmark, other tools' predicted normals in as table rows.
+benchmark (``--test-only``: a test block, as FamousShape, predicted by another dataset's network), other tools'
+predicted normals in as table rows.
 
 export writes, per shape, ``X.xyz`` and ``X.normals`` (``%.6f``, as PCPNet's files) and ``X.pidx`` (one index per
 line), plus list files named as PCPNet names them (``trainingset.txt``, ``testset_no_noise.txt``, ...).
@@ -80,34 +81,75 @@ def _record_and_run(ws: Workspace, args: argparse.Namespace, name: str, entry: d
     """Write ``entry`` as dataset ``name`` into the manifest file ``args.to`` (kept with its other datasets), then
     compute ``stage`` for it with that file merged last, printing each failed unit. Returns (workspace, report)."""
     to = args.to
+    before = to.read_text() if to.is_file() else None
     manifest = _read_manifest(to)
     manifest.setdefault("datasets", {})[name] = entry
     to.write_text(yaml.safe_dump(manifest, sort_keys=False))
     # last, so the entry just written is the one computed, even where a --manifest file names the same dataset
     others = [p for p in ws.manifest_paths if p.resolve() != to.resolve()]
     ws = Workspace(ws.pipeline, [*others, to], ws.cache.root)
+    try:
+        ws.view(name)
+    except SetupError:
+        # an entry that does not resolve would break every later command that reads the file: take it back out
+        if before is None:
+            to.unlink()
+        else:
+            to.write_text(before)
+        raise
     report = ws.run(datasets=[name], only=[stage], scheduler=args.scheduler, workers=args.workers, keep_going=True)
     for r in report.failures:
         print(f"  failed {r.unit}: {r.error}")
     return ws, report
 
 
+TEST_ONLY_MODEL = "synth"  # the dataset whose network predicts a test-only mesh block unless --model says
+
+
 def _add_meshes_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("dir", type=Path, help="folder of meshes (OBJ, OFF, PLY, STL)")
+    parser.add_argument("paths", nargs="+", type=Path, metavar="FOLDER_OR_FILE",
+                        help="mesh files (OBJ, OFF, PLY, STL) and/or folders of them (every mesh in each), read in "
+                             "place; each mesh is a shape named by its file name without suffix")
     parser.add_argument("--name", required=True, help="name of the new dataset")
     parser.add_argument("--to", type=Path, default=None, help=TO_HELP)
     parser.add_argument("--points", type=int, default=100_000, help="points per generated cloud (default 100000)")
     parser.add_argument("--train", action="append", default=[], help="mesh names to use for training (repeatable)")
+    parser.add_argument("--test-only", action="store_true",
+                        help="no training shapes: every mesh goes to the six test columns, predicted by the network "
+                             "trained on --model")
+    parser.add_argument("--model", default=None, metavar="DATASET",
+                        help=f"with --test-only: the dataset whose network predicts this one, trained under the same "
+                             f"-p settings (default {TEST_ONLY_MODEL})")
 
 
 def cmd_add_meshes(args: argparse.Namespace, ws: Workspace) -> int:
-    if not args.dir.is_dir():
-        raise SetupError(f"{args.dir}: not a folder")
-    entry = {"kind": "mesh_dir", "root": str(args.dir.resolve()), "points": args.points, "train": args.train}
+    missing = [p for p in args.paths if not p.exists()]
+    if missing:
+        raise SetupError(f"{missing[0]}: no such file or folder")
+    if args.test_only and args.train:
+        raise SetupError("add-meshes: --train and --test-only exclude each other (a test-only dataset has no "
+                         "training shapes)")
+    if args.model is not None and not args.test_only:
+        raise SetupError("add-meshes: --model applies with --test-only (a dataset with training shapes is "
+                         "predicted by its own network)")
+    entry: dict = {"kind": "mesh_dir"}
+    if len(args.paths) == 1 and args.paths[0].is_dir():
+        entry["root"] = str(args.paths[0].resolve())
+    else:
+        entry["meshes"] = [str(p.resolve()) for p in args.paths]
+    entry |= {"points": args.points, "train": args.train}
+    model = args.model or TEST_ONLY_MODEL
+    if args.test_only:
+        if model == args.name:
+            raise SetupError(f"add-meshes: a test-only dataset cannot be predicted by its own network (--model "
+                             f"{model}); name a dataset with training shapes")
+        ws.manifest.entry(model)  # an unknown name fails here, in one line, before anything is written
+        entry["params"] = {"predict": {"model": model}}
     args.to = args.to or datasets_file()
     ws, report = _record_and_run(ws, args, args.name, entry, "source")
     view = ws.view(args.name)
-    print(f"dataset {args.name!r} ({len(view.members)} clouds) added to {args.to}; "
+    role = f", test only: predicted by the network of {model!r}" if args.test_only else ""
+    print(f"dataset {args.name!r} ({len(view.members)} clouds{role}) added to {args.to}; "
           f"use: normals run{_manifest_flag(args.to)} --dataset {args.name}")
     return 0 if report.ok else 1
 
@@ -119,12 +161,18 @@ def _import_args(parser: argparse.ArgumentParser) -> None:
 
 
 def _portable_entry(ws: Workspace, name: str) -> dict:
-    """The dataset's manifest entry as plain data, with a relative root made absolute so it can move files."""
+    """The dataset's manifest entry as plain data, with relative paths (root, a mesh_dir's meshes) made absolute so
+    it can move files."""
     entry = ws.manifest.entry(name)
     data = entry.model.model_dump(mode="json")
-    root = data.get("root")
-    if root and "$" not in root and not Path(root).is_absolute():
-        data["root"] = str((entry.base_dir / root).resolve())
+
+    def portable(path: str) -> str:
+        return path if "$" in path or Path(path).is_absolute() else str((entry.base_dir / path).resolve())
+
+    if data.get("root"):
+        data["root"] = portable(data["root"])
+    if data.get("meshes"):
+        data["meshes"] = [portable(path) for path in data["meshes"]]
     if entry.params:
         data["params"] = {stage: dict(values) for stage, values in entry.params.items()}
     return data
@@ -152,7 +200,7 @@ def cmd_import_normals(args: argparse.Namespace, ws: Workspace) -> int:
 COMMANDS = (
     Command("export", "write a dataset's clouds as PCPNet-format files", _export_args, cmd_export, datasets="one",
             compute=True),
-    Command("add-meshes", "make a PCPNet-protocol benchmark from a folder of meshes (recorded in the project's "
+    Command("add-meshes", "make a PCPNet-protocol benchmark from mesh files or folders (recorded in the project's "
             "datasets file)", _add_meshes_args, cmd_add_meshes, compute=True),
     Command("import-normals", "read another tool's predicted .normals so its rows join the tables", _import_args,
             cmd_import_normals, datasets="one", compute=True),

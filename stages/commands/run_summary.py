@@ -12,6 +12,7 @@ import pandas as pd
 
 from pipeline.stage import RunSummary
 from stages.commands.report import oriented_methods, paper_table, per_shape_frame, write_report
+from stages.datasets import table_columns
 
 
 def summarise_run(ws: Any, plan: list, params: Mapping[str, Mapping[str, Any]]) -> RunSummary:
@@ -22,9 +23,14 @@ def summarise_run(ws: Any, plan: list, params: Mapping[str, Mapping[str, Any]]) 
         written = write_report(ws, name, None, dict(params), maps=0, experiments=False)
         tables = ws.open_many("tables", name, params=dict(params))[None]
         per_shape = per_shape_frame(tables)
-        table = paper_table(per_shape[~per_shape["method"].isin(oriented_methods(tables))], "rmse")
+        view = ws.view(name)
+        table = paper_table(per_shape[~per_shape["method"].isin(oriented_methods(tables))], "rmse",
+                            table_columns(view))
         texts.append(f"{name}: unoriented normal RMSE (degrees; lower is better), "
                      f"{len(tables.attrs['shapes'])} test clouds\n" + screen_table(table))
+        if not any(item.unit.stage == "predict" and item.unit.dataset == name for item in plan):
+            texts.append(f"{name} has no training shapes, so no network row: -p predict.model=DATASET predicts it "
+                         f"with DATASET's network")
         files += [f for f in written if f.suffix in (".md", ".png")]
         data[name] = {method: {column: (None if pd.isna(v) else round(float(v), 4)) for column, v in row.items()}
                       for method, row in table.iterrows()}

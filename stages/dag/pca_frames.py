@@ -14,7 +14,7 @@ from pydantic import Field
 from pipeline.context import Context
 from pipeline.errors import InputError
 from pipeline.stage import Dep, Derived, Output, Params, Result, Stage
-from stages.ops.pca import cloud_degeneracy, pca_frames
+from stages.ops.pca import cloud_degeneracy, patch_radius, pca_frames
 
 NAME = "pca_frames"
 VERSION = 2
@@ -36,8 +36,7 @@ def compute(ctx: Context, params: PcaFramesParams) -> Result:
     if degenerate is not None:
         raise InputError(f"{ctx.member}: {degenerate}: no patch has a plane, so no frame is defined")
     idx = knn["idx"][:, :k]
-    radius = knn["kth"] if k == cached else np.linalg.norm(points[idx[:, -1]] - points[idx[:, 0]], axis=1)
-    radius = radius.astype(np.float32)
+    radius = knn["kth"].astype(np.float32) if k == cached else patch_radius(points, idx)
     flat = np.flatnonzero(~(radius > 0))
     if flat.size:
         raise InputError(f"{ctx.member}: the {k} nearest neighbours of point {idx[flat[0], 0]} all sit at its position "

@@ -15,12 +15,16 @@ import numpy as np
 
 from pipeline.context import Context
 from pipeline.datasets import DatasetView
-from pipeline.stage import Dep, NoParams, Result, Stage
+from pydantic import Field
+
+from pipeline.errors import InputError
+from pipeline.stage import Dep, Derived, Params, Result, Stage
 from stages.normal_rows import KIND, OUTPUT, Row, rows_result
 from stages.ops.patches import ShapeArrays
 from stages.selectors import is_test_shape
 from stages.training.inference import load_network, predict_normals
 from stages.training.threads import torch_build
+from stages.training.trainer import global_points, patch_points
 
 NAME = "predict"
 # 2: attrs ``rows`` (the row's identity) beside ``methods``
@@ -28,11 +32,19 @@ VERSION = 2
 OUTPUTS = (OUTPUT,)
 
 
-def compute(ctx: Context, params: NoParams) -> Result:
+class PredictParams(Params):
+    model: str | None = Field(None, description="the dataset whose trained network predicts (None: this one's)")
+
+
+def compute(ctx: Context, params: PredictParams) -> Result:
     trained = ctx.load("train")
     network = trained.attrs["config"]["network"]
     k, r = network["patch_points"], network["global_points"]
     source, frames, sample = ctx.load("source"), ctx.load("pca_frames"), ctx.load("global_sampling")
+    if frames.attrs["k"] != k:  # the plan sizes the frames by this dataset's train.profile; the network's may differ
+        raise InputError(f"{ctx.member}: the network ({trained.attrs['label']}) reads {k}-point patches, but this "
+                         f"dataset's frames are for {frames.attrs['k']} points: give -p train.profile as the model "
+                         f"was trained")
     arrays = ShapeArrays(source["points"], source["normals"], ctx.load("queries")["ids"],
                          ctx.load("knn")["idx"][:, :k], frames["radius"], frames["frames"],
                          np.ascontiguousarray(sample["idx"][:1, :, :r]), sample["dmax"])
@@ -40,13 +52,29 @@ def compute(ctx: Context, params: NoParams) -> Result:
     return rows_result([Row("network", train=trained.attrs["label"])], normals[None], len(normals))
 
 
-def key_extra(view: DatasetView, shape: str | None, params: NoParams) -> dict:
+def key_extra(view: DatasetView, shape: str | None, params: PredictParams) -> dict:
     """The torch build the normals come from (the forward pass runs on the CPU)."""
     return torch_build(uses_cuda=False)
 
 
-STAGE = Stage(NAME, VERSION, compute, OUTPUTS, key_extra=key_extra,
-              deps=(Dep("source"), Dep("queries"), Dep("knn"), Dep("global_sampling"), Dep("pca_frames"),
-                    Dep("train")),
-              applies=is_test_shape, provides=(KIND,),
+def model_dataset(params: PredictParams) -> str | None:
+    return params.model
+
+
+def own_model(view: DatasetView, params: PredictParams) -> PredictParams:
+    """A model named by this dataset's own name is its own model: one key for both spellings."""
+    return params.model_copy(update={"model": None}) if params.model == view.name else params
+
+
+def has_model(view: DatasetView, params: PredictParams) -> bool:
+    """A network to predict with: another dataset's, or this one's when it has training shapes (a test-only dataset
+    without ``model`` has baseline rows only)."""
+    return params.model is not None or bool(view.groups.get("train"))
+
+STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=PredictParams, key_extra=key_extra,
+              deps=(Dep("source"), Dep("queries"), Dep("knn"),
+                    Dep("global_sampling", derive=(Derived("r", ("train.profile",), global_points, at_least=True),)),
+                    Dep("pca_frames", derive=(Derived("k", ("train.profile",), patch_points),)),
+                    Dep("train", dataset=model_dataset)),
+              applies=is_test_shape, enabled=has_model, in_dataset=own_model, provides=(KIND,),
               description="the trained network's normals at the evaluation points")

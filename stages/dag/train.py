@@ -28,16 +28,17 @@ from pydantic import Field
 
 from pipeline.context import Context
 from pipeline.datasets import DatasetView
-from pipeline.errors import InputError
 from pipeline.stage import Dep, Derived, Output, Params, Result, Stage
 from stages.ops.patches import ShapeArrays
 from stages.training.stream import TrainingShape
 from stages.training.threads import torch_build
-from stages.training.trainer import PROFILES, REPRODUCIBLE_COLUMNS, TrainConfig, config_json, flatten_state, train
+from stages.training.trainer import (PROFILES, REPRODUCIBLE_COLUMNS, TrainConfig, config_json, flatten_state,
+                                     global_points, patch_points, train)
 
 NAME = "train"
 # 2: weights no longer depend on the environment's thread count (fixed ``threads``), torch build in the key
-VERSION = 2
+# 3: the QSTN starts at the identity rotation; an ``epochs`` override scales the learning-rate milestones
+VERSION = 3
 
 
 class TrainParams(Params):
@@ -75,12 +76,23 @@ def label(params: TrainParams) -> str:
 
 
 def train_config(params: TrainParams) -> TrainConfig:
+    """The profile's setting with this unit's changes. An ``epochs`` other than the profile's scales its learning-rate
+    milestones with it (docs/method.md §4): a shortened run still ends at the profile's lowest rate instead of
+    stopping at the first, so rows trained under one budget are compared at the end of their schedules."""
     base = PROFILES[params.profile]
     network = dataclasses.replace(base.network, global_branch=params.global_branch, qstn=params.qstn)
     loss = dataclasses.replace(base.loss, consistency=params.consistency,
                                **({} if params.lambda_z is None else {"lambda_z": params.lambda_z}))
-    return dataclasses.replace(base, network=network, loss=loss, epochs=params.epochs or base.epochs,
+    epochs = params.epochs or base.epochs
+    return dataclasses.replace(base, network=network, loss=loss, epochs=epochs,
+                               milestones=scaled_milestones(base.milestones, base.epochs, epochs),
                                seed=params.seed, workers=params.workers, threads=params.threads)
+
+
+def scaled_milestones(milestones: tuple[int, ...], base_epochs: int, epochs: int) -> tuple[int, ...]:
+    """``milestones`` of a ``base_epochs`` schedule at the same fractions of ``epochs`` (rounded, at least 1 so that a
+    milestone is never the first epoch, and kept in order)."""
+    return tuple(max(1, round(m * epochs / base_epochs)) for m in milestones)
 
 
 def load_training_shape(ctx: Context, shape: str, config: TrainConfig, params: TrainParams) -> TrainingShape:
@@ -103,24 +115,12 @@ def load_training_shape(ctx: Context, shape: str, config: TrainConfig, params: T
 def compute(ctx: Context, params: TrainParams) -> Result:
     config = train_config(params)
     shapes = ctx.dep_members("source")
-    if not shapes:
-        raise InputError(f"dataset {ctx.dataset.name!r} has no training shapes")
     data = [load_training_shape(ctx, s, config, params) for s in shapes]
     model, log = train(data, config, ctx.workdir(), ctx.logdir() / "log.csv")
     weights, layout = flatten_state(model)
     return Result({"weights": weights, "log": np.ascontiguousarray(log[:, :len(REPRODUCIBLE_COLUMNS)])},
                   {"layout": layout, "config": config_json(config), "label": label(params),
                    "log_columns": list(REPRODUCIBLE_COLUMNS), "shapes": shapes})
-
-
-def patch_points(profile: str) -> int:
-    """K of ``profile``'s network: pca_frames.k for every shape the model reads."""
-    return PROFILES[profile].network.patch_points
-
-
-def global_points(profile: str) -> int:
-    """R of ``profile``'s network: the fewest points per global sample (global_sampling.r) it can read."""
-    return PROFILES[profile].network.global_points
 
 
 def confidence_read(params: TrainParams) -> tuple[str, ...]:
@@ -140,6 +140,12 @@ def key_extra(view: DatasetView, shape: str | None, params: TrainParams) -> dict
     return torch_build(uses_cuda=True)
 
 
+def has_training_shapes(view: DatasetView, member: None) -> bool:
+    """A dataset gets a train unit only where it has training shapes (a test-only dataset reads another's)."""
+    return bool(view.groups.get("train"))
+
+
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=TrainParams, deps=_DEPS, scope="global",
+              applies=has_training_shapes,
               key_extra=key_extra,
               description="the two-branch network trained with confidence weights")

@@ -62,7 +62,7 @@ class QSTN(nn.Module):
     widths: (c1, c2, c3, f1, f2) positive ints, default ``PAPER_WIDTHS``: per-point 1x1 convs 3 -> c1 -> c2 -> c3
     (each BatchNorm + ReLU), max-pool over the K points, FC c3 -> f1 -> f2 (BatchNorm + ReLU) and f2 -> 4.
     The identity quaternion (1, 0, 0, 0) is added to the last layer's output, so an output of zero means no
-    rotation; the sum is normalised to unit length and turned into R by ``quat_to_rotmat``.
+    rotation, and that layer starts at zero, so an untrained QSTN is the identity; the sum is normalised to unit length and turned into R by ``quat_to_rotmat``.
     BatchNorm over the pooled features needs B >= 2 in training mode.
     """
 
@@ -81,6 +81,11 @@ class QSTN(nn.Module):
             *_layer(nn.Linear(f1, f2), nn.BatchNorm1d(f2)),
             nn.Linear(f2, 4),
         )
+        # The inputs are already PCA-aligned, so training starts from no rotation (the spatial-transformer
+        # convention): PyTorch's default init of the last layer rotated the patches by about 70 degrees on average
+        # at the start, undoing the alignment (docs/method.md §3.2).
+        nn.init.zeros_(self.head[-1].weight)
+        nn.init.zeros_(self.head[-1].bias)
         self.register_buffer("identity", torch.tensor([1.0, 0.0, 0.0, 0.0]), persistent=False)
 
     def forward(self, patch: torch.Tensor) -> QSTNOutput:

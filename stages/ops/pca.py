@@ -45,6 +45,12 @@ def cloud_degeneracy(points: np.ndarray) -> str | None:
     return None
 
 
+def patch_radius(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """(Q,) float32 radius of each patch: the distance from its query (idx[:, 0]) to its last, farthest point
+    (idx[:, -1]; kNN rows are sorted by distance). points (N, 3) float; idx (Q, k) int ids."""
+    return np.linalg.norm(points[idx[:, -1]] - points[idx[:, 0]], axis=1).astype(np.float32)
+
+
 def pca_frames(points: np.ndarray, idx: np.ndarray, radius: np.ndarray, *, block: int = DEFAULT_BLOCK) -> np.ndarray:
     """(Q, 3, 3) float32 frames U of the normalised patches, columns in decreasing variance (column 2 ~ normal).
 

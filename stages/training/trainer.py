@@ -74,6 +74,16 @@ PROFILES = {
 }
 
 
+def patch_points(profile: str) -> int:
+    """K of ``profile``'s network: pca_frames.k for every shape the model reads."""
+    return PROFILES[profile].network.patch_points
+
+
+def global_points(profile: str) -> int:
+    """R of ``profile``'s network: the fewest points per global sample (global_sampling.r) it can read."""
+    return PROFILES[profile].network.global_points
+
+
 def _device():
     import torch
 

@@ -345,7 +345,7 @@ def test_exported_model_estimates_a_users_cloud_as_the_predict_stage_does(tiny, 
                  str(tmp_path / "junk.pt")]) == 1
     err = capsys.readouterr().err
     assert "junk.pt: not a readable torch file" in err and "\n" not in err.strip()
-    assert main(["estimate", str(tmp_path / "c.xyz"), "--method", "model"]) == 2
+    assert main(["estimate", str(tmp_path / "c.xyz"), "--method", "pca", "--checkpoint", str(tmp_path / "m.pt")]) == 2
 
 
 def test_a_plan_restricted_to_a_stage_is_the_full_plan_of_that_stages_closure(tiny):
@@ -387,3 +387,40 @@ def test_the_main_job_ends_with_table_1_of_the_rows_that_exist(tiny, tmp_path, c
     assert " reused in " in lines[0] and "computed" not in lines[0]
     assert lines[1].startswith("tiny: unoriented normal RMSE") and "Average" in lines[2]
     assert any(line.startswith("PCA (k=112) ") for line in lines) and not any("quoted" in line for line in lines)
+
+
+def test_a_test_only_dataset_is_predicted_by_the_other_datasets_network_without_retraining(tiny, tmp_path):
+    ws, manifest, root = tiny
+    extra = tmp_path / "other.yaml"
+    extra.write_text("datasets:\n  other:\n    kind: generated\n    points: 2000\n    pidx: 80\n    train: []\n"
+                     "    test: [ball]\n    analytic: []\n")
+    mine = Workspace(PIPELINE, [SHIPPED_MANIFEST, manifest, extra], root / "cache")
+    params = {**PARAMS, "predict": {"model": "tiny"}}
+    plan = mine.plan(["other"], only=["predict"], params=params)
+    actions = {str(i.unit): i.action for i in plan}
+    assert actions["train:tiny"] == "reuse" and "train:other" not in actions
+    assert {u for u, a in actions.items() if a == "run"} == {u for u in actions if u.startswith(tuple(
+        f"{s}:other/" for s in ("source", "queries", "knn", "global_sampling", "pca_frames", "predict")))}
+    shape = "ball2k_noise_white_1.00e-01"
+    assert mine.run(plan=[i for i in plan if i.unit.member in (None, shape) or i.unit.dataset == "tiny"],
+                    scheduler="sync").ok
+    trained = mine.open("train", "tiny", params=PARAMS)
+    stored = mine.open("predict", "other", shape, params=params)
+    assert stored.attrs["methods"] == ws.open("predict", "tiny", "d202k", params=PARAMS).attrs["methods"]
+    network = trained.attrs["config"]["network"]
+    k, r = network["patch_points"], network["global_points"]
+    load = {s: mine.open(s, "other", shape, params=params) for s in ("source", "queries", "knn", "pca_frames",
+                                                                    "global_sampling")}
+    # the test side's frames follow the model's profile, though 'other' trains nothing
+    frames_item = next(i for i in plan if i.unit.stage == "pca_frames" and i.unit.dataset == "other")
+    assert frames_item.derived == {"k": "train.profile=quick"} and load["pca_frames"].attrs["k"] == k
+    from stages.ops.patches import ShapeArrays
+    from stages.training.inference import load_network, predict_normals
+    arrays = ShapeArrays(load["source"]["points"], load["source"]["normals"], load["queries"]["ids"],
+                         load["knn"]["idx"][:, :k], load["pca_frames"]["radius"], load["pca_frames"]["frames"],
+                         np.ascontiguousarray(load["global_sampling"]["idx"][:1, :, :r]),
+                         load["global_sampling"]["dmax"])
+    expected = predict_normals(load_network(trained), arrays, network["global_branch"])
+    np.testing.assert_array_equal(stored["normals"][0], expected)
+    # without a model the test-only dataset has baseline rows and no predictions
+    assert not [i for i in mine.plan(["other"], params=PARAMS) if i.unit.stage in ("predict", "train")]

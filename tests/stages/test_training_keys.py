@@ -101,10 +101,21 @@ def test_a_sigma_decides_only_its_own_confidence(tmp_path):
 
 def test_a_plan_of_pca_frames_alone_keeps_the_patch_size_trains_profile_derives(ws):
     """train is outside pca_frames' closure, yet its profile decides pca_frames.k for the whole plan."""
-    from stages.dag.train import patch_points
+    from stages.training.trainer import patch_points
 
     alone = ws.plan(["tiny"], only=["pca_frames"], params=CPU)
     full = [i for i in ws.plan(["tiny"], params=CPU) if i.unit.stage == "pca_frames"]
     assert {i.unit.stage for i in alone} == {"source", "queries", "knn", "pca_frames"}
     assert [(i.unit, i.key) for i in alone if i.unit.stage == "pca_frames"] == [(i.unit, i.key) for i in full]
     assert {i.params.k for i in alone if i.unit.stage == "pca_frames"} == {patch_points("cpu")} != {None}
+
+
+def test_an_epochs_override_scales_the_profiles_learning_rate_milestones():
+    from stages.dag.train import TrainParams, scaled_milestones, train_config
+    from stages.training.trainer import PROFILES
+
+    assert train_config(TrainParams(profile="cpu")).milestones == PROFILES["cpu"].milestones == (25, 40)
+    assert train_config(TrainParams(profile="cpu", epochs=50)).milestones == (25, 40)
+    assert train_config(TrainParams(profile="cpu", epochs=12)).milestones == (6, 10)
+    assert train_config(TrainParams(profile="paper", epochs=100)).milestones == (50, 75, 100)
+    assert scaled_milestones((7,), 10, 1) == (1,)  # never the first epoch

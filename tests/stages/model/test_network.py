@@ -116,6 +116,8 @@ def test_qstn_rotation_comes_from_the_patch_and_turns_both_inputs():
     config = NetworkConfig.tiny()
     torch.manual_seed(1)
     net = Network(config).eval()
+    with torch.no_grad():  # a QSTN that rotates (an untrained one is the identity)
+        net.qstn.head[-1].weight.normal_()
     patch, global_sample = _inputs(config, 3)
     with torch.no_grad():
         out = net(patch, global_sample)

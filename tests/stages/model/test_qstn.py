@@ -70,7 +70,9 @@ def test_bad_quaternions_are_refused(q, message):
 def test_qstn_outputs_unit_quaternions_and_rotations():
     torch.manual_seed(0)
     qstn = QSTN((8, 16, 32, 16, 8))
+    torch.nn.init.normal_(qstn.head[-1].weight)  # away from its identity start
     out = qstn(torch.randn(4, 50, 3))
+    assert not torch.allclose(out.rotation, torch.eye(3).expand(4, 3, 3), atol=0.1)
     assert out.rotation.shape == (4, 3, 3) and out.quaternion.shape == (4, 4)
     torch.testing.assert_close(out.quaternion.norm(dim=1), torch.ones(4))
     torch.testing.assert_close(out.rotation, quat_to_rotmat(out.quaternion))
@@ -78,13 +80,19 @@ def test_qstn_outputs_unit_quaternions_and_rotations():
                                atol=1e-6, rtol=0)
 
 
-def test_qstn_with_a_zero_last_layer_gives_the_identity():
+def test_an_untrained_qstn_is_the_identity_and_learns_away_from_it():
+    torch.manual_seed(0)
     qstn = QSTN((8, 16, 32, 16, 8))
-    torch.nn.init.zeros_(qstn.head[-1].weight)
-    torch.nn.init.zeros_(qstn.head[-1].bias)
-    out = qstn(torch.randn(3, 20, 3))
+    patch = torch.randn(3, 20, 3)
+    out = qstn(patch)
     torch.testing.assert_close(out.quaternion, torch.tensor([1.0, 0.0, 0.0, 0.0]).expand(3, 4))
     torch.testing.assert_close(out.rotation, torch.eye(3).expand(3, 3, 3))
+    # the zero last layer still gets a gradient: one step towards a target rotation moves it
+    target = quat_to_rotmat(torch.tensor([[0.9, 0.3, 0.1, 0.2]]).expand(3, 4))
+    optimiser = torch.optim.SGD(qstn.parameters(), lr=0.1)
+    (out.rotation - target).square().sum().backward()
+    optimiser.step()
+    assert not torch.allclose(qstn(patch).rotation, torch.eye(3).expand(3, 3, 3), atol=1e-4)
 
 
 def test_paper_qstn_has_pcpnet_parameter_count():
