@@ -11,12 +11,12 @@ from pathlib import Path
 from pipeline.api import Workspace
 from pipeline.manifest import manifests_in_effect
 from pipeline.stage import Pipeline
-from stages.commands import estimate, experiments, export, model, reconstruct, report
+from stages.commands import estimate, experiments, export, model, reconstruct, report, ship
 from stages.commands.inspect_confidence import inspect_confidence
 from stages.commands.inspect_training import inspect_training
 from stages.commands.run_summary import summarise_run
 from stages.dag import (baseline, confidence, evaluate, global_sampling, imported, knn, neural_field, orient,
-                        pca_frames, predict, queries, source, tables, train, twin_match)
+                        pca_frames, predict, pretrained, queries, source, tables, train, twin_match)
 from stages.datasets import KINDS, resolve_dataset
 
 SHIPPED_MANIFEST = Path(__file__).resolve().parents[1] / "data_manifest.yaml"
@@ -24,7 +24,8 @@ SHIPPED_MANIFEST = Path(__file__).resolve().parents[1] / "data_manifest.yaml"
 PIPELINE = Pipeline(
     stages=(source.STAGE, queries.STAGE, knn.STAGE, global_sampling.STAGE, pca_frames.STAGE, twin_match.STAGE,
             dataclasses.replace(confidence.STAGE, inspector=inspect_confidence), baseline.STAGE,
-            dataclasses.replace(train.STAGE, inspector=inspect_training), predict.STAGE, neural_field.STAGE,
+            dataclasses.replace(train.STAGE, inspector=inspect_training), predict.STAGE, pretrained.STAGE,
+            neural_field.STAGE,
             orient.STAGE, imported.STAGE, evaluate.STAGE, tables.STAGE),
     resolve_dataset=resolve_dataset,
     dataset_kinds=KINDS,
@@ -40,7 +41,7 @@ def workspace(cache: Path | str | None = None, manifests: list[Path | str] = ())
 
 # the domain's commands beside the engine's own (pipeline.cli.ENGINE_COMMANDS), in the order --help lists them
 COMMANDS = (*export.COMMANDS, *report.COMMANDS, *experiments.COMMANDS, *estimate.COMMANDS, *model.COMMANDS,
-            *reconstruct.COMMANDS)
+            *reconstruct.COMMANDS, *ship.COMMANDS)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,6 +1,7 @@
 """``normals estimate CLOUD``: normals for a user's own cloud by PCA or n-jet over its k nearest neighbours, or by
-a trained network (``--method model --checkpoint FILE``; stages/training/inference.py), with a progress bar for large
-clouds.
+a trained network (``--method model``: the shipped pretrained one, or ``--checkpoint FILE``;
+stages/training/inference.py), with a progress bar for large clouds. The help and the result line state the
+method's measured accuracy from the shipped model's card (stages/pretrained), so a user can choose knowingly.
 """
 from __future__ import annotations
 
@@ -18,11 +19,28 @@ from stages.ops.pca import cloud_degeneracy
 from stages.training.inference import cloud_normals
 
 
+def accuracy_class(method: str, k: int | None = None) -> str:
+    """What the shipped card measured for ``method`` ('model': the pretrained network; 'pca' at ``k`` = 112, the
+    k the card's PCA row uses): e.g. ``RMSE 11.9° on synth's test set, 14.3° on real meshes``; '' if not measured."""
+    from stages import pretrained
+
+    try:
+        card = pretrained.card(pretrained.DEFAULT)
+    except SetupError:
+        return ""
+    key = "network" if method == "model" else f"pca_k{k}" if method == "pca" else None
+    figures = [f"{values[key]:.1f}° on {where}" for where, values in card.accuracy.items() if key in values]
+    return f"Average RMSE {', '.join(figures)}" if figures else ""
+
+
 def _args(parser: argparse.ArgumentParser) -> None:
+    model, pca = accuracy_class("model"), accuracy_class("pca", 112)
     parser.add_argument("cloud", type=Path, help=".xyz, .ply, .pcd or any file trimesh reads")
     parser.add_argument("--method", choices=("pca", "jet", "model"), default="pca",
-                        help="'model': a trained network (--checkpoint FILE from `normals export-model`)")
-    parser.add_argument("--checkpoint", type=Path, default=None, help="model file for --method model")
+                        help="'model': a trained network, the shipped pretrained one unless --checkpoint"
+                             + (f" (measured: {model}; PCA at k=112: {pca}; see MODEL_CARD.md)" if model else ""))
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="a model file from `normals export-model` for --method model (default: the shipped one)")
     parser.add_argument("--k", type=int, default=112, help="neighbours per point, itself included (default 112)")
     parser.add_argument("--degree", type=int, default=2, help="jet degree (default 2)")
     parser.add_argument("--orient", choices=("mst", "neural_gf"), default=None,
@@ -36,8 +54,8 @@ def cmd_estimate(args: argparse.Namespace, ws: None) -> int:
     from rich.console import Console
     from rich.progress import Progress
 
-    if (args.method == "model") != (args.checkpoint is not None):
-        raise SetupError("--checkpoint FILE goes with --method model, and --method model needs it")
+    if args.checkpoint is not None and args.method != "model":
+        raise SetupError("--checkpoint FILE goes with --method model")
     out = args.out or args.cloud.with_name(args.cloud.stem + ".normals.ply")
     # checked before the work, so a bad --out does not cost the whole estimate
     if out.is_dir():
@@ -46,7 +64,11 @@ def cmd_estimate(args: argparse.Namespace, ws: None) -> int:
         raise SetupError(f"--out {out}: folder {out.parent} does not exist")
     if out.suffix.lower() not in OUTPUT_SUFFIXES:
         raise SetupError(f"--out {out}: unknown output format {out.suffix!r} (use {', '.join(OUTPUT_SUFFIXES)})")
-    model = load_model_file(args.checkpoint) if args.checkpoint else None
+    model = None
+    if args.method == "model":
+        from stages import pretrained
+
+        model = load_model_file(args.checkpoint or pretrained.card(pretrained.DEFAULT).verified_file())
     points = read_cloud(args.cloud)
     # Refused, not warned about: every normal of such a cloud would be arbitrary, and a written file of them reads
     # as valid to whatever consumes it next.
@@ -69,8 +91,10 @@ def cmd_estimate(args: argparse.Namespace, ws: None) -> int:
 
         normals = orient_neural_gf(points, normals, NeuralGFConfig.cpu())
     files = write_normals(out, points, normals)
+    measured = accuracy_class(args.method, args.k) if args.checkpoint is None else ""
     how = (model.label if model else f"{args.method}, k={args.k}") + (
-        f", oriented by {args.orient}" if args.orient else ", unoriented")
+        f", oriented by {args.orient}" if args.orient else ", unoriented") + (
+        f"; measured {measured}" if measured else "")
     print(f"{len(points)} normals ({how}) -> {', '.join(map(str, files))}", file=sys.stdout)
     return 0
 

@@ -32,6 +32,9 @@ def test_each_stage_writes_exactly_its_declared_arrays_deterministically(tiny, t
     if stage == "neural_field":
         assert units == []
         pytest.skip("neural_field has units only where orient's methods hold neural_gf (test_neural_field_stage.py)")
+    if stage == "pretrained":
+        assert units == []
+        pytest.skip("pretrained has units only where pretrained.model names a shipped model (test_pretrained.py)")
     assert units
     for item in units:
         store = ws.open(stage, "tiny", item.unit.member, params=PARAMS)

@@ -1,0 +1,84 @@
+"""Stage ``pretrained``: a network shipped with the package (stages/pretrained) predicting a test shape's evaluation
+points -> one normal row (stages/normal_rows.py): normals (1,P,3) f32 in the world frame, family ``network`` with
+the card's label marked as pretrained (so ``orient.sources=[network]`` orients it too). Off unless ``model`` names a
+shipped model (the default dataset's manifest entry does: the main job shows it beside the model it trains).
+
+It reads the cached kNN and global draws but makes its own PCA frames at the network's patch size K: the dataset's
+``pca_frames`` follow the model trained in it (``train.profile``), whose K may differ. The model file's checksum is
+in the key (an input file), as is the torch build of the forward pass (one thread, as ``predict``).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from pydantic import Field
+
+from pipeline.context import Context
+from pipeline.datasets import DatasetView
+from pipeline.stage import Dep, Derived, Params, Result, Stage
+from stages import pretrained
+from stages.formats.model_file import load_model_file
+from stages.normal_rows import KIND, OUTPUT, Row, rows_result
+from stages.ops.patches import ShapeArrays
+from stages.ops.pca import patch_radius, pca_frames
+from stages.selectors import is_test_shape
+from stages.training.inference import network_from_parts, predict_normals
+from stages.training.threads import torch_build
+
+NAME = "pretrained"
+VERSION = 1
+OUTPUTS = (OUTPUT,)
+
+
+class PretrainedParams(Params):
+    model: str | None = Field(None, description="a shipped model's name (stages/pretrained); None: no row")
+
+
+def row_label(card: pretrained.Card) -> str:
+    """The table row name: the card's label marked as shipped, e.g. ``Ours(N) [cpu] (pretrained on synth)``."""
+    return f"{card.label} (pretrained on {card.trained.get('dataset', '?')})"
+
+
+def compute(ctx: Context, params: PretrainedParams) -> Result:
+    card = pretrained.card(params.model)
+    model_file = load_model_file(card.verified_file())
+    k, r = card.patch_points, card.global_points
+    source, sample = ctx.load("source"), ctx.load("global_sampling")
+    points = source["points"]
+    idx = np.ascontiguousarray(ctx.load("knn")["idx"][:, :k])
+    radius = patch_radius(points, idx)
+    arrays = ShapeArrays(points, source["normals"], ctx.load("queries")["ids"], idx, radius,
+                         pca_frames(points, idx, radius), np.ascontiguousarray(sample["idx"][:1, :, :r]),
+                         sample["dmax"])
+    network = network_from_parts(model_file.network, model_file.weights, model_file.layout)
+    normals = predict_normals(network, arrays, model_file.network["global_branch"])
+    return rows_result([Row("network", train=row_label(card))], normals[None], len(normals))
+
+
+def has_model(view: DatasetView, params: PretrainedParams) -> bool:
+    return params.model is not None
+
+
+def model_files(view: DatasetView, shape: str | None, params: PretrainedParams) -> dict[str, Path]:
+    return {} if params.model is None else {params.model: pretrained.card(params.model).file}
+
+
+def patch_points(model: str | None) -> int | None:
+    return None if model is None else pretrained.card(model).patch_points
+
+
+def global_points(model: str | None) -> int | None:
+    return None if model is None else pretrained.card(model).global_points
+
+
+def key_extra(view: DatasetView, shape: str | None, params: PretrainedParams) -> dict:
+    return torch_build(uses_cuda=False)
+
+
+STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=PretrainedParams, key_extra=key_extra,
+              input_files=model_files,
+              deps=(Dep("source"), Dep("queries"), Dep("knn", derive=(Derived("k", ("model",), patch_points, True),)),
+                    Dep("global_sampling", derive=(Derived("r", ("model",), global_points, True),))),
+              applies=is_test_shape, enabled=has_model, provides=(KIND,),
+              description="a shipped pretrained network's normals at the evaluation points")
