@@ -5,8 +5,8 @@ evaluated it:
     normals ship-model --train synth --test synth --test meshes -p train.profile=cpu [--name NAME]
 
 It trains or evaluates nothing itself: the training unit and every test dataset's ``tables`` must be complete
-(``normals report --train ... --test ...`` makes them), so the card's figures are the report's. MODEL_CARD.md,
-beside the files, is written by hand from the card.
+(``normals report --train ... --test ...`` makes them), so the card's figures are the report's.
+stages/pretrained/MODEL_CARD.md, beside the files, is written by hand from the card.
 """
 from __future__ import annotations
 
