@@ -465,8 +465,8 @@ def build_plans(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache,
 @dataclass
 class _PlanState:
     """One selection's planning: its items so far, each planned dataset's units, the (dataset, stage) closures planned
-    for other datasets' readers, and what all selections share. shared: (dataset, stage, the setting of it and its upstream stages) -> member -> the item
-    already built for it under that setting (in another selection)."""
+    for other datasets' readers, and what all selections share. shared: (dataset, stage, the setting of it and its
+    upstream stages) -> member -> the item already built for it under that setting (in another selection)."""
 
     selection: Selection
     digests: FileDigests

@@ -21,7 +21,7 @@ from stages.training.inference import cloud_normals
 
 def accuracy_class(method: str, k: int | None = None) -> str:
     """What the shipped card measured for ``method`` ('model': the pretrained network; 'pca' at ``k`` = 112, the
-    k the card's PCA row uses): e.g. ``RMSE 11.9° on synth's test set, 14.3° on real meshes``; '' if not measured."""
+    k the card's PCA row uses), e.g. ``Average RMSE 15.0° on synth, 16.7° on meshes``; '' if not measured."""
     from stages import pretrained
 
     try:
@@ -35,10 +35,10 @@ def accuracy_class(method: str, k: int | None = None) -> str:
 
 def _args(parser: argparse.ArgumentParser) -> None:
     model, pca = accuracy_class("model"), accuracy_class("pca", 112)
+    measured = f" (measured: {model}; PCA at k=112: {pca}; see stages/pretrained/MODEL_CARD.md)" if model else ""
     parser.add_argument("cloud", type=Path, help=".xyz, .ply, .pcd or any file trimesh reads")
     parser.add_argument("--method", choices=("pca", "jet", "model"), default="pca",
-                        help="'model': a trained network, the shipped pretrained one unless --checkpoint"
-                             + (f" (measured: {model}; PCA at k=112: {pca}; see MODEL_CARD.md)" if model else ""))
+                        help="'model': a trained network, the shipped pretrained one unless --checkpoint" + measured)
     parser.add_argument("--checkpoint", type=Path, default=None,
                         help="a model file from `normals export-model` for --method model (default: the shipped one)")
     parser.add_argument("--k", type=int, default=112, help="neighbours per point, itself included (default 112)")

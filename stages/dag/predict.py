@@ -71,6 +71,7 @@ def has_model(view: DatasetView, params: PredictParams) -> bool:
     without ``model`` has baseline rows only)."""
     return params.model is not None or bool(view.groups.get("train"))
 
+
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=PredictParams, key_extra=key_extra,
               deps=(Dep("source"), Dep("queries"), Dep("knn"),
                     Dep("global_sampling", derive=(Derived("r", ("train.profile",), global_points, at_least=True),)),

@@ -62,7 +62,8 @@ class QSTN(nn.Module):
     widths: (c1, c2, c3, f1, f2) positive ints, default ``PAPER_WIDTHS``: per-point 1x1 convs 3 -> c1 -> c2 -> c3
     (each BatchNorm + ReLU), max-pool over the K points, FC c3 -> f1 -> f2 (BatchNorm + ReLU) and f2 -> 4.
     The identity quaternion (1, 0, 0, 0) is added to the last layer's output, so an output of zero means no
-    rotation, and that layer starts at zero, so an untrained QSTN is the identity; the sum is normalised to unit length and turned into R by ``quat_to_rotmat``.
+    rotation, and that layer starts at zero, so an untrained QSTN is the identity; the sum is normalised to unit
+    length and turned into R by ``quat_to_rotmat``.
     BatchNorm over the pooled features needs B >= 2 in training mode.
     """
 

@@ -3,8 +3,8 @@ the shapes of dataset B.
 
 Toy: per-shape ``gen`` (params k, scale); global ``fit`` on a dataset's ``f*`` shapes (only a dataset that has
 some gets a unit; ``profile`` decides gen.k there); per-shape ``score`` on the other shapes, reading ``fit`` of
-dataset ``score.model`` (None or its own name: its own) and asking gen.k of ``fit.profile`` (a field of another stage); a dataset
-without ``f*`` shapes and no ``model`` has no score units (``Stage.enabled``).
+dataset ``score.model`` (None or its own name: its own) and asking gen.k of ``fit.profile`` (a field of another
+stage); a dataset without ``f*`` shapes and no ``model`` has no score units (``Stage.enabled``).
 """
 from __future__ import annotations
 
