@@ -16,7 +16,8 @@ from pipeline.stage import Dep, Output, Params, Result, Stage
 from stages.ops.global_sampling import global_sample
 
 NAME = "global_sampling"
-VERSION = 1
+# 2: rows drawn by rejection from a cell envelope (the same law, other bits: docs/method.md §2.4)
+VERSION = 2
 
 
 class GlobalSamplingParams(Params):

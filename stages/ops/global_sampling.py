@@ -1,4 +1,4 @@
-"""Global samples of a cloud per query point (seed eq. 1 as docs/method.md §2.4 resolves it), by exponential keys.
+"""Global samples of a cloud per query point (seed eq. 1 as docs/method.md §2.4 resolves it), by rejection sampling.
 
 In:  points (N, 3) float32/float64, the whole cloud; queries (Q,) integer point ids; r = r', the sample size
      (1200); draws D; seed, the shape's seed entropy.
@@ -13,9 +13,18 @@ Out: ``GlobalSample(idx, dmax, r_set)``:
 Per query and draw, with d_j = ||p_j - p_query|| and the weights
     g_j = clip(1 - 1.5 d_j / dmax, 0.05, 1), then g_j = 1 for j in R (m uniform distinct ids),
 the r ids are drawn sequentially without replacement with probability proportional to g among the ids not yet
-drawn. The draw uses exponential keys: key_j = E_j / g_j with E_j ~ Exp(1), the r smallest keys in increasing
-order (Efraimidis-Spirakis); this has exactly the law of the sequential draw. If the query was not drawn it
-replaces slot 0. ``sampling_weights`` rebuilds g from (points, query, dmax, R) bit for bit, for inspection.
+drawn. If the query was not drawn it replaces slot 0. ``sampling_weights`` rebuilds g from (points, query, dmax, R)
+bit for bit, for inspection.
+
+How (docs/method.md §2.4, "computing the draw"): ids proposed from an envelope h >= g and accepted with
+probability g_j / h_j are independent draws from g / sum g, and the first occurrences of such a stream are exactly
+the sequential draw without replacement. The envelope puts mass 1 on each member of R and, on every other point,
+the bound of g over its grid cell (the cell's bounding box is no nearer the query than its points), so about 80%
+of proposals are kept and only the proposed ids' distances are computed: a row costs O(r + cells), not O(N). A
+row that has not finished after N proposals (small clouds, r close to N) draws its remaining ids by exponential
+keys over the ids not yet drawn (key_j = E_j / g_j, the smallest in increasing order: Efraimidis-Spirakis), which
+continues the same law. dmax is the exact maximum distance, found among the points that can reach it (points
+sorted by their distance to the centroid; the triangle inequality rules out the rest).
 
 Randomness: query q's row in draw d comes from ``query_rng(seed, d, queries[q])`` alone, so a row never depends
 on the block size, on D, or on which other queries are asked for (and a repeated query id repeats its row).
@@ -38,13 +47,24 @@ from stages.ops._checks import check_points
 _WORKERS = Literal[-1] | Count
 _SEED_SEQUENCE = Annotated[tuple[NonNegativeInt, ...], MinLen(1)]
 
-# Queries per vectorised block of distances and weights: two (block, N) float64 arrays, 13 MB each at block = 16
-# and N = 100k. The draw itself runs row by row on 100k-element arrays, so wider blocks gain nothing.
+# Queries per block a thread takes at a time. A row's cost no longer grows with N, so the block only bounds the
+# threads' scheduling overhead and the (block, 64) distances of the dmax bound.
 DEFAULT_BLOCK = 16
 
 # docs/method.md §2.4: weights fall by 1.5 per d_max, floored at 0.05; R holds int(r / 1.5) ids (§9.1).
 FALLOFF = 1.5
 FLOOR = 0.05
+
+# Proposals a row may make, per point of the cloud, before it draws the rest by exponential keys: past N proposals
+# the O(N) key pass costs no more than the proposals already made.
+PROPOSAL_BUDGET = 1.0
+# The share of the cells' proposals a typical row accepts (0.8 on synth's torus at 8 cells per axis): it sizes a
+# row's first round of proposals, so that most rows need one round and a short second one.
+CELL_ACCEPTANCE = 0.8
+# Grid cells per axis of the proposal envelope: 512 cells, about a few hundred non-empty on a surface.
+CELLS_PER_AXIS = 8
+# Points nearest the top of the centroid order whose distances give each query a lower bound on its dmax.
+BOUND_POINTS = 64
 
 
 class GlobalSample(NamedTuple):
@@ -85,8 +105,8 @@ def global_sample(
 
     points: (N, 3) float, finite. queries: (Q,) integer ids in [0, N). r: int >= 1. draws: int >= 1.
     seed: a non-negative int or a sequence of them (the shape's entropy). block: int >= 1, queries per
-    vectorised block (bounds memory to a few block * N floats, never changes the result). workers: threads
-    that draw blocks at once, an int >= 1 or -1 for one per core (never changes the result).
+    thread task (never changes the result). workers: threads that draw blocks at once, an int >= 1 or -1 for one
+    per core (never changes the result).
     """
     points = check_points(points)
     n = len(points)
@@ -101,24 +121,26 @@ def global_sample(
     r_set = np.full((draws, len(queries), m), -1, dtype=np.int32)
     dmax = np.empty(len(queries), dtype=np.float32)
     coords = np.asarray(points, dtype=np.float64).T.copy()
+    cloud = _Cloud(coords, *coords, _Cells(coords))
+    farthest = _FarthestPoint(coords)
 
     def fill_block(start: int) -> None:
         check_interrupted()  # an interrupted run stops within one block instead of finishing the cloud
         rows = slice(start, start + block)
         ids = queries[rows]
-        dist = _distances(coords, coords[:, ids])
-        dmax[rows] = dist.max(axis=1)
+        dmax[rows] = farthest.distances(ids)
         if n < r:
             for draw in range(draws):
                 for row, query in enumerate(ids):
                     idx[draw, start + row, :n] = _rng(entropy, draw, query).permutation(n)
             return
-        weights = _weights(dist, dmax[rows])
+        scratch = _Scratch.blank(n)
         for draw in range(draws):
-            idx[draw, rows], r_set[draw, rows] = _draw(weights, ids, r, m, entropy, draw)
+            for row, query in enumerate(ids):
+                idx[draw, start + row], r_set[draw, start + row] = _draw_row(
+                    cloud, int(query), dmax[start + row], r, m, _rng(entropy, draw, query), scratch)
 
-    # Blocks write disjoint rows and each row depends on its own generator alone, so threads cannot change a bit;
-    # the exponentials, divisions and partitions release the GIL.
+    # Blocks write disjoint rows and each row depends on its own generator alone, so threads cannot change a bit.
     with ThreadPoolExecutor(_thread_count(workers)) as pool:
         list(pool.map(fill_block, range(0, len(queries), block)))
     return GlobalSample(idx, dmax, r_set)
@@ -136,7 +158,7 @@ def sampling_weights(points: np.ndarray, query: int, dmax: float, r_set: np.ndar
     r_set = _check_ids("r_set", r_set, len(points), allow_fill=True)
     check("dmax", dmax, NonNegativeFloat)
     coords = np.asarray(points, dtype=np.float64).T
-    weights = _weights(_distances(coords, coords[:, [query]]), np.asarray([dmax], dtype=np.float32))[0]
+    weights = _weights(_distances(coords, coords[:, [query]]), np.asarray([[dmax]], dtype=np.float32))[0]
     weights[r_set[r_set >= 0]] = 1.0
     return weights
 
@@ -148,7 +170,8 @@ def _rng(entropy: list[int], draw: int, query: int) -> np.random.Generator:
 def _distances(coords: np.ndarray, centres: np.ndarray) -> np.ndarray:
     """(B, N) float64 distances from centres (3, B) to coords (3, N), one coordinate at a time.
 
-    Coordinate-wise differences (not |p|^2 + |q|^2 - 2pq) so that a single query and a block give the same bits.
+    Coordinate-wise differences (not |p|^2 + |q|^2 - 2pq) so that any subset of points, a single query and a block
+    give the same bits: a weight computed for a proposal equals the one ``sampling_weights`` rebuilds.
     """
     squared = (coords[0][None, :] - centres[0][:, None]) ** 2
     squared += (coords[1][None, :] - centres[1][:, None]) ** 2
@@ -157,32 +180,191 @@ def _distances(coords: np.ndarray, centres: np.ndarray) -> np.ndarray:
 
 
 def _weights(dist: np.ndarray, dmax: np.ndarray) -> np.ndarray:
-    """(B, N) float64 g before R. Divides by the float32 dmax that is returned, so that g can be rebuilt exactly."""
-    scale = np.asarray(dmax, dtype=np.float64)
+    """float64 g before R of distances dist (any shape) to queries of float32 dmax (broadcast against dist: (P,) for
+    (P,) distances, (1, 1) for one query's (1, N)). Divides by the float32 dmax that is returned, so that g can be
+    rebuilt exactly."""
+    scale = np.broadcast_to(np.asarray(dmax, dtype=np.float64), dist.shape)
     # A cloud of coincident points has dmax = 0: every point sits at the query, so every weight is 1.
-    ratio = np.divide(dist, scale[:, None], out=np.zeros_like(dist), where=scale[:, None] > 0)
+    ratio = np.divide(dist, scale, out=np.zeros_like(dist), where=scale > 0)
     return np.clip(1.0 - FALLOFF * ratio, FLOOR, 1.0, out=ratio)
 
 
-def _draw(
-    weights: np.ndarray, ids: np.ndarray, r: int, m: int, entropy: list[int], draw: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """One draw for a block: (B, r) ids in draw order with the query forced in, and (B, m) R sets."""
-    n = weights.shape[1]
-    chosen = np.empty((len(ids), r), dtype=np.int64)
-    r_set = np.empty((len(ids), m), dtype=np.int64)
-    stride = max(1, n // (8 * r))
-    for row, query in enumerate(ids):
-        rng = _rng(entropy, draw, query)
-        r_set[row] = rng.choice(n, m, replace=False)
-        exponential = rng.standard_exponential(n)
-        keys = exponential / weights[row]
-        # Members of R have weight 1, whatever their distance: their key is the bare exponential.
-        keys[r_set[row]] = exponential[r_set[row]]
-        chosen[row] = _smallest(keys, r, stride)
-    absent = ~(chosen == ids[:, None]).any(axis=1)
-    chosen[absent, 0] = ids[absent]
+class _FarthestPoint:
+    """Exact distance from a query to the farthest point of the cloud, without measuring every point.
+
+    coords (3, N) float64. Points are sorted by their distance rho to the centroid. A point p can only be farther
+    from q than a bound b if rho_p >= b - rho_q (triangle inequality), so with b the farthest of the BOUND_POINTS
+    outermost points, only the outermost prefix passing that test is measured. The maximum is the same float as a
+    full scan's: the same formula, over a set holding the farthest point.
+    """
+
+    def __init__(self, coords: np.ndarray):
+        centroid = coords.mean(axis=1)
+        rho = np.sqrt(((coords - centroid[:, None]) ** 2).sum(axis=0))
+        order = np.argsort(-rho, kind="stable")
+        self.coords, self.centroid = coords, centroid
+        self.outer = np.ascontiguousarray(coords[:, order])
+        self.rho = rho[order]
+
+    def distances(self, ids: np.ndarray) -> np.ndarray:
+        """(B,) float64 dmax of the query ids (B,)."""
+        centres = self.coords[:, ids]
+        bound = _distances(self.outer[:, :BOUND_POINTS], centres).max(axis=1)
+        rho_q = np.sqrt(((centres - self.centroid[:, None]) ** 2).sum(axis=0))
+        # The margin covers rounding in rho and in the bound (a few ulp of the cloud's extent).
+        threshold = bound - rho_q - 1e-9 * (bound + rho_q)
+        # rho is decreasing: the candidates are the prefix with rho >= threshold
+        counts = np.searchsorted(-self.rho, -threshold, side="right")
+        return np.array([_distances(self.outer[:, :count], centres[:, [b]]).max()
+                         for b, count in enumerate(np.maximum(counts, 1))])
+
+
+NO_POSITION = np.iinfo(np.int64).max
+
+
+class _Cells:
+    """The cloud cut into a grid of CELLS_PER_AXIS^3 cells, for proposals that follow g closely.
+
+    coords (3, N) float64. Points are grouped by cell: ``order`` (N,) their ids cell by cell, ``start`` / ``count``
+    (C,) each non-empty cell's slice of ``order``, ``low`` / ``high`` (3, C) the bounding box of its points. No
+    point of a cell is nearer a query than the box, so h_c = clip(1 - 1.5 d_box / dmax, 0.05, 1) bounds the g of
+    every point of the cell from above.
+    """
+
+    def __init__(self, coords: np.ndarray):
+        low, high = coords.min(axis=1), coords.max(axis=1)
+        extent = np.where(high > low, high - low, 1.0)
+        axes = np.minimum(((coords - low[:, None]) / extent[:, None] * CELLS_PER_AXIS).astype(np.int64),
+                          CELLS_PER_AXIS - 1)
+        cell = (axes[0] * CELLS_PER_AXIS + axes[1]) * CELLS_PER_AXIS + axes[2]
+        self.order = np.argsort(cell, kind="stable")
+        _, self.start, self.count = np.unique(cell[self.order], return_index=True, return_counts=True)
+        grouped = coords[:, self.order]
+        self.low = np.minimum.reduceat(grouped, self.start, axis=1)
+        self.high = np.maximum.reduceat(grouped, self.start, axis=1)
+
+    def locate(self, mass: np.ndarray, cumulative: np.ndarray, lower: np.ndarray,
+               bound: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Point ids (P,) at masses (P,) in [0, total) of the envelope, and their cells' bounds (P,): inverse-CDF
+        sampling with each point of cell c holding mass h_c. cumulative, lower (C,): each cell's mass interval
+        [lower_c, cumulative_c); bound (C,): h_c."""
+        cell = np.searchsorted(cumulative, mass, side="right")
+        np.minimum(cell, len(cumulative) - 1, out=cell)  # a mass rounded onto the total
+        within = mass - lower.take(cell)
+        cell_bound = bound.take(cell)
+        within /= cell_bound
+        # truncation takes a mass rounded just below its cell's interval to the cell's first point
+        offset = np.minimum(within.astype(np.int64), self.count.take(cell) - 1)
+        return self.order.take(self.start.take(cell) + offset), cell_bound
+
+    def bounds(self, centre: np.ndarray, dmax: np.float64) -> np.ndarray:
+        """(C,) float64 upper bounds h_c of g over each cell for a query at centre (3,) with d_max ``dmax``."""
+        gap = np.maximum(np.maximum(self.low - centre[:, None], centre[:, None] - self.high), 0.0)
+        if dmax == 0:
+            return np.ones(len(self.count))
+        near = np.sqrt((gap * gap).sum(axis=0)) / dmax
+        # Widened by a part in 1e9 so that rounding can never put a point's g above its cell's bound.
+        return np.minimum(np.clip(1.0 - FALLOFF * near, FLOOR, 1.0) * (1 + 1e-9), 1.0)
+
+
+class _Cloud(NamedTuple):
+    """The float64 points as coords (3, N) for whole-cloud distances and as three contiguous (N,) axes x, y, z for
+    gathering proposals (three 1-D gathers beat one (N, 3) row gather), with their cells."""
+
+    coords: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    cells: _Cells
+
+
+class _Scratch(NamedTuple):
+    """A thread's (N,) marks, blank again after each row: in_r (bool, the row's R), taken (bool, the ids drawn so
+    far) and first (int64, an id's first position among a round's accepted ids, else NO_POSITION)."""
+
+    in_r: np.ndarray
+    taken: np.ndarray
+    first: np.ndarray
+
+    @classmethod
+    def blank(cls, n: int) -> "_Scratch":
+        return cls(np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), np.full(n, NO_POSITION, dtype=np.int64))
+
+
+def _draw_row(cloud: _Cloud, query: int, dmax: np.float32, r: int, m: int, rng: np.random.Generator,
+              scratch: _Scratch) -> tuple[np.ndarray, np.ndarray]:
+    """One row: (r,) ids in draw order with the query forced in, and its (m,) R. Needs N >= r.
+
+    Proposals come from the envelope h: mass 1 on each member of R (accepted as proposed, g = 1 there) and mass
+    h_c on each point of cell c (accepted with probability g_j / h_c; a member of R proposed this way is
+    refused, the first part covers it). Accepted ids are then independent draws from g / sum g.
+    """
+    n = len(cloud.x)
+    scale = np.float64(dmax)
+    centre = cloud.coords[:, query]
+    cells = cloud.cells
+    r_set = rng.choice(n, m, replace=False)
+    scratch.in_r[r_set] = True
+    bound = cells.bounds(centre, scale)
+    mass_of_cell = cells.count * bound
+    cumulative = np.cumsum(mass_of_cell)
+    lower = cumulative - mass_of_cell
+    total = m + cumulative[-1]
+    chosen = np.empty(r, dtype=np.int64)
+    count = proposed = 0
+    chunk = int(r * total / (m + CELL_ACCEPTANCE * (total - m))) + 16
+    while count < r and proposed < PROPOSAL_BUDGET * n:
+        mass = rng.random(chunk) * total
+        in_cells = mass >= m
+        ids = np.empty(chunk, dtype=np.int64)
+        ids[~in_cells] = r_set[mass[~in_cells].astype(np.int64)]
+        ids[in_cells], cell_bound = cells.locate(mass[in_cells] - m, cumulative, lower, bound)
+        accept = rng.random(chunk)
+        ratio = np.ones(chunk)
+        ratio[in_cells] = _proposal_weights(cloud, ids[in_cells], centre, scale) / cell_bound
+        ratio[in_cells & scratch.in_r[ids]] = 0.0
+        accepted = ids[accept < ratio]
+        # First occurrences, in order, of the accepted ids not drawn before: the sequential draw's next ids.
+        positions = np.arange(len(accepted))
+        np.minimum.at(scratch.first, accepted, positions)
+        fresh = accepted[(scratch.first[accepted] == positions) & ~scratch.taken[accepted]][:r - count]
+        scratch.first[accepted] = NO_POSITION
+        chosen[count:count + len(fresh)] = fresh
+        scratch.taken[fresh] = True
+        count += len(fresh)
+        proposed += chunk
+        # Enough proposals for the ids still wanted at the row's rate so far, with a margin.
+        chunk = int(1.25 * (r - count) * proposed / max(count, 1)) + 16
+    if count < r:
+        weights = _weights(_distances(cloud.coords, centre[:, None]), np.asarray([[dmax]]))[0]
+        weights[scratch.in_r] = 1.0
+        keys = rng.standard_exponential(n) / weights
+        keys[scratch.taken] = np.inf
+        chosen[count:] = _smallest(keys, r - count, max(1, n // (8 * r)))
+    scratch.in_r[r_set] = False
+    scratch.taken[chosen] = False
+    if query not in chosen:
+        chosen[0] = query
     return chosen, r_set
+
+
+def _proposal_weights(cloud: _Cloud, ids: np.ndarray, centre: np.ndarray, scale: np.float64) -> np.ndarray:
+    """(P,) float64 g before R of the proposed ids (P,) for a query at centre (3,) with dmax ``scale``: the
+    operations of ``_distances`` and ``_weights`` in the same order, in place, so the same bits."""
+    squared = cloud.x.take(ids)
+    squared -= centre[0]
+    squared *= squared
+    for axis, c in ((cloud.y, centre[1]), (cloud.z, centre[2])):
+        term = axis.take(ids)
+        term -= c
+        term *= term
+        squared += term
+    dist = np.sqrt(squared, out=squared)
+    if scale == 0:  # coincident points: every weight is 1 (as in ``_weights``)
+        return np.ones_like(dist)
+    dist /= scale
+    dist *= FALLOFF
+    return np.clip(np.subtract(1.0, dist, out=dist), FLOOR, 1.0, out=dist)
 
 
 def _smallest(keys: np.ndarray, r: int, stride: int) -> np.ndarray:

@@ -1,5 +1,6 @@
-"""Global sampling (docs/method.md §2.4): its law against exact enumeration and a slow sequential oracle, its structure
-(query included, distinct ids, -1 fill), reproducibility, and the weights rebuilt for inspection."""
+"""Global sampling (docs/method.md §2.4): its law against exact enumeration and a slow sequential oracle, by each way
+of computing the draw (proposals alone, exponential keys alone, and proposals finished by keys), its structure
+(query included, distinct ids, -1 fill), the exact dmax, reproducibility, and the weights rebuilt for inspection."""
 import itertools
 from collections import Counter
 
@@ -7,6 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from stages.ops import global_sampling
 from stages.ops.global_sampling import (
     global_sample,
     query_rng,
@@ -57,7 +59,14 @@ def _sequential_oracle(points: np.ndarray, query: int, r: int, rng: np.random.Ge
     return drawn
 
 
-def test_ordered_rows_follow_the_exact_law():
+# Proposals per point before the keys take over: 0 draws every id by keys, 1e9 by proposals alone, and the default
+# (1.0) on these small clouds often switches mid-row.
+BUDGETS = pytest.mark.parametrize("budget", [0.0, 1.0, 1e9], ids=["keys", "default", "proposals"])
+
+
+@BUDGETS
+def test_ordered_rows_follow_the_exact_law(budget, monkeypatch):
+    monkeypatch.setattr(global_sampling, "PROPOSAL_BUDGET", budget)
     query, r, draws = 1, 3, 12000
     law = _exact_law(LINE, query, r)
     rows = global_sample(LINE, np.array([query]), r, draws=draws, seed=11).idx[:, 0]
@@ -70,7 +79,9 @@ def test_ordered_rows_follow_the_exact_law():
     assert stats.chisquare(counts, expected).pvalue > 1e-3
 
 
-def test_inclusion_frequencies_match_the_sequential_oracle():
+@BUDGETS
+def test_inclusion_frequencies_match_the_sequential_oracle(budget, monkeypatch):
+    monkeypatch.setattr(global_sampling, "PROPOSAL_BUDGET", budget)
     rng = np.random.default_rng(5)
     points = rng.random((30, 3))
     query, r, trials = 7, 6, 4000
@@ -144,14 +155,60 @@ def test_weights_rebuild_the_draw_bit_for_bit():
         off_r = np.setdiff1d(np.arange(500), out.r_set[d, q])
         np.testing.assert_allclose(g[off_r], closed[off_r], rtol=1e-6)
         assert (g[out.r_set[d, q]] == 1).all() and g[queries[q]] == 1
-        # Replay the documented recipe with the public generator: R, then Exp(1) keys over g.
+        # R replays from the public generator: its first call.
         rng = query_rng(seed, d, queries[q])
         np.testing.assert_array_equal(rng.choice(500, m, replace=False), out.r_set[d, q])
-        keys = rng.standard_exponential(500) / g
-        want = np.argsort(keys)[:r]
-        if queries[q] not in want:
-            want[0] = queries[q]
-        np.testing.assert_array_equal(out.idx[d, q], want)
+
+
+def _clouds():
+    rng = np.random.default_rng(7)
+    sphere = rng.normal(size=(3000, 3))
+    yield "uniform", rng.random((4000, 3))
+    yield "sphere", sphere / np.linalg.norm(sphere, axis=1, keepdims=True)
+    yield "plane", np.c_[rng.random((2000, 2)), np.zeros(2000)]
+    yield "line", np.c_[rng.random(500), np.zeros((500, 2))]
+    yield "duplicates", np.repeat(rng.random((300, 3)), 4, axis=0).astype(np.float32)
+    yield "clustered", np.r_[rng.normal(0, 0.01, (2000, 3)), rng.normal(5, 0.01, (20, 3))]
+
+
+@pytest.mark.parametrize(("name", "points"), list(_clouds()), ids=[name for name, _ in _clouds()])
+def test_dmax_is_the_full_scans_maximum_bit_for_bit(name, points):
+    queries = np.random.default_rng(1).choice(len(points), 60, replace=False)
+    out = global_sample(points, queries, 8)
+    coords = np.asarray(points, dtype=np.float64)
+    squared = sum((coords[None, :, a] - coords[queries, None, a]) ** 2 for a in range(3))
+    np.testing.assert_array_equal(out.dmax, np.sqrt(squared).max(axis=1).astype(np.float32))
+
+
+@pytest.mark.parametrize(("name", "points"), list(_clouds()), ids=[name for name, _ in _clouds()])
+def test_cell_bounds_cover_every_weight_and_proposals_weigh_as_rebuilt(name, points):
+    """The envelope's premise (h_c >= g_j for every point of cell c) and the proposal weights' bits."""
+    coords = np.asarray(points, dtype=np.float64).T.copy()
+    cloud = global_sampling._Cloud(coords, *coords, global_sampling._Cells(coords))
+    cells = cloud.cells
+    cell_of = np.empty(len(points), dtype=np.int64)
+    cell_of[cells.order] = np.repeat(np.arange(len(cells.count)), cells.count)
+    for query in np.random.default_rng(2).choice(len(points), 12, replace=False):
+        dmax = global_sample(points, np.array([query]), 4).dmax[0]
+        g = sampling_weights(points, int(query), dmax, np.array([-1]))
+        assert (cells.bounds(coords[:, query], np.float64(dmax))[cell_of] >= g).all()
+        ids = np.arange(len(points))
+        np.testing.assert_array_equal(
+            global_sampling._proposal_weights(cloud, ids, coords[:, query], np.float64(dmax)), g)
+
+
+def test_a_large_cloud_draws_by_proposals_within_the_budget(monkeypatch):
+    """At N >> r the rows finish by proposals: forbidding the keys (an exception in their place) changes nothing."""
+    points = np.random.default_rng(3).random((20000, 3))
+    queries = np.arange(0, 20000, 997)
+    want = global_sample(points, queries, 50, draws=2, seed=9)
+
+    def no_keys(*args):
+        raise AssertionError("the key pass ran")
+
+    monkeypatch.setattr(global_sampling, "_smallest", no_keys)
+    got = global_sample(points, queries, 50, draws=2, seed=9)
+    np.testing.assert_array_equal(got.idx, want.idx)
 
 
 def test_far_points_get_the_floor_and_coincident_clouds_weigh_one():
