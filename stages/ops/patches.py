@@ -10,9 +10,27 @@ A sample is (row q, draw d). ``assemble`` returns, for B samples:
     normal (B,3) f32: normals[ids[q]] @ frames[q], the target in the patch frame.
     neighbour_normals (B,M,3) f32: normals[knn[q,:M]] @ frames[q].
     frames (B,3,3) f32: to map a prediction n' back to the world frame, n' @ frames[q].T.
+
+``PatchSource`` holds shapes' arrays as torch tensors on one device (the CUDA device in training, so that a batch is
+a few index operations there), every shape's ids offset into the concatenation, so a batch of samples from any mix
+of shapes is one set of gathers: each point a 16-byte item (x, y, z, 0), one gather moving the batch's B x L
+points, its subtraction of the query writing them channel-first (3, B, L), where the division and the frame product
+are passes over contiguous rows, and a last pass writing (B, L, 3). ``assemble`` is one shape's batch as NumPy
+arrays.
+
+The bits are what NumPy's float32 ``(p - p_q) / kth @ frames`` gave (this module's computation before, on OpenBLAS):
+the subtraction and division are IEEE float32 ops; a product of M >= 2 rows with a frame is BLAS sgemm's, per
+output entry fma(x2, f2k, fma(x1, f1k, fma(x0, f0k, +0))), which torch's ``addcmul`` computes as one fused
+multiply-add per term in its FMA-capable CPU kernels (AVX2 here; ATEN_CPU_CAPABILITY=default has none, and the bits
+then differ by an ulp) and, as nvcc contracts it, on CUDA (not checked on a GPU); the target normal, and the
+neighbour normals at M = 1 (sgemv), are summed without fusion, ((0 + x0 f0k) + x1 f1k) + x2 f2k, as ``np.einsum``
+does. Every op is elementwise, so the bits depend on neither the thread count nor the batch's make-up, and on the
+torch build (in the train and predict keys) rather than on NumPy's BLAS. tests/stages/ops/test_patches.py checks
+them against an exactly rounded emulation.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -45,6 +63,9 @@ class ShapeArrays:
 
 
 class Batch(NamedTuple):
+    """The arrays of the module docstring: NumPy from ``assemble``, torch tensors on the source's device from
+    ``PatchSource.batch``."""
+
     patch: np.ndarray
     global_sample: np.ndarray
     normal: np.ndarray
@@ -52,8 +73,123 @@ class Batch(NamedTuple):
     frames: np.ndarray
 
 
+class PatchSource:
+    """``shapes``' arrays (one K and one R for all) as torch tensors on ``device``; ``batch`` assembles samples of
+    any of them. Memory: a copy of every array, the index arrays int32."""
+
+    def __init__(self, shapes: Sequence[ShapeArrays], device="cpu"):
+        import torch
+
+        if not shapes:
+            raise ValueError("a PatchSource needs at least one shape")
+        k = {s.knn.shape[1] for s in shapes}
+        r = {s.global_idx.shape[2] for s in shapes}
+        if len(k) != 1 or len(r) != 1:
+            raise ValueError(f"shapes must share K and R; got K in {sorted(k)}, R in {sorted(r)}")
+        self.k, self.r = k.pop(), r.pop()
+        self.queries = np.array([len(s.ids) for s in shapes], dtype=np.int64)
+        self.draws = np.array([s.global_idx.shape[0] for s in shapes], dtype=np.int64)
+        self.query_offset = np.concatenate([[0], np.cumsum(self.queries)[:-1]])
+        self.draw_offset = np.concatenate([[0], np.cumsum(self.draws * self.queries)[:-1]])
+        # a shape with fewer points than R has -1 slots (all its rows do; docs/method.md §2.4)
+        self.padded = np.array([bool((s.global_idx < 0).any()) for s in shapes])
+        point_offset = np.concatenate([[0], np.cumsum([len(s.points) for s in shapes])[:-1]]).astype(np.int32)
+
+        def put(parts, dtype):
+            return torch.from_numpy(np.concatenate(parts).astype(dtype, copy=False)).to(device)
+
+        def quads(parts):
+            """(N, 3) arrays -> (N,) complex128: each row's 3 floats and a zero as one 16-byte item, which one
+            gather moves twice as fast as three 4-byte gathers."""
+            rows = np.zeros((sum(len(p) for p in parts), 4), dtype=np.float32)
+            rows[:, :3] = np.concatenate(parts)
+            return torch.from_numpy(rows.view(np.complex128)[:, 0]).to(device)
+
+        self.device = torch.device(device)
+        self.points = quads([s.points for s in shapes])
+        self.normals = quads([s.normals for s in shapes])
+        self.ids = put([s.ids.astype(np.int64) + o for s, o in zip(shapes, point_offset)], np.int64)
+        self.knn = put([s.knn + o for s, o in zip(shapes, point_offset)], np.int32)
+        self.kth = put([s.kth for s in shapes], np.float32)
+        self.dmax = put([s.dmax for s in shapes], np.float32)
+        self.frames = put([s.frames for s in shapes], np.float32)
+        self.global_idx = put([np.where(s.global_idx >= 0, s.global_idx + o, -1).reshape(-1, self.r)
+                               for s, o in zip(shapes, point_offset)], np.int32)
+
+    def batch(self, shape: np.ndarray, rows: np.ndarray, draws: np.ndarray, m: int) -> Batch:
+        """The samples (shape[b], rows[b], draws[b]) (B,) int, m neighbour normals each (m <= K), as tensors on
+        the device (module docstring)."""
+        import torch
+
+        shape, rows, draws = (np.asarray(a, dtype=np.int64) for a in (shape, rows, draws))
+        if not shape.shape == rows.shape == draws.shape or rows.ndim != 1:
+            raise ValueError(f"shape, rows and draws must be equal-length 1-D; got {shape.shape}, {rows.shape} "
+                             f"and {draws.shape}")
+        if len(shape) and (shape.min() < 0 or shape.max() >= len(self.queries)):
+            raise ValueError(f"shape must be in [0, {len(self.queries)}); got [{shape.min()}, {shape.max()}]")
+        for name, values, limit, letter in (("rows", rows, self.queries, "Q"), ("draws", draws, self.draws, "D")):
+            bad = (values < 0) | (values >= limit[shape])
+            if bad.any():
+                b = int(np.flatnonzero(bad)[0])
+                raise ValueError(f"{name} must be in [0, {letter}={limit[shape[b]]}) of shape {shape[b]}; "
+                                 f"got {values[b]}")
+        check("m", m, int_in(1, self.k), f" (K = {self.k})")
+        q = torch.from_numpy(self.query_offset[shape] + rows).to(self.device)
+        drawn = torch.from_numpy(self.draw_offset[shape] + draws * self.queries[shape] + rows).to(self.device)
+        frames = self.frames.index_select(0, q)
+        ids = self.ids.index_select(0, q)[:, None]
+        centre = _gather(self.points, ids)
+        neighbours = self.knn.index_select(0, q)
+        patch = _gather(self.points, neighbours, centre).div_(self.kth.index_select(0, q)[:, None])
+        draw_ids = self.global_idx.index_select(0, drawn)
+        if self.padded[shape].any():
+            valid = draw_ids >= 0
+            sample = _gather(self.points, draw_ids.clamp(min=0), centre)
+            sample.masked_fill_(~valid, 0.0)
+        else:
+            sample = _gather(self.points, draw_ids, centre)
+        sample.div_(self.dmax.index_select(0, q)[:, None])
+        close = _gather(self.normals, neighbours[:, :m])
+        return Batch(patch=_turn(patch, frames), global_sample=_turn(sample, frames),
+                     normal=_turn(_gather(self.normals, ids), frames, fused=False)[:, 0],
+                     neighbour_normals=_turn(close, frames, fused=m > 1), frames=frames)
+
+
+def _gather(quads, idx, centre=None):
+    """Rows idx (B, L) of ``PatchSource`` quads, minus centre (3, B, 1) if given -> (3, B, L) f32, channel-first
+    so that the passes after it run over contiguous rows."""
+    import torch
+
+    rows = quads.index_select(0, idx.reshape(-1)).view(torch.float32).view(*idx.shape, 4)[..., :3].permute(2, 0, 1)
+    out = torch.empty(rows.shape, dtype=torch.float32, device=quads.device)
+    return torch.sub(rows, centre, out=out) if centre is not None else out.copy_(rows)
+
+
+def _turn(x, frames, fused=True):
+    """x (3, B, L) -> x @ frames (B, L, 3) f32 contiguous, rounded as BLAS rounds it: fused, sgemm's
+    fma(x2, f2k, fma(x1, f1k, fma(x0, f0k, +0))); else ((0 + x0 f0k) + x1 f1k) + x2 f2k (np.einsum, sgemv).
+    Both start from +0, so an all-zero row turns to +0, not -0 (the +0 is added in the last pass)."""
+    import torch
+
+    f = frames.permute(1, 2, 0).unsqueeze(3)  # (j, k, B, 1)
+    total = x[0] * f[0]
+    for j in (1, 2):
+        if fused:
+            total.addcmul_(x[j], f[j])
+        else:
+            total += x[j] * f[j]
+    out = torch.empty((*x.shape[1:], 3), dtype=torch.float32, device=x.device)
+    if x.device.type == "cpu":  # NumPy's strided writes run about twice as fast as torch's here
+        for k in range(3):
+            np.add(total[k].numpy(), np.float32(0), out=out.numpy()[..., k])
+    else:
+        torch.add(total.permute(1, 2, 0), 0.0, out=out)
+    return out
+
+
 def assemble(shape: ShapeArrays, rows: np.ndarray, draws: np.ndarray, m: int) -> Batch:
-    """The batch of samples (rows[b], draws[b]); m neighbour normals per sample (m <= K)."""
+    """The batch of samples (rows[b], draws[b]) of one shape as NumPy arrays; m neighbour normals per sample
+    (m <= K). A caller assembling many batches keeps one ``PatchSource`` instead (this copies the shape's arrays)."""
     rows = np.asarray(rows, dtype=np.int64)
     draws = np.asarray(draws, dtype=np.int64)
     if rows.shape != draws.shape or rows.ndim != 1:
@@ -62,19 +198,5 @@ def assemble(shape: ShapeArrays, rows: np.ndarray, draws: np.ndarray, m: int) ->
         raise ValueError(f"rows must be in [0, Q={len(shape.ids)}); got [{rows.min()}, {rows.max()}]")
     if len(draws) and (draws.min() < 0 or draws.max() >= shape.global_idx.shape[0]):
         raise ValueError(f"draws must be in [0, D={shape.global_idx.shape[0]}); got [{draws.min()}, {draws.max()}]")
-    check("m", m, int_in(1, shape.knn.shape[1]), f" (K = {shape.knn.shape[1]})")
-    frames = shape.frames[rows].astype(np.float32)
-    centre = shape.points[shape.ids[rows]][:, None, :]
-    neighbours = shape.knn[rows]
-    patch = (shape.points[neighbours] - centre) / shape.kth[rows][:, None, None]
-    draw_ids = shape.global_idx[draws, rows]
-    valid = draw_ids >= 0
-    global_sample = (shape.points[np.where(valid, draw_ids, 0)] - centre) / shape.dmax[rows][:, None, None]
-    global_sample[~valid] = 0.0
-    return Batch(
-        patch=(patch @ frames).astype(np.float32),
-        global_sample=(global_sample @ frames).astype(np.float32),
-        normal=np.einsum("bj,bjk->bk", shape.normals[shape.ids[rows]], frames).astype(np.float32),
-        neighbour_normals=(shape.normals[neighbours[:, :m]] @ frames).astype(np.float32),
-        frames=frames,
-    )
+    batch = PatchSource([shape]).batch(np.zeros_like(rows), rows, draws, m)
+    return Batch(*(t.numpy() for t in batch))

@@ -2,12 +2,21 @@
 one torch thread, for a cached test shape (stage ``predict``) or a user's whole cloud (``normals estimate``).
 
 One thread (``THREADS``), whatever the environment says: the normals then cannot depend on the thread count, and
-test shapes predicted side by side by several workers do not oversubscribe the cores.
+test shapes predicted side by side by several workers do not oversubscribe the cores. The whole-cloud
+``cloud_normals`` uses every core by predicting its blocks in as many threads, each still on one torch thread, so
+its normals are those of one thread (checked byte for byte). Not two torch threads per forward pass instead: they
+gave the same bits here, but on a busy 2-core machine ran the cpu network 7x slower than one (30 vs 206 patches/s),
+where two block threads ran no slower than one (30-32 s against 32-35 s for a 6000-point cloud at load 4.4).
+The batches are fixed-size because the bits do depend on the batch size (a batch of 7 differs from one of 64 by
+1 ulp; 16, 32, 64 and 128 agree).
+The forward pass is what costs: the batch's gathers (``stages.ops.patches.PatchSource``, built once per call) are
+about 0.4% of it, and ``torch.inference_mode`` gives the same bits as ``no_grad``; reports/benchmarks/predict.json.
 ``cloud_normals`` estimates a whole cloud: per block of points (kd-tree leaf order) the K-point patches and their
 PCA frames, the eq. 1 global draws (r' ids, the first R used, as the stages do), and the network's normals.
 """
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 
 import numpy as np
@@ -16,12 +25,13 @@ from pipeline.interrupts import check_interrupted
 from stages.formats.model_file import ModelFile
 from stages.ops.global_sampling import global_sample
 from stages.ops.knn import KnnIndex
-from stages.ops.patches import ShapeArrays, assemble
+from stages.ops.patches import PatchSource, ShapeArrays
 from stages.ops.pca import pca_frames
 from stages.training.threads import fixed_threads
 
-# Patches per forward pass. On 2 CPU threads 64 runs 1.5x faster than 256 (bigger activations fall out of cache:
-# 240 vs 155 patches/s per thread, measured on synth's cpu-profile model); the normals are the same for any size.
+# Patches per forward pass: on one thread 64 is the fastest of 16-128 for the cpu-profile network (375 patches/s
+# against 343 at 32 and 282 at 128, bigger activations falling out of cache); it decides the bits of the last,
+# partial batch, so it stays fixed.
 BATCH = 64
 THREADS = 1
 
@@ -50,14 +60,14 @@ def predict_normals(model, arrays: ShapeArrays, global_branch: bool) -> np.ndarr
     from stages.model.network import to_world
 
     out = np.empty((len(arrays.ids), 3), dtype=np.float32)
-    with torch.no_grad(), fixed_threads(THREADS):
+    source = PatchSource([arrays])
+    with torch.inference_mode(), fixed_threads(THREADS):
         for start in range(0, len(arrays.ids), BATCH):
             check_interrupted()
             rows = np.arange(start, min(start + BATCH, len(arrays.ids)))
-            batch = assemble(arrays, rows, np.zeros_like(rows), 1)
-            result = model(torch.from_numpy(batch.patch),
-                           torch.from_numpy(batch.global_sample) if global_branch else None)
-            out[rows] = to_world(result.normal, result.rotation, torch.from_numpy(batch.frames)).numpy()
+            batch = source.batch(np.zeros_like(rows), rows, np.zeros_like(rows), 1)
+            result = model(batch.patch, batch.global_sample if global_branch else None)
+            out[rows] = to_world(result.normal, result.rotation, batch.frames).numpy()
     return out
 
 
@@ -66,9 +76,14 @@ BLOCK = 1024
 
 
 def cloud_normals(points: np.ndarray, model_file: ModelFile, *, seed: int | Sequence[int] = 0,
-                  on_block=None) -> np.ndarray:
+                  on_block=None, workers: int | None = None) -> np.ndarray:
     """(N,3) f32 world-frame normals of every point of ``points`` (N,3) by the network of ``model_file``.
-    ``seed``: the global draws' entropy (a stage's [global_sampling.seed, crc32(shape)] repeats its draws)."""
+    ``seed``: the global draws' entropy (a stage's [global_sampling.seed, crc32(shape)] repeats its draws).
+    ``workers``: blocks in flight at once, each in its own thread on one torch thread (None: one per core); a
+    block's normals are the same whichever thread computes it, so the result does not depend on ``workers``.
+    ``on_block(points)`` is called after each block, in order."""
+    from concurrent.futures import ThreadPoolExecutor
+
     network = model_file.network
     k, r = network["patch_points"], network["global_points"]
     if len(points) < k:
@@ -77,15 +92,20 @@ def cloud_normals(points: np.ndarray, model_file: ModelFile, *, seed: int | Sequ
     index = KnnIndex(points)
     order = index.locality_order(np.arange(len(points), dtype=np.int64))
     zeros = np.zeros((len(points), 3), dtype=np.float32)  # GT normals: unknown, and unused by a prediction
-    normals = np.empty((len(points), 3), dtype=np.float32)
-    for start in range(0, len(points), BLOCK):
+
+    def block(start: int) -> tuple[np.ndarray, np.ndarray]:
         ids = order[start:start + BLOCK]
-        found = index.query(ids, k)
+        found = index.query(ids, k, workers=1)
         radius = found.dist[:, -1]
-        sample = global_sample(points, ids, model_file.r_prime, draws=1, seed=seed)
+        sample = global_sample(points, ids, model_file.r_prime, draws=1, seed=seed, workers=1)
         arrays = ShapeArrays(points, zeros, ids, found.idx, radius, pca_frames(points, found.idx, radius),
                              np.ascontiguousarray(sample.idx[:, :, :r]), sample.dmax)
-        normals[ids] = predict_normals(model, arrays, network["global_branch"])
-        if on_block is not None:
-            on_block(len(ids))
+        return ids, predict_normals(model, arrays, network["global_branch"])
+
+    normals = np.empty((len(points), 3), dtype=np.float32)
+    with ThreadPoolExecutor(workers or os.cpu_count() or 1) as pool:
+        for ids, found_normals in pool.map(block, range(0, len(points), BLOCK)):
+            normals[ids] = found_normals
+            if on_block is not None:
+                on_block(len(ids))
     return normals

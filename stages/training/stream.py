@@ -1,5 +1,7 @@
 """The training stream: every random choice of an epoch is made up front in the main process, then batches are
 assembled by index gathers from shapes' arrays held in memory (docs/method.md §2.2-2.5, §7, §8).
+``TrainingBatches`` keeps all training shapes in one ``stages.ops.patches.PatchSource`` on the training device, so
+a batch mixing shapes is one set of gathers there (on a CUDA device, without a round trip through the host).
 
 An epoch plan is a list of batches; each batch is (shape index (B,), row (B,), draw (B,)), drawn by ``EpochSampler``
 uniformly without replacement from the concatenated query rows of all shapes, with a NumPy generator that keeps
@@ -13,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.ops.patches import ShapeArrays, assemble
+from stages.ops.patches import PatchSource, ShapeArrays
 
 
 @dataclass
@@ -60,40 +62,35 @@ class TrainingShape:
     weight: np.ndarray
 
 
-def assemble_batch(shapes: Sequence[TrainingShape], shape: np.ndarray, row: np.ndarray, draw: np.ndarray,
-                   m: int) -> dict[str, np.ndarray]:
-    """One batch across shapes, in the plan's order: patch, global_sample, normal, neighbour_normals, frames
-    (as ``stages.ops.patches.Batch``) and weight (B,) f32."""
-    order = np.argsort(shape, kind="stable")
-    parts = []
-    for s in np.unique(shape):
-        chosen = order[shape[order] == s]
-        batch = assemble(shapes[s].arrays, row[chosen], draw[chosen], m)
-        parts.append((chosen, batch, shapes[s].weight[row[chosen]]))
-    out: dict[str, np.ndarray] = {}
-    for name in ("patch", "global_sample", "normal", "neighbour_normals", "frames"):
-        first = getattr(parts[0][1], name)
-        full = np.empty((len(shape), *first.shape[1:]), dtype=first.dtype)
-        for chosen, batch, _ in parts:
-            full[chosen] = getattr(batch, name)
-        out[name] = full
-    weight = np.empty(len(shape), dtype=np.float32)
-    for chosen, _, w in parts:
-        weight[chosen] = w
-    out["weight"] = weight
-    return out
+class TrainingBatches:
+    """The training shapes' arrays and weights on ``device`` (a copy of them); called with a plan's batch (shape
+    (B,), row (B,), draw (B,)) it returns patch, global_sample, normal, neighbour_normals, frames (as
+    ``stages.ops.patches.Batch``) and weight (B,) f32, tensors on the device, in the plan's order."""
+
+    def __init__(self, shapes: Sequence[TrainingShape], m: int, device="cpu"):
+        import torch
+
+        self.source = PatchSource([s.arrays for s in shapes], device)
+        self.weight = torch.from_numpy(np.concatenate([s.weight for s in shapes]).astype(np.float32)).to(device)
+        self.m = m
+
+    def __call__(self, shape: np.ndarray, row: np.ndarray, draw: np.ndarray) -> dict:
+        import torch
+
+        batch = self.source.batch(shape, row, draw, self.m)
+        rows = torch.from_numpy(self.source.query_offset[shape] + row).to(self.source.device)
+        return {**batch._asdict(), "weight": self.weight.index_select(0, rows)}
 
 
 class PlannedBatches:
-    """A torch map-style dataset over an epoch plan: item i is batch i, assembled on whichever worker asks."""
+    """A torch map-style dataset over an epoch plan: item i is batch i, assembled on whichever worker asks (CPU
+    ``TrainingBatches`` only: a DataLoader worker cannot use a CUDA device)."""
 
-    def __init__(self, shapes: Sequence[TrainingShape], plan: list, m: int):
-        self.shapes, self.plan, self.m = shapes, plan, m
+    def __init__(self, batches: TrainingBatches, plan: list):
+        self.batches, self.plan = batches, plan
 
     def __len__(self) -> int:
         return len(self.plan)
 
     def __getitem__(self, i: int) -> dict:
-        import torch
-
-        return {k: torch.from_numpy(v) for k, v in assemble_batch(self.shapes, *self.plan[i], self.m).items()}
+        return self.batches(*self.plan[i])

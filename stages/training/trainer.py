@@ -6,6 +6,9 @@ torch's initialisation by ``config.seed``. The checkpoint (``workdir/checkpoint.
 of each epoch) holds the model, optimiser, schedule and sampler states and the log so far, so a run killed at any
 point resumes from its last finished epoch and, on CPU, continues bit-identically. The run uses
 ``config.threads`` torch intra-op threads whatever the environment says, because the count changes the bytes.
+The shapes' arrays live on the training device (``TrainingBatches``), where each batch is assembled in the main
+process; only on the CPU with ``config.workers`` > 0 do DataLoader workers assemble them instead (the batches are
+the same either way; a worker cannot use a CUDA device, so on CUDA ``workers`` is not used).
 Each step first checks ``pipeline.interrupts.check_interrupted``, so an interrupted run stops within one step (the
 checkpoint of the last finished epoch stays).
 
@@ -28,7 +31,7 @@ from pydantic import Field
 from pipeline.interrupts import check_interrupted
 from pipeline.validation import Float, Int, config_dataclass
 from stages.model.config import TERMS, LossConfig, NetworkConfig
-from stages.training.stream import EpochSampler, PlannedBatches, TrainingShape
+from stages.training.stream import EpochSampler, PlannedBatches, TrainingBatches, TrainingShape
 from stages.training.threads import fixed_threads
 
 LOG_COLUMNS = ("epoch", "step", "lr", "loss", *TERMS, "patches_per_s", "data_wait_s", "step_s")
@@ -40,7 +43,8 @@ REPRODUCIBLE_COLUMNS = LOG_COLUMNS[:4 + len(TERMS)]
 class TrainConfig:
     """Everything that decides a trained model (docs/method.md §4). milestones: epochs after which the LR is multiplied
     by ``gamma`` (not below ``lr_floor``); samples_per_shape: patches per shape per epoch (the epoch draws
-    samples_per_shape x shapes samples uniformly without replacement from all shapes' queries, §2.2); threads:
+    samples_per_shape x shapes samples uniformly without replacement from all shapes' queries, §2.2); workers:
+    DataLoader workers assembling batches on the CPU (none on CUDA); threads:
     torch intra-op threads on CPU (the reductions of a step split by it, so it decides the bits). A bad value raises
     ValueError (``pipeline.validation`` wording)."""
 
@@ -147,26 +151,31 @@ def _train(shapes: Sequence[TrainingShape], config: TrainConfig, workdir: Path, 
         sampler.set_state(state["sampler"])
         torch.set_rng_state(state["torch_rng"])
         rows, start_epoch = state["log"], state["epoch"]
-    m = config.network.neighbours
+    batches = TrainingBatches(shapes, config.network.neighbours, device)
     for epoch in range(start_epoch, config.epochs):
         first_row = len(rows)
         model.train()
-        loader = torch.utils.data.DataLoader(PlannedBatches(shapes, sampler.epoch(), m), batch_size=None,
-                                             num_workers=config.workers, persistent_workers=False)
+        plan = sampler.epoch()
+        if config.workers and device.type == "cpu":
+            loader = torch.utils.data.DataLoader(PlannedBatches(batches, plan), batch_size=None,
+                                                 num_workers=config.workers, persistent_workers=False)
+        else:
+            loader = (batches(*planned) for planned in plan)
         waited = time.perf_counter()
         for step, batch in enumerate(loader):
             check_interrupted()
             began = time.perf_counter()
-            batch = {k: v.to(device) for k, v in batch.items()}
             outputs = model(batch["patch"], batch["global_sample"] if config.network.global_branch else None)
             targets = LossTargets(batch["normal"], batch["neighbour_normals"], batch["patch"])
             loss, terms = total_loss(outputs, targets, batch["weight"], config.loss)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
+            # read back before the clock stops: on a GPU this waits for the step's kernels, so that step_s holds
+            # the step and data_wait_s only the time to get the next batch
+            losses = [float(loss.detach()), *(float(terms[t].detach()) for t in TERMS)]
             done = time.perf_counter()
-            rows.append([epoch, step, optimiser.param_groups[0]["lr"], float(loss.detach()),
-                         *(float(terms[t].detach()) for t in TERMS), len(batch["patch"]) / (done - waited),
+            rows.append([epoch, step, optimiser.param_groups[0]["lr"], *losses, len(batch["patch"]) / (done - waited),
                          began - waited, done - began])
             waited = time.perf_counter()
         schedule.step()

@@ -1,4 +1,6 @@
-"""Batch assembly against a per-sample loop, and the frame round trip."""
+"""Batch assembly against a per-sample loop (bit for bit against an exactly rounded emulation of the float32
+arithmetic the module docstring promises, and within float64 rounding of the exact values), and the frame round
+trip."""
 import numpy as np
 import pytest
 
@@ -20,6 +22,59 @@ def _shape(n=400, q=30, k=16, d=2, r=50, seed=0):
     global_idx = global_idx.astype(np.int32)
     global_idx[1, 0, -5:] = -1
     return ShapeArrays(points, normals, ids, knn, kth, frames, global_idx, dist.max(axis=1).astype(np.float32))
+
+
+def _fma(a, b, c):
+    """float32 fma(a, b, c), exactly rounded: a*b + c in float64 (a*b is exact there), made round-to-odd from its
+    TwoSum error, then rounded once more to float32 (exact, as 53 >= 2 * 24 + 2)."""
+    a, b, c = np.broadcast_arrays(*(np.asarray(v, np.float32).astype(np.float64) for v in (a, b, c)))
+    product = a * b
+    total = product + c
+    back = total - product
+    error = (product - (total - back)) + (c - back)
+    bits = total.view(np.int64).copy()
+    inexact = (error != 0) & (bits % 2 == 0)
+    bits[inexact] += np.where((error[inexact] > 0) == (total[inexact] > 0), 1, -1)
+    return bits.view(np.float64).astype(np.float32)
+
+
+def _turned(rows, frame, fused):
+    """rows (L, 3) f32 @ frame (3, 3) f32 entry by entry: sgemm's fma chain from +0, or einsum's sums from +0."""
+    out = np.zeros((len(rows), 3), np.float32)
+    for k in range(3):
+        for j in range(3):
+            if fused:
+                out[:, k] = _fma(rows[:, j], frame[j, k], out[:, k])
+            else:
+                out[:, k] = out[:, k] + rows[:, j] * frame[j, k]
+    return out
+
+
+def test_assemble_is_bit_exact_float32_arithmetic():
+    import torch
+
+    # torch's kernels without FMA (ATEN_CPU_CAPABILITY=default) round each fused product twice: within an ulp then
+    fused_kernels = torch.backends.cpu.get_cpu_capability() != "DEFAULT"
+    s = _shape()
+    rows, draws = np.array([0, 3, 3, 29, 0]), np.array([1, 0, 1, 1, 0])
+    for m in (1, 5):
+        batch = assemble(s, rows, draws, m=m)
+        for b, (q, d) in enumerate(zip(rows, draws)):
+            u, p = s.frames[q], s.points[s.ids[q]]
+            g = s.global_idx[d, q]
+            sample = np.where((g >= 0)[:, None], (s.points[g] - p) / s.dmax[q], np.float32(0))
+            expected = {"patch": _turned((s.points[s.knn[q]] - p) / s.kth[q], u, True),
+                        "global_sample": _turned(sample, u, True),
+                        "normal": _turned(s.normals[s.ids[q]][None], u, False)[0],
+                        "neighbour_normals": _turned(s.normals[s.knn[q, :m]], u, m > 1), "frames": u}
+            for name, value in expected.items():
+                got = getattr(batch, name)[b]
+                assert value.dtype == np.float32 and got.dtype == np.float32
+                if fused_kernels:
+                    assert got.tobytes() == value.tobytes(), (name, b, m)
+                else:
+                    np.testing.assert_allclose(got, value, rtol=0, atol=2.5e-7)
+    assert not np.signbit(batch.patch[:, 0]).any() and not np.signbit(batch.global_sample[0, -5:]).any()
 
 
 def test_assemble_matches_a_per_sample_loop():

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from stages.training.stream import EpochSampler, PlannedBatches, TrainingShape, assemble_batch
+from stages.training.stream import EpochSampler, PlannedBatches, TrainingBatches, TrainingShape
 from tests.stages.ops.test_patches import _shape
 
 
@@ -39,12 +39,21 @@ def test_sampler_state_resumes_the_same_stream():
 def test_a_mixed_batch_keeps_plan_order_and_weights():
     shapes = [TrainingShape(_shape(seed=i), np.full(30, 0.5 + i, np.float32)) for i in range(2)]
     shape, row, draw = np.array([1, 0, 1, 0]), np.array([3, 4, 5, 6]), np.array([0, 1, 1, 0])
-    batch = assemble_batch(shapes, shape, row, draw, m=4)
+    batch = TrainingBatches(shapes, m=4)(shape, row, draw)
     from stages.ops.patches import assemble
 
-    single = assemble(shapes[1].arrays, np.array([5]), np.array([1]), 4)
-    assert np.array_equal(batch["patch"][2], single.patch[0])
+    for b in range(4):
+        single = assemble(shapes[shape[b]].arrays, row[b:b + 1], draw[b:b + 1], 4)
+        for name in single._fields:
+            assert batch[name][b].numpy().tobytes() == getattr(single, name)[0].tobytes(), name
     assert batch["weight"].tolist() == [1.5, 0.5, 1.5, 0.5]
+
+
+def test_a_row_beyond_its_own_shape_is_refused():
+    shapes = [TrainingShape(_shape(q=30, seed=0), np.ones(30, np.float32)),
+              TrainingShape(_shape(q=10, seed=1), np.ones(10, np.float32))]
+    with pytest.raises(ValueError, match=r"rows must be in \[0, Q=10\) of shape 1; got 12"):
+        TrainingBatches(shapes, m=4)(np.array([0, 1]), np.array([12, 12]), np.array([0, 0]))
 
 
 @pytest.mark.parametrize("workers", [0, 2])
@@ -53,12 +62,13 @@ def test_any_worker_count_yields_the_same_batches(workers):
 
     shapes = [TrainingShape(_shape(seed=i), np.ones(30, np.float32)) for i in range(2)]
     plan = EpochSampler(sizes=[30, 30], draws=[2, 2], samples=40, batch_size=8, seed=3).epoch()
-    loader = torch.utils.data.DataLoader(PlannedBatches(shapes, plan, 4), batch_size=None, num_workers=workers)
-    reference = [assemble_batch(shapes, *p, 4) for p in plan]
+    batches = TrainingBatches(shapes, 4)
+    loader = torch.utils.data.DataLoader(PlannedBatches(batches, plan), batch_size=None, num_workers=workers)
+    reference = [batches(*p) for p in plan]
     got = list(loader)
     assert len(got) == len(reference)
     for g, r in zip(got, reference):
-        assert np.array_equal(g["patch"].numpy(), r["patch"]) and np.array_equal(g["weight"].numpy(), r["weight"])
+        assert torch.equal(g["patch"], r["patch"]) and torch.equal(g["weight"], r["weight"])
 
 
 def test_a_last_batch_of_one_is_dropped():

@@ -1,4 +1,5 @@
-"""The trainer: one paper-profile step on CPU, bit-identical resume after a stop, state round trip."""
+"""The trainer: one paper-profile step on CPU, bit-identical resume after a stop, the same weights whether
+DataLoader workers or the main process assemble the batches, state round trip."""
 import dataclasses
 
 import numpy as np
@@ -35,6 +36,14 @@ def test_resume_after_a_stop_continues_bit_identically(tmp_path):
     columns = [LOG_COLUMNS.index(c) for c in ("epoch", "step", "lr", "loss", "center")]
     assert np.array_equal(straight_log[:, columns], resumed_log[:, columns])
     assert sorted(set(straight_log[:, 0])) == [0, 1, 2] and straight_log[-1, 2] == pytest.approx(0.0009 * 0.2)
+
+
+def test_workers_assembling_the_batches_train_the_same_weights(tmp_path):
+    shapes = [_training_shape(300, 64, 64, q=24, seed=s) for s in range(2)]
+    in_process, _ = train(shapes, _quick(1), tmp_path / "main")
+    by_workers, _ = train(shapes, dataclasses.replace(_quick(1), workers=2), tmp_path / "workers")
+    for a, b in zip(in_process.state_dict().values(), by_workers.state_dict().values()):
+        assert torch.equal(a, b)
 
 
 def test_confidence_zero_samples_do_not_move_the_weights_through_weighted_terms(tmp_path):
