@@ -16,8 +16,9 @@ from stages.ops.baselines import jet_normals, pca_normals
 from stages.selectors import is_test_shape
 
 NAME = "baseline"
-# 2: attrs ``rows`` (each row's identity) beside ``methods``
-VERSION = 2
+# 2: attrs ``rows`` (each row's identity) beside ``methods``; 3: PCA's smallest eigenvector in closed form (bits
+# differ from LAPACK's at float32 rounding)
+VERSION = 3
 
 
 class BaselineParams(Params):

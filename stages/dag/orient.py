@@ -35,8 +35,9 @@ from stages.selectors import is_test_shape
 NAME = "orient"
 # 2: rows chosen by identity from every normal-rows provider; attrs ``rows`` beside ``methods``. Still 2 with the
 # field in its own stage: a key of before names the same rows, computed the same way (an MST-only key is unchanged;
-# a neural_gf key is new, as it now names neural_field's)
-VERSION = 2
+# a neural_gf key is new, as it now names neural_field's). 3: the MST's bridge normals by nanoflann's kNN and PCA's
+# closed-form eigenvector (stages/ops/estimate.py; bits differ at float32 rounding, and where k-th neighbours tie)
+VERSION = 3
 
 
 class OrientParams(Params):

@@ -9,8 +9,8 @@ idx[q, j] = i means point i is the j-th nearest neighbour of query q (j=0 the qu
 distance and hold no padding. Only the first k columns are read, so one kNN at the largest k serves every smaller k.
 
 The normals are unoriented. Their sign is fixed by one rule, the component of largest magnitude is positive, so the
-result does not depend on the sign LAPACK happens to return. Arithmetic is float64 throughout; queries are processed in
-row blocks so temporaries stay near ``_BLOCK_FLOATS`` floats whatever Q and k are.
+result does not depend on the sign an eigen solver happens to return. Arithmetic is float64 throughout; queries are
+processed in row blocks so temporaries stay near ``_BLOCK_FLOATS`` floats whatever Q and k are.
 """
 from __future__ import annotations
 
@@ -45,16 +45,20 @@ def pca_normals(points: np.ndarray, idx: np.ndarray, k: int, *, block_rows: int 
     Returns:
         (Q, 3) float32 unit normals, unoriented, largest-magnitude component positive.
 
-    The covariance is taken about the neighbourhood centroid (as CGAL's and Open3D's PCA estimators do). A degenerate
-    neighbourhood (all points equal or collinear) has no unique normal; the result is then some unit vector orthogonal
-    to the spread, as LAPACK returns it.
+    The covariance is taken about the neighbourhood centroid (as CGAL's and Open3D's PCA estimators do). Its smallest
+    eigenvector comes from a closed form that agrees with ``np.linalg.eigh`` within 1e-9 rad, far below float32
+    rounding, wherever that eigenvector is well defined, and from ``eigh`` itself where it is nearly not
+    (``_smallest_eigenvectors``). A degenerate neighbourhood (all points equal or collinear) has no unique normal; the
+    result is then some unit vector orthogonal to the spread.
     """
     points, idx, k, block_rows = _validate(points, idx, k, block_rows, min_k=3, width=3)
+    # (3, N): each coordinate contiguous, so each is gathered with one 1-D take; the copy is made once per call and
+    # costs less than gathering one block of 2000 neighbourhoods at k = 112.
+    coords = np.ascontiguousarray(points.T)
     out = np.empty((idx.shape[0], 3), dtype=np.float32)
     for start in range(0, idx.shape[0], block_rows):
         rows = slice(start, start + block_rows)
-        frames = _pca_frames(_offsets(points, idx[rows, :k]))
-        out[rows] = _canonical_sign(frames[:, :, 0])
+        out[rows] = _canonical_sign(_smallest_eigenvectors(_centroid_covariances(coords, idx[rows, :k])))
     return out
 
 
@@ -145,6 +149,83 @@ def _pca_frames(offsets: np.ndarray) -> np.ndarray:
     total = offsets_t @ np.ones((k, 1))  # (B, 3, 1); a matmul sums a strided axis far faster than .sum
     cov = offsets_t @ offsets - total @ total.transpose(0, 2, 1) / k
     return np.linalg.eigh(cov)[1]
+
+
+def _centroid_covariances(coords: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """(3, N) float64 cloud coordinates and (B, k) neighbour ids -> (6, B) float64 entries xx, yy, zz, xy, xz, yz of
+    each neighbourhood's scatter matrix about its centroid (k times the covariance).
+
+    Each coordinate is gathered into a contiguous (B, k) array and shifted to the query (column 0), so the scatter
+    S - s s^T / k from the sums s and S of the shifted coordinates cancels only at the neighbourhood's own scale.
+    Contiguous rows let the gathers be 1-D takes and S row-wise einsum dot products: a quarter of the time of an
+    interleaved (B, k, 3) gather and the batched (B, 3, k) @ (B, k, 3) matmul over it (``_pca_frames``), measured
+    on armadillo100k at k = 112.
+    """
+    k = idx.shape[1]
+    x, y, z = (np.take(c, idx) for c in coords)
+    for c in (x, y, z):
+        c -= c[:, :1]
+    sx, sy, sz = x.sum(axis=1), y.sum(axis=1), z.sum(axis=1)
+    return np.stack([
+        np.einsum("bk,bk->b", x, x) - sx * sx / k,
+        np.einsum("bk,bk->b", y, y) - sy * sy / k,
+        np.einsum("bk,bk->b", z, z) - sz * sz / k,
+        np.einsum("bk,bk->b", x, y) - sx * sy / k,
+        np.einsum("bk,bk->b", x, z) - sx * sz / k,
+        np.einsum("bk,bk->b", y, z) - sy * sz / k,
+    ])
+
+
+# Below this gap (lambda1 - lambda0) / (lambda2 - lambda0) the closed form's smallest eigenvalue, and with it the
+# eigenvector, loses accuracy (acos is ill-conditioned as the two smallest eigenvalues meet): measured against LAPACK
+# the angle is about 5e-16 / gap^2 rad, so at most 1e-9 rad above the threshold, far below float32 rounding (6e-8)
+# (tests/stages/ops/test_baselines.py).
+_CLOSED_FORM_MIN_GAP = 1e-3
+
+
+def _smallest_eigenvectors(cov: np.ndarray) -> np.ndarray:
+    """(6, B) float64 symmetric 3x3 matrices as entries xx, yy, zz, xy, xz, yz -> (B, 3) float64 unit eigenvectors
+    of their smallest eigenvalues, any sign.
+
+    Closed form (O. K. Smith 1961; Open3D's FastEigen3x3 is built the same way): the eigenvalues from the
+    trigonometric solution of the characteristic cubic of B = (A - q I) / p, then the null vector of A - lambda0 I as
+    the longest cross product of two of its rows. A few dozen whole-array operations instead of one LAPACK call per
+    matrix: a sixth of the time of a batched ``np.linalg.eigh``. Rows whose computed smallest eigenvalue is (nearly)
+    repeated, all-equal neighbourhoods included, get ``eigh``'s answer: there the eigenvector is ill-defined, and
+    the closed form's error (see ``_CLOSED_FORM_MIN_GAP``) would grow without bound.
+    """
+    # Divide by the trace: the closed form's cubes and squared cross products stay far from overflow at any scale.
+    trace = cov[0] + cov[1] + cov[2]
+    a00, a11, a22, a01, a02, a12 = cov / np.where(trace > 0, trace, 1.0)
+    q = (a00 + a11 + a22) / 3
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p = np.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6)
+    det = b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)
+    # det(B) / 2 = cos(3 angle); p = 0 (A = q I) has no angle, and eigh takes that row below.
+    half_det = np.clip(det / (2 * np.where(p > 0, p, 1.0) ** 3), -1.0, 1.0)
+    angle = np.arccos(half_det) / 3
+    largest = q + 2 * p * np.cos(angle)
+    smallest = q + 2 * p * np.cos(angle + 2 * np.pi / 3)
+    middle = 3 * q - largest - smallest
+    d00, d11, d22 = a00 - smallest, a11 - smallest, a22 - smallest
+    # Cross products of the rows (d00, a01, a02), (a01, d11, a12), (a02, a12, d22) of A - smallest I.
+    crosses = np.array([
+        [a01 * a12 - a02 * d11, a02 * a01 - d00 * a12, d00 * d11 - a01 * a01],
+        [a01 * d22 - a02 * a12, a02 * a02 - d00 * d22, d00 * a12 - a01 * a02],
+        [d11 * d22 - a12 * a12, a12 * a02 - a01 * d22, a01 * a12 - d11 * a02],
+    ])  # (3 candidates, 3, B)
+    lengths = np.einsum("cib,cib->cb", crosses, crosses)
+    best = lengths.argmax(axis=0)
+    columns = np.arange(cov.shape[1])
+    longest = np.sqrt(lengths[best, columns])
+    # A zero longest cross product means a repeated smallest eigenvalue: such a row is eigh's below.
+    vectors = crosses[best, :, columns] / np.where(longest > 0, longest, 1.0)[:, None]  # (B, 3)
+    lapack = np.flatnonzero(~(middle - smallest > _CLOSED_FORM_MIN_GAP * (largest - smallest)))
+    if len(lapack):
+        xx, yy, zz, xy, xz, yz = cov[:, lapack]
+        matrices = np.stack([xx, xy, xz, xy, yy, yz, xz, yz, zz], axis=1).reshape(-1, 3, 3)
+        vectors[lapack] = np.linalg.eigh(matrices)[1][:, :, 0]
+    return vectors
 
 
 def _canonical_sign(normals: np.ndarray) -> np.ndarray:

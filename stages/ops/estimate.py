@@ -1,10 +1,19 @@
 """Classical normals of a whole cloud: PCA or n-jet over each point's k nearest neighbours, for ``normals estimate``
 and the orientation stage's unoriented input.
 
-Queries are processed in blocks of neighbouring points (the kd-tree's leaf order), one block per thread at a time:
-each thread runs its block's kNN and then its normals, so both cores stay busy through the whole job (the tree
-query and numpy's gathers and matmuls release the GIL), memory stays bounded, and a progress callback can follow
-large clouds. The blocks' order never changes a normal.
+The kNN of every point comes one of two ways, and both give the same neighbour sets (up to ties at the k-th
+distance), so the same normals:
+
+- clouds with N * k <= ``ONE_SHOT_ENTRIES``: one nanoflann query of all points (point-cloud-utils, every core),
+  with the queries in Morton order so that consecutive ones touch the same tree branches and points. On
+  armadillo100k at k = 112 this kNN, tree build included, took 0.85 of the CPU time of the cKDTree blocks below;
+  the normals then run in row blocks on every core.
+- larger clouds: blocks of neighbouring queries (the cKDTree's leaf order), one block per thread at a time: each
+  thread runs its block's kNN (``KnnIndex``) and then its normals, so both cores stay busy through the whole job
+  and memory stays bounded whatever N is. point-cloud-utils builds its tree anew on every call, so it cannot be
+  asked block by block without rebuilding the tree each time.
+
+Either way a progress callback follows the row blocks, and their order never changes a normal.
 """
 from __future__ import annotations
 
@@ -20,28 +29,67 @@ from stages.ops.knn import KnnIndex
 # neighbourhoods in cache and let the threads' kNN and numpy phases overlap.
 BLOCK = 2000
 
+# Neighbour entries N * k up to which the kNN is one nanoflann call: point-cloud-utils returns int64 ids and
+# float64 distances for all of them at once, 16 bytes an entry, so at most 256 MiB (N = 149796 at k = 112).
+ONE_SHOT_ENTRIES = 1 << 24
+
 
 def estimate_normals(points: np.ndarray, method: str = "pca", k: int = 112, degree: int = 2,
                      on_block=None) -> np.ndarray:
     """(N,3) float32 unit normals of points (N,3) by ``pca`` or ``jet`` over each point's k nearest neighbours
-    (itself included). ``on_block(done)`` is called after each block of queries."""
+    (itself included). ``on_block(done)`` is called after each block of queries with its row count."""
     if method not in ("pca", "jet"):
         raise ValueError(f"method must be 'pca' or 'jet'; got {method!r}")
     lowest = 3 if method == "pca" else jet_coefficient_count(degree)
     if not lowest <= k <= len(points):
         raise ValueError(f"k must be in [{lowest}, N={len(points)}] for {method}; got {k}")
     index = KnnIndex(points)
-    order = index.locality_order(np.arange(len(points), dtype=np.int32)).astype(np.int32)
     normals = np.empty((len(points), 3), dtype=np.float32)
 
-    def block_normals(ids: np.ndarray) -> int:
-        idx = index.query(ids, k, block=len(ids), workers=1).idx
+    def fit(ids: np.ndarray, idx: np.ndarray) -> int:
         normals[ids] = (pca_normals(index.points, idx, k) if method == "pca"
                         else jet_normals(index.points, idx, k, degree=degree))
         return len(ids)
 
+    if index.n * k <= ONE_SHOT_ENTRIES:
+        order, idx = nanoflann_knn(index.points, k)
+
+        def block(start: int) -> int:
+            return fit(order[start:start + BLOCK], idx[start:start + BLOCK].astype(np.int32))
+    else:
+        order = index.locality_order(np.arange(index.n, dtype=np.int32)).astype(np.int32)
+
+        def block(start: int) -> int:
+            ids = order[start:start + BLOCK]
+            return fit(ids, index.query(ids, k, block=len(ids), workers=1).idx)
+
     with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
-        for done in pool.map(block_normals, [order[s:s + BLOCK] for s in range(0, len(order), BLOCK)]):
+        for done in pool.map(block, range(0, index.n, BLOCK)):
             if on_block is not None:
                 on_block(done)
     return normals
+
+
+def nanoflann_knn(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The k nearest neighbours of every point, by one exact nanoflann query (point-cloud-utils) on every core.
+
+    points: (N, 3) float64, C-contiguous, finite; 1 <= k <= N.
+    Returns ``order`` (N,) int64, the point ids in Morton order, and ``idx`` (N, k) int64: idx[i] are the ids of
+    the k nearest points to point order[i], sorted by distance.
+
+    Distances are float64, as cKDTree's, so each row holds the same set as ``KnnIndex.query`` up to points tied at
+    the k-th distance; tied points may come in another order, and a duplicate of a point may come before it.
+    Neither changes a PCA or jet normal beyond float32 rounding (a duplicate has the query's own coordinates). The
+    ``knn`` stage, whose rows are stored and must keep cKDTree's exact order, never uses this.
+    """
+    import point_cloud_utils as pcu  # imported here: its start-up is a quarter of a second
+
+    # Morton order of a 1024^3 grid over the bounding cube: consecutive queries are neighbours in space, which
+    # made this query 1.3x faster than in the file's own order on armadillo100k (whose rows are shuffled).
+    low = points.min(axis=0)
+    span = float((points.max(axis=0) - low).max()) or 1.0
+    cells = ((points - low) * (1023 / span)).astype(np.int64)
+    order = np.argsort(pcu.morton_encode(cells, num_threads=1), kind="stable")
+    _, idx = pcu.k_nearest_neighbors(points[order], points, k, squared_distances=True,
+                                     num_threads=os.cpu_count() or 1)
+    return order, idx.reshape(len(points), k)  # k = 1 comes back as (N,)

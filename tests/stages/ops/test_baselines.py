@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from stages.ops import baselines
 from stages.ops.baselines import jet_coefficient_count, jet_normals, pca_normals
 
 
@@ -112,6 +113,64 @@ def test_pca_armadillo_matches_per_point_eigen(pcpnet_dir):
         eigenvalues, eigenvectors = np.linalg.eigh(np.cov(points[idx[q]].astype(np.float64), rowvar=False))
         reference[q] = eigenvectors[:, np.argmin(eigenvalues)]
     assert _angles_deg(ours, reference).max() < 1e-3
+
+
+def _spectra(rng: np.random.Generator, n: int) -> np.ndarray:
+    """(n, 3) ascending eigenvalues: random ones over 16 decades, exact planes, round disks, lines, gaps around the
+    closed form's threshold, and all-equal spectra (zero included)."""
+    values = np.sort(rng.uniform(0.0, 1.0, size=(n, 3)), axis=1) * 10.0 ** rng.uniform(-8, 8, size=(n, 1))
+    part = n // 8
+    values[:part, 0] = 0.0  # an exact plane
+    values[part:2 * part, 2] = values[part:2 * part, 1]  # a round disk: the two largest equal
+    values[2 * part:3 * part, :2] = 0.0  # a line
+    gaps = 10.0 ** rng.uniform(-6, 0, size=part)  # (lambda1 - lambda0) / (lambda2 - lambda0) on both sides of 1e-3
+    values[3 * part:4 * part] = np.column_stack([np.zeros(part), gaps, np.ones(part)])
+    values[4 * part:5 * part] = values[4 * part:5 * part, :1]  # lambda I
+    values[5 * part] = 0.0
+    return values
+
+
+def test_closed_form_smallest_eigenvector_matches_lapack():
+    rng = np.random.default_rng(11)
+    values = _spectra(rng, 40000)
+    rot = np.linalg.qr(rng.normal(size=(len(values), 3, 3)))[0]
+    matrices = rot @ (values[:, :, None] * rot.transpose(0, 2, 1))
+    cov = np.stack([matrices[:, 0, 0], matrices[:, 1, 1], matrices[:, 2, 2],
+                    matrices[:, 0, 1], matrices[:, 0, 2], matrices[:, 1, 2]])
+    got = baselines._smallest_eigenvectors(cov)
+    # eigh of the same matrices as _smallest_eigenvectors assembles them from the six entries (exactly symmetric)
+    xx, yy, zz, xy, xz, yz = cov
+    lapack = np.linalg.eigh(np.stack([xx, xy, xz, xy, yy, yz, xz, yz, zz], axis=1).reshape(-1, 3, 3))
+    reference = lapack[1][:, :, 0]
+    np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-12)
+    spread = values[:, 2] - values[:, 0]
+    gap = np.divide(values[:, 1] - values[:, 0], spread, out=np.zeros(len(values)), where=spread > 0)
+    clear = gap > 2e-3  # clear of the threshold, whichever side the rounded eigenvalues fall
+    assert clear.sum() > 25000 and (~clear).sum() > 10000
+    error = np.radians(_angles_deg(got, reference))  # radians
+    # about 5e-16 / gap^2: at most 1e-9 rad next to the threshold, LAPACK's own rounding once the gap is wide
+    assert error[clear].max() < 1e-9 and error[gap > 0.1].max() < 1e-12
+    # where the smallest eigenvalue is nearly repeated the eigenvector is LAPACK's own
+    near = (gap > 0) & (gap < 5e-4)
+    assert near.sum() > 1000
+    np.testing.assert_array_equal(got[near], reference[near])
+    # a line's two zero eigenvalues split by rounding alone, either way: any answer orthogonal to the line will do
+    line = (values[:, 0] == values[:, 1]) & (values[:, 1] < values[:, 2])
+    assert line.sum() == 5000
+    assert np.abs(np.einsum("bi,bi->b", got[line], rot[line, :, 2])).max() < 1e-9
+
+
+def test_pca_equals_the_eigh_implementation_to_float32_rounding():
+    """The closed-form path against the batched-eigh one it replaced (``_pca_frames``, still the jet fit's), on a
+    noisy surface, a cloud far from the origin, and one with every point repeated."""
+    rng = np.random.default_rng(12)
+    surface = _wavy_surface(rng, 3000)
+    clouds = [surface, surface * 0.01 + [1e3, -2e3, 5e2], np.repeat(rng.normal(size=(1500, 3)), 2, axis=0)]
+    for points in clouds:
+        for k in (3, 18, 112):
+            idx = _knn(points, k)
+            before = baselines._canonical_sign(baselines._pca_frames(baselines._offsets(points, idx))[:, :, 0])
+            np.testing.assert_allclose(pca_normals(points, idx, k), before.astype(np.float32), rtol=0, atol=1.2e-7)
 
 
 def _quadric_case(rng, coef, extra=lambda x, y: 0.0):
