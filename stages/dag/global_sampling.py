@@ -1,9 +1,10 @@
 """Stage ``global_sampling``: D global samples of r' points per query by the paper's eq. 1 (docs/method.md §2.4)
--> idx (D,Q,R) int32 (-1 fill when N < r'), dmax (Q,) f32, r_set (D,Q,M) int32 (the random set R of each draw).
+-> idx (D,Q,R) int32 (-1 fill when N < r'), dmax (Q,) f32; attrs ``draws`` and ``seed`` (the shape's entropy).
 
-``dmax`` and ``r_set`` are what defines each query's probabilities, so an inspector can rebuild them with
-``stages.ops.global_sampling.sampling_weights``. Seeds are per (shape, draw, query). ``train`` reads the first R
-points of each draw, so the plan refuses an r' below its profile's R.
+``dmax`` and each row's random set R define its probabilities. R is not stored (it was 40% of the stage's bytes):
+it is the first draw of the row's own generator, ``stages.ops.global_sampling.random_set(attrs["seed"], draw,
+query, N, r')``, and ``sampling_weights`` rebuilds the weights from it. Seeds are per (shape, draw, query).
+``train`` reads the first R points of each draw, so the plan refuses an r' below its profile's R.
 """
 from __future__ import annotations
 
@@ -16,7 +17,8 @@ from pipeline.stage import Dep, Output, Params, Result, Stage
 from stages.ops.global_sampling import global_sample
 
 NAME = "global_sampling"
-# 2: rows drawn by rejection from a cell envelope (the same law, other bits: docs/method.md §2.4)
+# 2: rows drawn by rejection from a cell envelope (the same law, other bits: docs/method.md §2.4); R rebuilt from
+# the seed instead of stored
 VERSION = 2
 
 
@@ -30,7 +32,6 @@ class GlobalSamplingParams(Params):
 OUTPUTS = (
     Output("idx", ("D", "Q", "R"), "int32", fill=-1, chunks=(1, 1024, None)),
     Output("dmax", ("Q",), "float32"),
-    Output("r_set", ("D", "Q", "M"), "int32", fill=-1, chunks=(1, 1024, None)),
 )
 
 
@@ -38,9 +39,9 @@ def compute(ctx: Context, params: GlobalSamplingParams) -> Result:
     points = ctx.load("source")["points"]
     queries = ctx.load("queries")
     draws = params.draws_train if queries.attrs["role"] == "train" else params.draws_test
-    sample = global_sample(points, queries["ids"], params.r, draws=draws,
-                           seed=[params.seed, zlib.crc32(ctx.member.encode())])
-    return Result({"idx": sample.idx, "dmax": sample.dmax, "r_set": sample.r_set}, {"draws": draws})
+    seed = [params.seed, zlib.crc32(ctx.member.encode())]
+    sample = global_sample(points, queries["ids"], params.r, draws=draws, seed=seed)
+    return Result({"idx": sample.idx, "dmax": sample.dmax}, {"draws": draws, "seed": seed})
 
 
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=GlobalSamplingParams, deps=(Dep("source"), Dep("queries")),

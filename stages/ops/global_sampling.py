@@ -91,6 +91,16 @@ def query_rng(seed: int | Sequence[int], draw: int, query: int) -> np.random.Gen
     return _rng(entropy, draw, query)
 
 
+def random_set(seed: int | Sequence[int], draw: int, query: int, n: int, r: int) -> np.ndarray:
+    """(m,) int64 R of one row, m = int(r / 1.5): the first draw of its generator, as ``global_sample`` makes it
+    for a cloud of n >= r points (n < r draws no R: an empty array)."""
+    check("n", n, Count)
+    check("r", r, Count)
+    if n < r:
+        return np.empty(0, dtype=np.int64)
+    return query_rng(seed, draw, query).choice(n, random_set_size(r), replace=False)
+
+
 def global_sample(
     points: np.ndarray,
     queries: np.ndarray,

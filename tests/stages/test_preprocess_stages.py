@@ -5,6 +5,7 @@ import pytest
 
 from pipeline.api import Workspace
 from stages.app import PIPELINE, SHIPPED_MANIFEST
+from stages.ops.global_sampling import global_sample, random_set
 from tests.tiny import tiny_workspace
 
 PARAMS = {"knn": {"k": 64}, "global_sampling": {"r": 128}, "queries": {"pool": 300},
@@ -76,7 +77,13 @@ def test_frames_are_orthonormal_and_global_samples_hold_the_query(tiny):
     idx = sample["idx"]
     assert idx.shape == (1, 60, 128) and (idx[0] == ids[:, None]).any(axis=1).all()
     assert all(len(set(row.tolist())) == 128 for row in idx[0])
-    assert sample["r_set"].shape == (1, 60, 85)
+    # R is not stored: the stored seed rebuilds it, and with it the stored row itself
+    points = ws.open("source", "tiny", "d201500", params=PARAMS)["points"]
+    again = global_sample(points, ids[:3], 128, seed=sample.attrs["seed"])
+    np.testing.assert_array_equal(again.idx[0], idx[0, :3])
+    for row, query in enumerate(ids[:3]):
+        np.testing.assert_array_equal(random_set(sample.attrs["seed"], 0, int(query), len(points), 128),
+                                      again.r_set[0, row])
 
 
 def test_a_clean_shape_is_fully_confident_and_noise_lowers_confidence(tiny):

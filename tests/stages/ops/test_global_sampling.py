@@ -12,6 +12,7 @@ from stages.ops import global_sampling
 from stages.ops.global_sampling import (
     global_sample,
     query_rng,
+    random_set,
     random_set_size,
     sampling_weights,
 )
@@ -158,6 +159,7 @@ def test_weights_rebuild_the_draw_bit_for_bit():
         # R replays from the public generator: its first call.
         rng = query_rng(seed, d, queries[q])
         np.testing.assert_array_equal(rng.choice(500, m, replace=False), out.r_set[d, q])
+        np.testing.assert_array_equal(random_set(seed, d, int(queries[q]), 500, r), out.r_set[d, q])
 
 
 def _clouds():
