@@ -27,8 +27,9 @@ from stages.training.threads import torch_build
 from stages.training.trainer import global_points, patch_points
 
 NAME = "predict"
-# 2: attrs ``rows`` (the row's identity) beside ``methods``
-VERSION = 2
+# 2: attrs ``rows`` (the row's identity) beside ``methods``; 3: the network's channels-last forward (other float32
+# rounding)
+VERSION = 3
 OUTPUTS = (OUTPUT,)
 
 

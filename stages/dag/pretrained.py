@@ -27,7 +27,8 @@ from stages.training.inference import network_from_parts, predict_normals
 from stages.training.threads import torch_build
 
 NAME = "pretrained"
-VERSION = 1
+# 2: the network's channels-last forward (other float32 rounding)
+VERSION = 2
 OUTPUTS = (OUTPUT,)
 
 

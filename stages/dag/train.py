@@ -38,7 +38,8 @@ from stages.training.trainer import (PROFILES, REPRODUCIBLE_COLUMNS, TrainConfig
 NAME = "train"
 # 2: weights no longer depend on the environment's thread count (fixed ``threads``), torch build in the key
 # 3: the QSTN starts at the identity rotation; an ``epochs`` override scales the learning-rate milestones
-VERSION = 3
+# 4: the network's 1x1 convolutions as channels-last linear maps (the same function, other float32 rounding)
+VERSION = 4
 
 
 class TrainParams(Params):

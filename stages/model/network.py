@@ -14,6 +14,10 @@ its outputs live in the QSTN frame. To the PCA frame: n' = n'' @ R.T (``to_pca_f
 to the world: n = n'' @ R.T @ U.T (``to_world``). Normals are unoriented; SHS's sign logit is omitted (§9.13).
 Point counts: n = K // 4; the local encoder keeps the nearest 2n, n, n, n // 2, n // 2 points, the decoder
 n // 2, M, M with M = n // 4 (43 at K = 700); the global encoder does the same with R // 4 and is max-pooled.
+Layout: features are channels-last, (B, N, C), or (B, N, K, C) on kNN edges, and every 1x1 conv is ``F.linear``
+(stages/model/qstn.py ``folded_weights``); the modules, so the state_dict, are those of the channels-first SHS
+layers. A conv over channels that are constant along the points (a pooled summary, a point's own features on its K
+edges) is split: its columns for those channels run once per point, not once per edge or per kept point.
 """
 from __future__ import annotations
 
@@ -24,7 +28,8 @@ from torch import nn
 from torch.nn import functional as F
 
 from stages.model.config import DENSE_LAYERS, NetworkConfig
-from stages.model.qstn import QSTN
+from stages.model.qstn import QSTN, folded_weights, norm_relu
+
 
 class NetworkOutput(NamedTuple):
     """normal (B, 3) and neighbour_normals (B, M, 3), unit, QSTN frame; rotation (B, 3, 3), p'' = p' @ rotation;
@@ -81,22 +86,22 @@ class Network(nn.Module):
         """Backbone on inputs already in the QSTN frame -> (normal (B, 3), weights (B, M), normals (B, M, 3))."""
         config = self.config
         kept, m = config.patch_points // 4 // 2, config.neighbours
-        idx = _knn(patch, config.encode_knn) if config.encode_knn > 1 else None
-        local, distance_weights = self.local_encoder(patch, idx)
+        rows = _knn(patch, config.encode_knn) if config.encode_knn > 1 else None
+        local, distance_weights = self.local_encoder(patch, rows)
+        code = None
         if self.global_encoder is not None:
-            code = self.global_encoder(global_sample, None)[0].amax(dim=2, keepdim=True)
-            local = torch.cat([local, code.expand(-1, -1, kept)], dim=1)
-        y0 = self.join(local)
+            code = self.global_encoder(global_sample, None)[0].amax(dim=1, keepdim=True)
+        y0 = _run(self.join, local, code)
         y1 = self.piles[0](y0, kept, distance_weights)
-        y2 = self.piles[1](y1, m, distance_weights) + y1[:, :, :m] + y0[:, :, :m]
-        feat = self.refine(self.piles[2](y2, m, distance_weights))
-        weights = 0.01 + torch.sigmoid(self.weight_head(feat))
-        weighted = self.weighted(feat * weights)
+        y2 = self.piles[1](y1, m, distance_weights) + y1[:, :m] + y0[:, :m]
+        feat = _run(self.refine, self.piles[2](y2, m, distance_weights))
+        weights = 0.01 + torch.sigmoid(_run(self.weight_head, feat))
+        weighted = _run(self.weighted, feat * weights)
         # Softmax over the M points per channel, then the strongest channel's weight per point (SHS attention).
-        attention = torch.softmax(self.query(weighted), dim=2).amax(dim=1, keepdim=True)
-        normal = F.normalize(self.normal_head((self.value(weighted) * attention).sum(dim=2)), dim=1)
-        neighbour_normals = F.normalize(self.neighbour_head(feat.transpose(1, 2)), dim=2)
-        return normal, weights.squeeze(1), neighbour_normals
+        attention = torch.softmax(_run(self.query, weighted), dim=1).amax(dim=2, keepdim=True)
+        normal = F.normalize(self.normal_head((_run(self.value, weighted) * attention).sum(dim=1)), dim=1)
+        neighbour_normals = F.normalize(self.neighbour_head(feat), dim=2)
+        return normal, weights.squeeze(2), neighbour_normals
 
     def _check_inputs(self, patch: torch.Tensor, global_sample: torch.Tensor | None) -> None:
         config, dtype = self.config, self.join[0].weight.dtype
@@ -142,7 +147,8 @@ def _untransform(vectors: torch.Tensor, matrices: torch.Tensor) -> torch.Tensor:
 
 
 def _knn(points: torch.Tensor, k: int) -> torch.Tensor:
-    """(B, N, k) int64 ids of each point's k nearest other points in its own cloud (B, N, 3), any order.
+    """(B, N, k) int64 rows of each point's k nearest other points in its own cloud (B, N, 3), any order, as
+    rows of the flattened batch (B * N, ...): row b * N + l is point l of cloud b.
 
     The point itself is masked rather than dropped as the first hit, so a duplicate point is a neighbour
     (SHS drops whichever point comes first at distance 0).
@@ -150,17 +156,43 @@ def _knn(points: torch.Tensor, k: int) -> torch.Tensor:
     with torch.no_grad():
         distances = torch.cdist(points, points)
         distances.diagonal(dim1=1, dim2=2).fill_(float("inf"))
-        return distances.topk(k, dim=2, largest=False).indices
+        ids = distances.topk(k, dim=2, largest=False).indices
+        b, n = points.shape[:2]
+        return ids + torch.arange(0, b * n, n, device=points.device).view(b, 1, 1)
 
 
-def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """x (B, C, N) at neighbour ids idx (B, N, K) -> (B, C, N, K); idx[b, i, j] = l means column l of x[b]."""
-    (b, c, n), k = x.shape, idx.shape[2]
-    return x.gather(2, idx.reshape(b, 1, n * k).expand(b, c, n * k)).view(b, c, n, k)
+def _gather(x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """x (B, N, C) at neighbour rows (B, N, K) of the flattened batch (``_knn``) -> (B, N, K, C)."""
+    return x.reshape(-1, x.shape[2]).index_select(0, rows.view(-1)).view(*rows.shape, x.shape[2])
+
+
+def _run(unit: nn.Module, x: torch.Tensor, tail: torch.Tensor | None = None) -> torch.Tensor:
+    """A ``_unit`` (or a bare Conv1d) on channels-last x (..., C_x) -> (..., C_out).
+
+    tail (..., C_t), broadcastable to x's leading shape (one row per cloud or per point, say), stands for channels
+    joined after x's: the conv's columns for them run on tail's rows alone and are added before BatchNorm.
+    """
+    conv, *rest = unit if isinstance(unit, nn.Sequential) else (unit,)
+    norm = rest[0] if rest and isinstance(rest[0], nn.BatchNorm1d) else None
+    weight, bias = folded_weights(conv, norm)
+    if tail is None:
+        y = F.linear(x, weight, bias)
+    else:
+        c = x.shape[-1]
+        y = F.linear(x, weight[:, :c]) + F.linear(tail, weight[:, c:], bias)
+    return norm_relu(y, norm, relu=bool(rest) and isinstance(rest[-1], nn.ReLU))
+
+
+def _chain(units: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """``_run`` of each unit in turn on channels-last x (..., C)."""
+    for unit in units:
+        x = _run(unit, x)
+    return x
 
 
 def _unit(c_in: int, c_out: int, *, norm: bool = True, relu: bool = True) -> nn.Sequential:
-    """1x1 conv over (B, C, N), then BatchNorm and ReLU unless switched off: docs/method.md's "Conv1D"."""
+    """1x1 conv over (B, C, N), then BatchNorm and ReLU unless switched off: docs/method.md's "Conv1D"; run on
+    channels-last data by ``_run``."""
     layers: list[nn.Module] = [nn.Conv1d(c_in, c_out, 1)]
     if norm:
         layers.append(nn.BatchNorm1d(c_out))
@@ -170,10 +202,12 @@ def _unit(c_in: int, c_out: int, *, norm: bool = True, relu: bool = True) -> nn.
 
 
 class _GraphConv(nn.Module):
-    """Dense 1x1 layers over kNN edge features, max over the K neighbours: (B, C, N) -> (B, C + 3 growth, N).
+    """Dense 1x1 layers over kNN edge features, max over the K neighbours: (B, N, C) -> (B, N, C + 3 growth).
 
     relative: edges are [neighbour pos - pos, neighbour feat - feat] (EncodeNet block 1), else
     [feat, neighbour feat, neighbour feat - feat]. With knn = 1 the layers run per point.
+    Every layer's input ends with the point's own features, the same on its K edges, so their columns run per
+    point; the first layer is linear in [pos, feat] of the two ends, so it too runs per point and is gathered.
     """
 
     def __init__(self, channels: int, growth: int, knn: int, relative: bool):
@@ -185,26 +219,38 @@ class _GraphConv(nn.Module):
         out = channels + DENSE_LAYERS * growth
         self.out = _unit(out, out, norm=False, relu=False)
 
-    def forward(self, x: torch.Tensor, pos: torch.Tensor, idx: torch.Tensor | None) -> torch.Tensor:
-        if idx is None:
-            edges = centre = x
+    def forward(self, x: torch.Tensor, pos: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
+        """x (B, N, C), pos (B, N, 3), rows (B, N, K) from ``_knn`` or None -> (B, N, C + 3 growth)."""
+        if rows is None:
+            centre, grown = x, _run(self.first, x)
         else:
-            neighbours = _gather(x, idx)
-            centre = x.unsqueeze(3).expand_as(neighbours)
-            if self.relative:
-                edges = torch.cat([_gather(pos, idx) - pos.unsqueeze(3), neighbours - centre], dim=1)
-            else:
-                edges = torch.cat([centre, neighbours, neighbours - centre], dim=1)
-            edges, centre = edges.flatten(2), centre.flatten(2)
-        y = torch.cat([self.first(edges), centre], dim=1)
+            centre, grown = x.unsqueeze(2), self._first_on_edges(x, pos, rows)
+        # grown (..., i growth): the dense layers' outputs so far on each edge, newest first, as SHS joins them.
         for layer in self.dense:
-            y = torch.cat([layer(y), y], dim=1)
-        y = self.out(y)
-        return y if idx is None else y.view(len(x), -1, x.shape[2], idx.shape[2]).amax(dim=3)
+            grown = torch.cat([_run(layer, grown, centre), grown], dim=-1)
+        weight, bias = folded_weights(self.out[0])
+        g = grown.shape[-1]
+        y = F.linear(grown, weight[:, :g])
+        # No BatchNorm or ReLU in self.out, so the per-point part can join after the max over the K edges.
+        return (y if rows is None else y.amax(dim=2)) + F.linear(x, weight[:, g:], bias)
+
+    def _first_on_edges(self, x: torch.Tensor, pos: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """The first unit on the K edges of each point -> (B, N, K, growth): W [p_j - p_i, f_j - f_i] + b is
+        z_j - z_i + b with z = W [p, f], and W [f_i, f_j, f_j - f_i] + b is (W_1 - W_3) f_i + b + (W_2 + W_3) f_j."""
+        norm = self.first[1]
+        weight, bias = folded_weights(self.first[0], norm)
+        if self.relative:
+            z = F.linear(torch.cat([pos, x], dim=2), weight)
+            y = _gather(z, rows) - (z - bias).unsqueeze(2)
+        else:
+            own, other, difference = weight.split(x.shape[2], dim=1)
+            y = _gather(F.linear(x, other + difference), rows) + F.linear(x, own - difference, bias).unsqueeze(2)
+        return norm_relu(y, norm, relu=True)
 
 
 class _EncodeNet(nn.Module):
-    """Two blocks of (Conv1D to conv_channels, GraphConv): pos (B, 3, N) -> code (B, code_channels, N)."""
+    """Two blocks of (Conv1D to conv_channels, GraphConv): pos (B, N, 3), kNN rows (B, N, K) from ``_knn`` or None
+    -> code (B, N, code_channels)."""
 
     def __init__(self, config: NetworkConfig, knn: int):
         super().__init__()
@@ -213,15 +259,15 @@ class _EncodeNet(nn.Module):
         self.convs = nn.ModuleList([_GraphConv(c, config.growth_rate, knn, relative=True),
                                     _GraphConv(c, config.growth_rate, knn, relative=False)])
 
-    def forward(self, pos: torch.Tensor, idx: torch.Tensor | None) -> torch.Tensor:
+    def forward(self, pos: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
         x = pos
         for trans, conv in zip(self.trans, self.convs, strict=True):
-            x = conv(trans(x), pos, idx)
+            x = conv(_run(trans, x), pos, rows)
         return x
 
 
 class _FusionNet(nn.Module):
-    """Position embedding and an MLP with one skip: pos (B, 3, N), code (B, C, N) -> (B, fusion_out, N)."""
+    """Position embedding and an MLP with one skip: pos (B, N, 3), code (B, N, C) -> (B, N, fusion_out)."""
 
     def __init__(self, config: NetworkConfig):
         super().__init__()
@@ -233,14 +279,15 @@ class _FusionNet(nn.Module):
         self.after = nn.Sequential(_unit(w, w, norm=False), _unit(w, config.fusion_out, norm=False, relu=False))
 
     def forward(self, pos: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
-        embedding = self.embed(pos)
-        x = self.before(torch.cat([embedding, code], dim=1))
-        return self.after(torch.cat([x, embedding, code], dim=1))
+        embedding = _run(self.embed[2], torch.relu_(_run(self.embed[0], pos)))
+        x = _chain(self.before, torch.cat([embedding, code], dim=2))
+        return _chain(self.after, torch.cat([x, embedding, code], dim=2))
 
 
 class _PileConv(nn.Module):
-    """Point-reducing conv: (B, C_in, N) -> (B, C_out, keep), the first (nearest) ``keep`` points' features
-    joined with a max-pooled summary of all N points, their features scaled by the distance weights first."""
+    """Point-reducing conv: (B, N, C_in), distance weights (B, >= N, 1) -> (B, keep, C_out), the first (nearest)
+    ``keep`` points' features joined with a max-pooled summary of all N points, their features scaled by the
+    distance weights first."""
 
     def __init__(self, c_in: int, c_out: int):
         super().__init__()
@@ -249,14 +296,13 @@ class _PileConv(nn.Module):
         self.out = _unit(c_in + c_in // 2, c_out)
 
     def forward(self, x: torch.Tensor, keep: int, weights: torch.Tensor) -> torch.Tensor:
-        pooled = self.spread(x * weights[:, :, : x.shape[2]]).amax(dim=2, keepdim=True)
-        summary = self.summary(pooled).expand(-1, -1, keep)
-        return self.out(torch.cat([x[:, :, :keep], summary], dim=1))
+        pooled = _run(self.spread, x * weights[:, : x.shape[1]]).amax(dim=1, keepdim=True)
+        return _run(self.out, x[:, :keep], _run(self.summary, pooled))
 
 
 class _PointEncoder(nn.Module):
-    """EncodeNet + FusionNet + distance-weighted PileConvs: points (B, N, 3), kNN ids (B, N, knn) or None ->
-    (features (B, encoder_width, n // 2), distance weights (B, 1, n // 2)) with n = N // 4."""
+    """EncodeNet + FusionNet + distance-weighted PileConvs: points (B, N, 3), kNN rows (B, N, knn) from ``_knn``
+    or None -> (features (B, n // 2, encoder_width), distance weights (B, n // 2, 1)) with n = N // 4."""
 
     def __init__(self, config: NetworkConfig, knn: int, points: int):
         super().__init__()
@@ -270,27 +316,26 @@ class _PointEncoder(nn.Module):
         self.alpha = nn.Parameter(torch.ones(1))
         self.beta = nn.Parameter(torch.ones(1))
 
-    def forward(self, points: torch.Tensor, idx: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        pos = points.transpose(1, 2)
-        code = self.encode(pos, idx)
-        y = self.lift(torch.cat([code, self.fusion(pos, code)], dim=1))
-        weights = self._distance_weights(pos)
+    def forward(self, points: torch.Tensor, rows: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        code = self.encode(points, rows)
+        y = _run(self.lift, torch.cat([code, self.fusion(points, code)], dim=2))
+        weights = self._distance_weights(points)
         n, piles = self.n, self.piles
         y1 = piles[0](y, 2 * n, weights)
-        y2 = piles[1](y1, n, weights) + y1[:, :, :n]
+        y2 = piles[1](y1, n, weights) + y1[:, :n]
         y3 = piles[2](y2, n, weights)
-        y4 = piles[3](y3, n // 2, weights) + y3[:, :, : n // 2]
+        y4 = piles[3](y3, n // 2, weights) + y3[:, : n // 2]
         y5 = piles[4](y4, n // 2, weights)
-        return self.head(y5), weights[:, :, : n // 2]
+        return _chain(self.head, y5), weights[:, : n // 2]
 
-    def _distance_weights(self, pos: torch.Tensor) -> torch.Tensor:
-        """(B, 1, N) sigmoid(-alpha |p| + beta), rescaled to mean 1 over the N points (FKAConv/POCO style)."""
-        distance = pos.detach().norm(dim=1)
+    def _distance_weights(self, points: torch.Tensor) -> torch.Tensor:
+        """(B, N, 1) sigmoid(-alpha |p| + beta), rescaled to mean 1 over the N points (FKAConv/POCO style)."""
+        distance = points.detach().norm(dim=2)
         weights = torch.sigmoid(-self.alpha * distance + self.beta)
         total = weights.sum(dim=1, keepdim=True)
         # An all-zero row (sigmoid underflow) would divide by zero; SHS adds 1 there and 1e-6 everywhere.
         total = total + (total == 0) + 1e-6
-        return (weights / total * distance.shape[1]).unsqueeze(1)
+        return (weights / total * distance.shape[1]).unsqueeze(2)
 
 
 def _check_cloud(points: torch.Tensor, name: str, count: int, dtype: torch.dtype) -> None:

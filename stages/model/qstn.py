@@ -12,6 +12,10 @@ Convention (PCPNet ``batch_quat_to_rotmat``): with s = 2 / |q|^2,
 the usual column-vector matrix of q, so q = (cos θ/2, 0, 0, sin θ/2) gives a rotation by +θ about z.
 The network applies it to row vectors, p' = p @ R (PCPNet, docs/method.md §3.2), which turns points by the inverse
 of q; p' @ R.T undoes it. Only this row-vector use matters downstream: ``R`` maps the PCA frame to the QSTN frame.
+
+Layout: the 1x1 convs run on channels-last data (B, ..., C) as ``F.linear`` with the Conv1d weight (C_out, C_in, 1)
+squeezed (``folded_weights``, ``norm_relu``, shared with stages/model/network.py): on the CPU that is faster than
+oneDNN's conv on (B, C, N), and the modules, so the state_dict, stay those of a channels-first network.
 """
 from __future__ import annotations
 
@@ -19,6 +23,7 @@ from typing import NamedTuple
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from stages.model.config import PAPER_WIDTHS
 
@@ -94,9 +99,36 @@ class QSTN(nn.Module):
         if not isinstance(patch, torch.Tensor) or patch.ndim != 3 or patch.shape[2] != 3:
             got = f"{patch.dtype} {tuple(patch.shape)}" if isinstance(patch, torch.Tensor) else type(patch).__name__
             raise ValueError(f"patch must be a tensor (B, K, 3); got {got}")
-        pooled = self.points(patch.transpose(1, 2)).amax(dim=2)
-        q = nn.functional.normalize(self.head(pooled) + self.identity, dim=1)
+        x = patch
+        layers = iter(self.points)
+        for conv, norm, _ in zip(layers, layers, layers, strict=True):
+            x = norm_relu(F.linear(x, *folded_weights(conv, norm)), norm, relu=True)
+        q = F.normalize(self.head(x.amax(dim=1)) + self.identity, dim=1)
         return QSTNOutput(_quat_to_rotmat(q), q)
+
+
+def folded_weights(conv: nn.Conv1d, norm: nn.BatchNorm1d | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """A 1x1 Conv1d as ``F.linear`` weights for channels-last data: (weight (C_out, C_in), bias (C_out)).
+
+    An eval-mode ``norm`` after it is folded in, BN(W x + b) = (s W) x + s (b - mean) + beta with
+    s = gamma / sqrt(var + eps), recomputed on every call so that it follows the parameters; a training-mode
+    ``norm`` is left to ``norm_relu``, as its statistics come from the batch.
+    """
+    weight, bias = conv.weight.squeeze(2), conv.bias
+    if norm is not None and not norm.training:
+        scale = norm.weight * torch.rsqrt(norm.running_var + norm.eps)
+        weight = weight * scale[:, None]
+        bias = (bias - norm.running_mean) * scale + norm.bias
+    return weight, bias
+
+
+def norm_relu(y: torch.Tensor, norm: nn.BatchNorm1d | None, relu: bool) -> torch.Tensor:
+    """The rest of a conv unit on its linear output y (..., C): a training-mode ``norm`` over all the leading
+    positions together (what BatchNorm1d does over (B, C, N)), then ReLU if ``relu``. Same shape as y."""
+    if norm is not None and norm.training:
+        y = norm(y.reshape(-1, y.shape[-1])).view(y.shape)
+    # In place: neither addmm nor batch_norm keeps its output for the backward pass.
+    return torch.relu_(y) if relu else y
 
 
 def _layer(linear: nn.Module, norm: nn.Module) -> tuple[nn.Module, nn.Module, nn.Module]:
