@@ -14,9 +14,10 @@ temporary folder and imports the project from there), on a fresh cache, phase by
 Preprocessing, predict, orient and evaluate run under the processes scheduler with one worker per core; train is
 one unit. A phase's share is of the revision's total.
 
-    python benchmarks/experiment_cost.py [--dataset synth] [--epochs 2] [--ref REV]
+    python benchmarks/experiment_cost.py [--dataset synth] [--epochs 2] [--ref REV] [--keep DIR]
 
-Writes reports/benchmarks/experiment_cost.json and reports/benchmarks/experiment_cost.md.
+Writes reports/benchmarks/experiment_cost.json and .md for synth, experiment_cost_<dataset>.json and .md for
+another dataset. ``--keep DIR`` keeps this checkout's cache there (an empty folder) for later runs.
 """
 from __future__ import annotations
 
@@ -120,6 +121,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch threads of the training unit")
     parser.add_argument("--ref", default=None, help="a git revision to measure beside this checkout (e.g. the "
                                                      "commit before a change)")
+    parser.add_argument("--keep", type=Path, default=None, help="keep this checkout's cache in this empty folder")
     args = parser.parse_args()
     params = {"train": {"profile": "cpu", "epochs": args.epochs, "threads": args.threads}}
     command = (f"python benchmarks/experiment_cost.py --dataset {args.dataset} --epochs {args.epochs} "
@@ -134,12 +136,14 @@ def main() -> None:
                 revisions[f"reference {revision(ref)}"] = measure(ref, args.dataset, params, Path(tmp) / "ref-cache")
             finally:
                 subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(ref)], check=True)
-        revisions[f"this checkout {revision(REPO)}"] = measure(REPO, args.dataset, params, Path(tmp) / "cache")
+        revisions[f"this checkout {revision(REPO)}"] = measure(REPO, args.dataset, params,
+                                                                args.keep or Path(tmp) / "cache")
     result = {"command": command, "dataset": args.dataset, "cores": os.cpu_count(),
               "row": f"train.profile=cpu, train.epochs={args.epochs}, train.threads={args.threads}",
               "revisions": revisions}
-    write_result("experiment_cost", result)
-    (REPO / "reports" / "benchmarks" / "experiment_cost.md").write_text(markdown(result))
+    name = "experiment_cost" if args.dataset == "synth" else f"experiment_cost_{args.dataset}"
+    write_result(name, result)
+    (REPO / "reports" / "benchmarks" / f"{name}.md").write_text(markdown(result))
 
 
 if __name__ == "__main__":

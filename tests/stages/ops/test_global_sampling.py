@@ -186,17 +186,15 @@ def test_dmax_is_the_full_scans_maximum_bit_for_bit(name, points):
 def test_cell_bounds_cover_every_weight_and_proposals_weigh_as_rebuilt(name, points):
     """The envelope's premise (h_c >= g_j for every point of cell c) and the proposal weights' bits."""
     coords = np.asarray(points, dtype=np.float64).T.copy()
-    cloud = global_sampling._Cloud(coords, *coords, global_sampling._Cells(coords))
-    cells = cloud.cells
-    cell_of = np.empty(len(points), dtype=np.int64)
-    cell_of[cells.order] = np.repeat(np.arange(len(cells.count)), cells.count)
+    cells = global_sampling._Cells(coords)
+    cell_of = np.repeat(np.arange(len(cells.count)), cells.count)  # by position
     for query in np.random.default_rng(2).choice(len(points), 12, replace=False):
         dmax = global_sample(points, np.array([query]), 4).dmax[0]
-        g = sampling_weights(points, int(query), dmax, np.array([-1]))
+        g = sampling_weights(points, int(query), dmax, np.array([-1]))[cells.order]
         assert (cells.bounds(coords[:, query], np.float64(dmax))[cell_of] >= g).all()
-        ids = np.arange(len(points))
+        slots = np.arange(len(points))
         np.testing.assert_array_equal(
-            global_sampling._proposal_weights(cloud, ids, coords[:, query], np.float64(dmax)), g)
+            global_sampling._proposal_weights(cells, slots, coords[:, query], np.float64(dmax)), g)
 
 
 def test_a_large_cloud_draws_by_proposals_within_the_budget(monkeypatch):
