@@ -21,9 +21,9 @@ probability g_j / h_j are independent draws from g / sum g, and the first occurr
 the sequential draw without replacement. The envelope puts mass 1 on each member of R and, on every other point,
 the bound of g over its grid cell (the cell's bounding box is no nearer the query than its points), so about 80%
 of proposals are kept and only the proposed ids' distances are computed: a row costs O(r + cells), not O(N). A
-row that has not finished after N proposals (small clouds, r close to N) draws its remaining ids by exponential
-keys over the ids not yet drawn (key_j = E_j / g_j, the smallest in increasing order: Efraimidis-Spirakis), which
-continues the same law. dmax is the exact maximum distance, found among the points that can reach it (points
+row that has not finished after N proposals draws its remaining ids by exponential keys over the ids not yet
+drawn (key_j = E_j / g_j, the smallest in increasing order: Efraimidis-Spirakis), which continues the same law.
+Clouds of fewer than KEYS_BELOW * r points, where an O(N) row is cheap, are drawn by keys throughout. dmax is the exact maximum distance, found among the points that can reach it (points
 sorted by their distance to the centroid; the triangle inequality rules out the rest).
 
 Randomness: query q's row in draw d comes from ``query_rng(seed, d, queries[q])`` alone, so a row never depends
@@ -55,6 +55,10 @@ DEFAULT_BLOCK = 16
 FALLOFF = 1.5
 FLOOR = 0.05
 
+# Clouds of fewer than KEYS_BELOW * r points draw by exponential keys over all N, a block of queries vectorised at
+# a time (version 1's way, whose rows these are bit for bit): at N = 20k, r = 1200 that is cheaper than proposals,
+# which cost about the same per row whatever N is, and at 100k about half as cheap (benchmarks/global_sampling.py).
+KEYS_BELOW = 32
 # Proposals a row may make, per point of the cloud, before it draws the rest by exponential keys: past N proposals
 # the O(N) key pass costs no more than the proposals already made.
 PROPOSAL_BUDGET = 1.0
@@ -143,6 +147,11 @@ def global_sample(
             for draw in range(draws):
                 for row, query in enumerate(ids):
                     idx[draw, start + row, :n] = _rng(entropy, draw, query).permutation(n)
+            return
+        if n < KEYS_BELOW * r:
+            weights = _weights(_distances(coords, coords[:, ids]), dmax[rows][:, None])
+            for draw in range(draws):
+                idx[draw, rows], r_set[draw, rows] = _draw_by_keys(weights, ids, r, m, entropy, draw)
             return
         scratch = _Scratch.blank(n)
         for draw in range(draws):
@@ -372,6 +381,27 @@ def _proposal_weights(cells: _Cells, slots: np.ndarray, centre: np.ndarray, scal
     dist /= scale
     dist *= FALLOFF
     return np.clip(np.subtract(1.0, dist, out=dist), FLOOR, 1.0, out=dist)
+
+
+def _draw_by_keys(weights: np.ndarray, ids: np.ndarray, r: int, m: int, entropy: list[int],
+                  draw: int) -> tuple[np.ndarray, np.ndarray]:
+    """One draw for a block of B queries by exponential keys over all N points: (B, r) ids in draw order with the
+    query forced in, and the (B, m) R sets. weights (B, N): g before R."""
+    n = weights.shape[1]
+    chosen = np.empty((len(ids), r), dtype=np.int64)
+    r_set = np.empty((len(ids), m), dtype=np.int64)
+    stride = max(1, n // (8 * r))
+    for row, query in enumerate(ids):
+        rng = _rng(entropy, draw, query)
+        r_set[row] = rng.choice(n, m, replace=False)
+        exponential = rng.standard_exponential(n)
+        keys = exponential / weights[row]
+        # Members of R have weight 1, whatever their distance: their key is the bare exponential.
+        keys[r_set[row]] = exponential[r_set[row]]
+        chosen[row] = _smallest(keys, r, stride)
+    absent = ~(chosen == ids[:, None]).any(axis=1)
+    chosen[absent, 0] = ids[absent]
+    return chosen, r_set
 
 
 def _smallest(keys: np.ndarray, r: int, stride: int) -> np.ndarray:

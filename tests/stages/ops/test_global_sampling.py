@@ -60,14 +60,20 @@ def _sequential_oracle(points: np.ndarray, query: int, r: int, rng: np.random.Ge
     return drawn
 
 
-# Proposals per point before the keys take over: 0 draws every id by keys, 1e9 by proposals alone, and the default
-# (1.0) on these small clouds often switches mid-row.
-BUDGETS = pytest.mark.parametrize("budget", [0.0, 1.0, 1e9], ids=["keys", "default", "proposals"])
+# The three ways of computing a row: keys over all points (small clouds), proposals alone, and proposals finished
+# by keys (the default budget on these small clouds often switches mid-row): (KEYS_BELOW, PROPOSAL_BUDGET).
+WAYS = pytest.mark.parametrize(("keys_below", "budget"), [(1e9, 1.0), (0, 1e9), (0, 1.0)],
+                               ids=["keys", "proposals", "proposals-then-keys"])
 
 
-@BUDGETS
-def test_ordered_rows_follow_the_exact_law(budget, monkeypatch):
+def _way(monkeypatch, keys_below, budget):
+    monkeypatch.setattr(global_sampling, "KEYS_BELOW", keys_below)
     monkeypatch.setattr(global_sampling, "PROPOSAL_BUDGET", budget)
+
+
+@WAYS
+def test_ordered_rows_follow_the_exact_law(keys_below, budget, monkeypatch):
+    _way(monkeypatch, keys_below, budget)
     query, r, draws = 1, 3, 12000
     law = _exact_law(LINE, query, r)
     rows = global_sample(LINE, np.array([query]), r, draws=draws, seed=11).idx[:, 0]
@@ -80,9 +86,9 @@ def test_ordered_rows_follow_the_exact_law(budget, monkeypatch):
     assert stats.chisquare(counts, expected).pvalue > 1e-3
 
 
-@BUDGETS
-def test_inclusion_frequencies_match_the_sequential_oracle(budget, monkeypatch):
-    monkeypatch.setattr(global_sampling, "PROPOSAL_BUDGET", budget)
+@WAYS
+def test_inclusion_frequencies_match_the_sequential_oracle(keys_below, budget, monkeypatch):
+    _way(monkeypatch, keys_below, budget)
     rng = np.random.default_rng(5)
     points = rng.random((30, 3))
     query, r, trials = 7, 6, 4000
@@ -131,7 +137,9 @@ def test_rows_hold_the_query_distinct_ids_and_fill_only_past_n(n, r):
                 assert row[0] == queries[q]
 
 
-def test_rows_do_not_depend_on_block_threads_draw_count_or_other_queries():
+@WAYS
+def test_rows_do_not_depend_on_block_threads_draw_count_or_other_queries(keys_below, budget, monkeypatch):
+    _way(monkeypatch, keys_below, budget)
     points = np.random.default_rng(0).random((300, 3))
     queries = np.array([4, 99, 17, 250, 3, 0, 299])
     whole = global_sample(points, queries, 40, draws=3, seed=(8, 2), block=16, workers=1)
@@ -160,6 +168,12 @@ def test_weights_rebuild_the_draw_bit_for_bit():
         rng = query_rng(seed, d, queries[q])
         np.testing.assert_array_equal(rng.choice(500, m, replace=False), out.r_set[d, q])
         np.testing.assert_array_equal(random_set(seed, d, int(queries[q]), 500, r), out.r_set[d, q])
+        # A cloud this small (N < KEYS_BELOW * r) is drawn by keys: replay them, Exp(1) keys over g, in order.
+        keys = rng.standard_exponential(500) / g
+        want = np.argsort(keys)[:r]
+        if queries[q] not in want:
+            want[0] = queries[q]
+        np.testing.assert_array_equal(out.idx[d, q], want)
 
 
 def _clouds():
