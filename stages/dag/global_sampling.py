@@ -17,8 +17,8 @@ from pipeline.stage import Dep, Output, Params, Result, Stage
 from stages.ops.global_sampling import global_sample
 
 NAME = "global_sampling"
-# 2: rows drawn by rejection from a cell envelope (the same law, other bits: docs/method.md §2.4); R rebuilt from
-# the seed instead of stored
+# 2: rows of clouds of 32 r' points or more drawn by rejection from a cell envelope (the same law, other bits:
+# docs/method.md §2.4); R rebuilt from the seed instead of stored
 VERSION = 2
 
 
