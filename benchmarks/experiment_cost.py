@@ -133,11 +133,12 @@ def main() -> None:
             subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(ref), args.ref], check=True,
                            capture_output=True)
             try:
-                revisions[f"reference {revision(ref)}"] = measure(ref, args.dataset, params, Path(tmp) / "ref-cache")
+                label = f"reference {revision(ref)}"
+                revisions[label] = measure(ref, args.dataset, params, Path(tmp) / "ref-cache")
             finally:
                 subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(ref)], check=True)
-        revisions[f"this checkout {revision(REPO)}"] = measure(REPO, args.dataset, params,
-                                                                args.keep or Path(tmp) / "cache")
+        label = f"this checkout {revision(REPO)}"  # before the run: a commit made meanwhile is not what ran
+        revisions[label] = measure(REPO, args.dataset, params, args.keep or Path(tmp) / "cache")
     result = {"command": command, "dataset": args.dataset, "cores": os.cpu_count(),
               "row": f"train.profile=cpu, train.epochs={args.epochs}, train.threads={args.threads}",
               "revisions": revisions}

@@ -119,8 +119,8 @@ def global_sample(
 
     points: (N, 3) float, finite. queries: (Q,) integer ids in [0, N). r: int >= 1. draws: int >= 1.
     seed: a non-negative int or a sequence of them (the shape's entropy). block: int >= 1, queries per
-    thread task (never changes the result). workers: threads that draw blocks at once, an int >= 1 or -1 for one
-    per core (never changes the result).
+    thread task (never changes the result). workers: threads that draw blocks at once by keys, an int >= 1 or -1
+    for one per core (never changes the result; rows drawn by proposals always run on one thread).
     """
     points = check_points(points)
     n = len(points)
@@ -161,7 +161,10 @@ def global_sample(
                     scratch)
 
     # Blocks write disjoint rows and each row depends on its own generator alone, so threads cannot change a bit.
-    with ThreadPoolExecutor(_thread_count(workers)) as pool:
+    # Proposals run as many small operations holding the GIL: two threads drew 850-900 us a row against 620 for one
+    # (100k points, r = 1200), so only the keys' whole-cloud operations are shared between threads.
+    threads = _thread_count(workers) if n < KEYS_BELOW * r else 1
+    with ThreadPoolExecutor(threads) as pool:
         list(pool.map(fill_block, range(0, len(queries), block)))
     return GlobalSample(idx, dmax, r_set)
 
