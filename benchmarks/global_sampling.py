@@ -4,7 +4,8 @@ Ours: ``stages.ops.global_sampling.global_sample`` (cell-envelope proposals, doc
 stage's version 1, kept here verbatim in substance: per row the weights of all N points and an exponential key
 each (Efraimidis-Spirakis), the r smallest kept. Both draw the same law. They run on the same cloud and queries,
 in this process, alternating slice by slice so that a busy machine slows both alike; the ratio is of their summed
-times. Each side uses every core (``workers=-1``), as the stage does.
+times. Each side runs as the stage runs it (``workers=-1``): version 1 on every core, ours on one thread, as its
+proposals always are.
 
     python benchmarks/global_sampling.py [--queries 20000] [--slices 10]
 

@@ -47,8 +47,8 @@ from stages.ops._checks import check_points
 _WORKERS = Literal[-1] | Count
 _SEED_SEQUENCE = Annotated[tuple[NonNegativeInt, ...], MinLen(1)]
 
-# Queries per block a thread takes at a time. A row's cost no longer grows with N, so the block only bounds the
-# threads' scheduling overhead and the (block, 64) distances of the dmax bound.
+# Queries per block a thread takes at a time: bounds the (block, N) distances of the keys and the (block, 64) ones
+# of the dmax bound; it never changes a row.
 DEFAULT_BLOCK = 16
 
 # docs/method.md §2.4: weights fall by 1.5 per d_max, floored at 0.05; R holds int(r / 1.5) ids (§9.1).
@@ -57,7 +57,8 @@ FLOOR = 0.05
 
 # Clouds of fewer than KEYS_BELOW * r points draw by exponential keys over all N, a block of queries vectorised at
 # a time (version 1's way, whose rows these are bit for bit): at N = 20k, r = 1200 that is cheaper than proposals,
-# which cost about the same per row whatever N is, and at 100k about half as cheap (benchmarks/global_sampling.py).
+# which cost about the same per row whatever N is, and at 100k it costs 2.3 times as much
+# (benchmarks/global_sampling.py).
 KEYS_BELOW = 32
 # Proposals a row may make, per point of the cloud, before it draws the rest by exponential keys: past N proposals
 # the O(N) key pass costs no more than the proposals already made.
