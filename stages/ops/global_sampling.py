@@ -23,8 +23,9 @@ the bound of g over its grid cell (the cell's bounding box is no nearer the quer
 of proposals are kept and only the proposed ids' distances are computed: a row costs O(r + cells), not O(N). A
 row that has not finished after N proposals draws its remaining ids by exponential keys over the ids not yet
 drawn (key_j = E_j / g_j, the smallest in increasing order: Efraimidis-Spirakis), which continues the same law.
-Clouds of fewer than KEYS_BELOW * r points, where an O(N) row is cheap, are drawn by keys throughout. dmax is the exact maximum distance, found among the points that can reach it (points
-sorted by their distance to the centroid; the triangle inequality rules out the rest).
+There dmax is the exact maximum distance, found among the points that can reach it (points sorted by their
+distance to the centroid; the triangle inequality rules out the rest). Clouds of fewer than KEYS_BELOW * r
+points, where an O(N) row is cheap, are drawn by keys throughout, with dmax from the same full distances.
 
 Randomness: query q's row in draw d comes from ``query_rng(seed, d, queries[q])`` alone, so a row never depends
 on the block size, on D, or on which other queries are asked for (and a repeated query id repeats its row).
@@ -136,24 +137,27 @@ def global_sample(
     r_set = np.full((draws, len(queries), m), -1, dtype=np.int32)
     dmax = np.empty(len(queries), dtype=np.float32)
     coords = np.asarray(points, dtype=np.float64).T.copy()
-    cells = _Cells(coords)
-    farthest = _FarthestPoint(coords)
+    by_proposals = n >= KEYS_BELOW * r
+    # Only proposals need the cells and the pruned dmax; keys measure every point of the cloud anyway.
+    cells, farthest = (_Cells(coords), _FarthestPoint(coords)) if by_proposals else (None, None)
 
     def fill_block(start: int) -> None:
         check_interrupted()  # an interrupted run stops within one block instead of finishing the cloud
         rows = slice(start, start + block)
         ids = queries[rows]
-        dmax[rows] = farthest.distances(ids)
-        if n < r:
-            for draw in range(draws):
-                for row, query in enumerate(ids):
-                    idx[draw, start + row, :n] = _rng(entropy, draw, query).permutation(n)
-            return
-        if n < KEYS_BELOW * r:
-            weights = _weights(_distances(coords, coords[:, ids]), dmax[rows][:, None])
+        if not by_proposals:
+            dist = _distances(coords, coords[:, ids])
+            dmax[rows] = dist.max(axis=1)
+            if n < r:
+                for draw in range(draws):
+                    for row, query in enumerate(ids):
+                        idx[draw, start + row, :n] = _rng(entropy, draw, query).permutation(n)
+                return
+            weights = _weights(dist, dmax[rows][:, None])
             for draw in range(draws):
                 idx[draw, rows], r_set[draw, rows] = _draw_by_keys(weights, ids, r, m, entropy, draw)
             return
+        dmax[rows] = farthest.distances(ids)
         scratch = _Scratch.blank(n)
         for draw in range(draws):
             for row, query in enumerate(ids):
@@ -164,7 +168,7 @@ def global_sample(
     # Blocks write disjoint rows and each row depends on its own generator alone, so threads cannot change a bit.
     # Proposals run as many small operations holding the GIL: two threads drew 850-900 us a row against 620 for one
     # (100k points, r = 1200), so only the keys' whole-cloud operations are shared between threads.
-    threads = _thread_count(workers) if n < KEYS_BELOW * r else 1
+    threads = 1 if by_proposals else _thread_count(workers)
     with ThreadPoolExecutor(threads) as pool:
         list(pool.map(fill_block, range(0, len(queries), block)))
     return GlobalSample(idx, dmax, r_set)
@@ -370,7 +374,7 @@ def _draw_row(cells: _Cells, centre: np.ndarray, query: int, dmax: np.float32, r
 
 def _proposal_weights(cells: _Cells, slots: np.ndarray, centre: np.ndarray, scale: np.float64) -> np.ndarray:
     """(P,) float64 g before R of the points at positions ``slots`` (P,) for a query at centre (3,) with dmax
-    ``scale``: the operations of ``_distances`` and ``_weights`` in the same order, in place, so the same bits."""
+    ``scale``: the distance by ``_distances``'s operations in the same order, so ``_weights`` gives the same bits."""
     squared = cells.x.take(slots)
     squared -= centre[0]
     squared *= squared
@@ -379,12 +383,7 @@ def _proposal_weights(cells: _Cells, slots: np.ndarray, centre: np.ndarray, scal
         term -= c
         term *= term
         squared += term
-    dist = np.sqrt(squared, out=squared)
-    if scale == 0:  # coincident points: every weight is 1 (as in ``_weights``)
-        return np.ones_like(dist)
-    dist /= scale
-    dist *= FALLOFF
-    return np.clip(np.subtract(1.0, dist, out=dist), FLOOR, 1.0, out=dist)
+    return _weights(np.sqrt(squared, out=squared), scale)
 
 
 def _draw_by_keys(weights: np.ndarray, ids: np.ndarray, r: int, m: int, entropy: list[int],
