@@ -34,12 +34,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from benchmarks._report import write_result  # noqa: E402
+from benchmarks._clouds import cached_arrays  # noqa: E402
 from stages.model.config import NetworkConfig  # noqa: E402
-from stages.ops.global_sampling import FALLOFF, FLOOR, global_sample, random_set_size  # noqa: E402
-from stages.ops.knn import KnnIndex  # noqa: E402
+from stages.ops.global_sampling import FALLOFF, FLOOR, random_set_size  # noqa: E402
 from stages.ops.patches import PatchSource, ShapeArrays  # noqa: E402
-from stages.ops.pca import pca_frames  # noqa: E402
-from stages.synth.generate import generate_cloud  # noqa: E402
 from stages.training.stream import TrainingShape  # noqa: E402
 from stages.training.trainer import PROFILES, train  # noqa: E402
 
@@ -77,20 +75,6 @@ def keys_global_sample(points, queries, r: int, generator, block: int = 256):
     return out
 
 
-def shape_arrays(name: str, setting: dict, k: int, r: int) -> tuple[ShapeArrays, float]:
-    """One training shape as the stages cache it, and the CPU's global sampling seconds for it."""
-    cloud = generate_cloud("torus", name, n=setting["points"], seed=0, pidx_count=min(5000, setting["points"]))
-    points, normals = cloud["points"], cloud["normals"]
-    ids = np.sort(np.random.default_rng(0).choice(len(points), setting["queries"], replace=False)).astype(np.int32)
-    found = KnnIndex(points).query(ids, k)
-    radius = found.dist[:, -1]
-    start = time.perf_counter()
-    sample = global_sample(points, ids, r, seed=0)
-    seconds = time.perf_counter() - start
-    return ShapeArrays(points, normals, ids, found.idx, radius, pca_frames(points, found.idx, radius), sample.idx,
-                       sample.dmax), seconds
-
-
 def mean_draw_distance(points: np.ndarray, ids: np.ndarray, drawn: np.ndarray) -> float:
     """Mean distance, over rows and slots 1.., of the drawn points (Q, r) to their queries (Q,)."""
     return float(np.linalg.norm(points[drawn[:, 1:]] - points[ids][:, None], axis=-1).mean())
@@ -124,7 +108,7 @@ def run(tiny: bool) -> dict:
     k, r = network.patch_points, network.global_points
     shapes, cpu_sampling_s = [], 0.0
     for name in CLOUDS:
-        arrays, seconds = shape_arrays(name, setting, k, r)
+        arrays, seconds = cached_arrays(name, queries=setting["queries"], k=k, r_prime=r, n=setting["points"])
         shapes.append(arrays)
         cpu_sampling_s += seconds
     rows = sum(len(a.ids) for a in shapes)

@@ -25,14 +25,11 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from benchmarks._report import write_result  # noqa: E402
+from benchmarks._clouds import cached_arrays  # noqa: E402
 from benchmarks.stream import previous_batch  # noqa: E402
 from stages import pretrained  # noqa: E402
 from stages.formats.model_file import load_model_file  # noqa: E402
-from stages.ops.global_sampling import global_sample  # noqa: E402
-from stages.ops.knn import KnnIndex  # noqa: E402
 from stages.ops.patches import PatchSource, ShapeArrays  # noqa: E402
-from stages.ops.pca import pca_frames  # noqa: E402
-from stages.synth.generate import generate_cloud  # noqa: E402
 from stages.training.inference import BATCH, THREADS, network_from_parts, predict_normals  # noqa: E402
 from stages.training.stream import TrainingShape  # noqa: E402
 from stages.training.threads import fixed_threads  # noqa: E402
@@ -71,14 +68,7 @@ def main() -> None:
     model_file = load_model_file(pretrained.card(pretrained.DEFAULT).verified_file())
     network = model_file.network
     k, r = network["patch_points"], network["global_points"]
-    cloud = generate_cloud("torus", "torus100k", n=100_000, seed=0)
-    points = cloud["points"]
-    ids = np.sort(np.random.default_rng(0).choice(len(points), QUERIES, replace=False)).astype(np.int32)
-    found = KnnIndex(points).query(ids, k)
-    radius = found.dist[:, -1]
-    sample = global_sample(points, ids, model_file.r_prime, seed=0)
-    arrays = ShapeArrays(points, cloud["normals"], ids, found.idx, radius, pca_frames(points, found.idx, radius),
-                         np.ascontiguousarray(sample.idx[:, :, :r]), sample.dmax)
+    arrays, _ = cached_arrays("torus100k", queries=QUERIES, k=k, r_prime=model_file.r_prime, r=r)
     model = network_from_parts(network, model_file.weights, model_file.layout)
     seconds = {"ours": float("inf"), "previous": float("inf")}
     results = {}
@@ -91,7 +81,7 @@ def main() -> None:
     assembly = assembly_seconds(arrays)
     write_result("predict", {"command": "python benchmarks/predict.py", "cores": os.cpu_count(),
                              "threads": THREADS, "model": pretrained.DEFAULT, "k": k, "r": r, "batch": BATCH,
-                             "points": len(points), "queries": QUERIES,
+                             "points": len(arrays.points), "queries": QUERIES,
                              "ours_s": round(seconds["ours"], 2), "previous_s": round(seconds["previous"], 2),
                              "ours_patches_per_s": round(QUERIES / seconds["ours"], 1),
                              "previous_patches_per_s": round(QUERIES / seconds["previous"], 1),

@@ -26,26 +26,15 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from benchmarks._report import write_result  # noqa: E402
-from stages.ops.global_sampling import global_sample  # noqa: E402
-from stages.ops.knn import KnnIndex  # noqa: E402
-from stages.ops.patches import ShapeArrays  # noqa: E402
-from stages.ops.pca import pca_frames  # noqa: E402
-from stages.synth.generate import generate_cloud  # noqa: E402
+from benchmarks._clouds import cached_arrays  # noqa: E402
 from stages.training.stream import EpochSampler, TrainingBatches, TrainingShape  # noqa: E402
 
 K, R, BATCH, QUERIES, M = 700, 1200, 145, 1000, 43
 
 
 def cached_shape(name: str, seed: int) -> tuple[TrainingShape, np.ndarray, np.ndarray]:
-    cloud = generate_cloud("torus", name, n=100_000, seed=seed)
-    points, normals = cloud["points"], cloud["normals"]
-    ids = np.sort(np.random.default_rng(seed).choice(len(points), QUERIES, replace=False)).astype(np.int32)
-    found = KnnIndex(points).query(ids, K)
-    radius = found.dist[:, -1]
-    sample = global_sample(points, ids, R, seed=seed)
-    arrays = ShapeArrays(points, normals, ids, found.idx, radius, pca_frames(points, found.idx, radius),
-                         sample.idx, sample.dmax)
-    return TrainingShape(arrays, np.ones(QUERIES, np.float32)), points, ids
+    arrays, _ = cached_arrays(name, queries=QUERIES, k=K, r_prime=R, seed=seed)
+    return TrainingShape(arrays, np.ones(QUERIES, np.float32)), arrays.points, arrays.ids
 
 
 def previous_batch(shapes: list[TrainingShape], shape: np.ndarray, row: np.ndarray, draw: np.ndarray,
