@@ -4,10 +4,10 @@ Ours: ``stages.ops.global_sampling.global_sample`` (cell-envelope proposals, doc
 stage's version 1, kept here verbatim in substance: per row the weights of all N points and an exponential key
 each (Efraimidis-Spirakis), the r smallest kept. Both draw the same law. They run on the same cloud and queries,
 in this process, alternating slice by slice so that a busy machine slows both alike; the ratio is of their summed
-times. Each side runs as the stage runs it (``workers=-1``): version 1 on every core, ours on one thread, as its
-proposals always are.
+times. Each side runs as the stage runs it (``workers=-1``, every core). Ours builds its cells and centroid order
+once per call, so once per slice here against once per cloud in the stage (about 35 ms each time).
 
-    python benchmarks/global_sampling.py [--queries 20000] [--slices 10]
+    python benchmarks/global_sampling.py [--queries 20000] [--slices 5]
 
 Writes reports/benchmarks/global_sampling.json.
 """
@@ -67,7 +67,7 @@ def reference_global_sample(points: np.ndarray, queries: np.ndarray, r: int, see
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--queries", type=int, default=20000)
-    parser.add_argument("--slices", type=int, default=10)
+    parser.add_argument("--slices", type=int, default=5)
     args = parser.parse_args()
     name = "torus100k_noise_white_5.00e-02"
     points = generate_cloud("torus", name, n=100_000, seed=0)["points"]

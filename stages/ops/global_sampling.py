@@ -18,11 +18,13 @@ bit for bit, for inspection.
 
 How (docs/method.md §2.4, "computing the draw"): ids proposed from an envelope h >= g and accepted with
 probability g_j / h_j are independent draws from g / sum g, and the first occurrences of such a stream are exactly
-the sequential draw without replacement. The envelope puts mass 1 on each member of R and, on every other point,
-the bound of g over its grid cell (the cell's bounding box is no nearer the query than its points), so about 80%
-of proposals are kept and only the proposed ids' distances are computed: a row costs O(r + cells), not O(N). A
-row that has not finished after N proposals draws its remaining ids by exponential keys over the ids not yet
-drawn (key_j = E_j / g_j, the smallest in increasing order: Efraimidis-Spirakis), which continues the same law.
+the sequential draw without replacement. The envelope puts on every point the bound of g (before R) over its
+grid cell (the cell's bounding box is no nearer the query than its points), and mass 1 more on each member of R,
+accepted there with probability 1 - g_j, so that R's members are accepted with density 1. About 75% of
+proposals are kept and only the proposed ids' distances are computed: a row costs O(r + cells), not O(N), and a
+block of rows is computed together, element by element. A row that has not finished after N proposals draws its
+remaining ids by exponential keys over the ids not yet drawn (key_j = E_j / g_j, the smallest in increasing
+order: Efraimidis-Spirakis), which continues the same law.
 There dmax is the exact maximum distance, found among the points that can reach it (points sorted by their
 distance to the centroid; the triangle inequality rules out the rest). Clouds of fewer than KEYS_BELOW * r
 points, where an O(N) row is cheap, are drawn by keys throughout, with dmax from the same full distances.
@@ -33,6 +35,7 @@ on the block size, on D, or on which other queries are asked for (and a repeated
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Annotated, Literal, NamedTuple
@@ -49,8 +52,13 @@ _WORKERS = Literal[-1] | Count
 _SEED_SEQUENCE = Annotated[tuple[NonNegativeInt, ...], MinLen(1)]
 
 # Queries per block a thread takes at a time: bounds the (block, N) distances of the keys and the (block, 64) ones
-# of the dmax bound; it never changes a row.
-DEFAULT_BLOCK = 16
+# of the dmax bound; it never changes a row. Proposals draw a block's rows together, so each numpy call covers
+# ~100k proposals: on 2 threads blocks of 64 drew a row in 258 us against 336 for blocks of 16 on one thread
+# (100k points, r = 1200), which is also why two threads now gain where per-row calls fought over the GIL.
+DEFAULT_BLOCK = 64
+# A thread drawing proposals keeps (block, N) marks of 5 bytes each: blocks shrink on large clouds to keep them
+# under MAX_MARKS (40 MB a thread).
+MAX_MARKS = 8_000_000
 
 # docs/method.md §2.4: weights fall by 1.5 per d_max, floored at 0.05; R holds int(r / 1.5) ids (§9.1).
 FALLOFF = 1.5
@@ -64,11 +72,14 @@ KEYS_BELOW = 32
 # Proposals a row may make, per point of the cloud, before it draws the rest by exponential keys: past N proposals
 # the O(N) key pass costs no more than the proposals already made.
 PROPOSAL_BUDGET = 1.0
-# The share of the cells' proposals a typical row accepts (0.8 on synth's torus at 8 cells per axis): it sizes a
-# row's first round of proposals, so that most rows need one round and a short second one.
-CELL_ACCEPTANCE = 0.8
+# A row's first round makes this many times the proposals it expects to need, so that almost every row finishes in
+# one round: the expected yield, from the midpoint of each cell's bounds on g, was within 4% of the true one on
+# four synth shapes, and a second round costs its ~30 numpy calls whatever its size.
+FIRST_ROUND_MARGIN = 1.08
 # Grid cells per axis of the proposal envelope: 512 cells, about a few hundred non-empty on a surface.
 CELLS_PER_AXIS = 8
+# Bins per cell of the guide that finds a proposal's cell: more bins, fewer proposals in a bin with a cell boundary.
+GUIDE_BINS = 8
 # Points nearest the top of the centroid order whose distances give each query a lower bound on its dmax.
 BOUND_POINTS = 64
 
@@ -121,8 +132,8 @@ def global_sample(
 
     points: (N, 3) float, finite. queries: (Q,) integer ids in [0, N). r: int >= 1. draws: int >= 1.
     seed: a non-negative int or a sequence of them (the shape's entropy). block: int >= 1, queries per
-    thread task (never changes the result). workers: threads that draw blocks at once by keys, an int >= 1 or -1
-    for one per core (never changes the result; rows drawn by proposals always run on one thread).
+    thread task (never changes the result; proposals use fewer on clouds past MAX_MARKS / block points).
+    workers: threads that draw blocks at once, an int >= 1 or -1 for one per core (never changes the result).
     """
     points = check_points(points)
     n = len(points)
@@ -137,13 +148,14 @@ def global_sample(
     r_set = np.full((draws, len(queries), m), -1, dtype=np.int32)
     dmax = np.empty(len(queries), dtype=np.float32)
     coords = np.asarray(points, dtype=np.float64).T.copy()
-    by_proposals = n >= KEYS_BELOW * r
+    by_proposals = n >= max(KEYS_BELOW * r, r)
     # Only proposals need the cells and the pruned dmax; keys measure every point of the cloud anyway.
     cells, farthest = (_Cells(coords), _FarthestPoint(coords)) if by_proposals else (None, None)
+    step = max(1, min(block, MAX_MARKS // n)) if by_proposals else block
 
     def fill_block(start: int) -> None:
         check_interrupted()  # an interrupted run stops within one block instead of finishing the cloud
-        rows = slice(start, start + block)
+        rows = slice(start, start + step)
         ids = queries[rows]
         if not by_proposals:
             dist = _distances(coords, coords[:, ids])
@@ -158,19 +170,19 @@ def global_sample(
                 idx[draw, rows], r_set[draw, rows] = _draw_by_keys(weights, ids, r, m, entropy, draw)
             return
         dmax[rows] = farthest.distances(ids)
-        scratch = _Scratch.blank(n)
+        bounds, floors = cells.bounds(coords[:, ids], dmax[rows])
+        if not hasattr(per_thread, "scratch"):
+            per_thread.scratch = _Scratch.blank(min(step, len(queries)) * n)
         for draw in range(draws):
-            for row, query in enumerate(ids):
-                idx[draw, start + row], r_set[draw, start + row] = _draw_row(
-                    cells, coords[:, query], int(query), dmax[start + row], r, m, _rng(entropy, draw, query),
-                    scratch)
+            idx[draw, rows], r_set[draw, rows] = _draw_rows(cells, ids, dmax[rows], bounds, floors, r, m,
+                                                            [_rng(entropy, draw, query) for query in ids],
+                                                            per_thread.scratch)
 
     # Blocks write disjoint rows and each row depends on its own generator alone, so threads cannot change a bit.
-    # Proposals run as many small operations holding the GIL: two threads drew 850-900 us a row against 620 for one
-    # (100k points, r = 1200), so only the keys' whole-cloud operations are shared between threads.
-    threads = 1 if by_proposals else _thread_count(workers)
+    threads = _thread_count(workers)
+    per_thread = threading.local()  # each thread reuses its block's scratch marks (B * N)
     with ThreadPoolExecutor(threads) as pool:
-        list(pool.map(fill_block, range(0, len(queries), block)))
+        list(pool.map(fill_block, range(0, len(queries), step)))
     return GlobalSample(idx, dmax, r_set)
 
 
@@ -247,7 +259,7 @@ class _FarthestPoint:
                          for b, count in enumerate(np.maximum(counts, 1))])
 
 
-NO_POSITION = np.iinfo(np.int64).max
+NO_INDEX = np.iinfo(np.int32).max
 
 
 class _Cells:
@@ -267,7 +279,8 @@ class _Cells:
         axes = np.minimum(((coords - low[:, None]) / extent[:, None] * CELLS_PER_AXIS).astype(np.int64),
                           CELLS_PER_AXIS - 1)
         cell = (axes[0] * CELLS_PER_AXIS + axes[1]) * CELLS_PER_AXIS + axes[2]
-        self.order = np.argsort(cell, kind="stable")
+        # a stable argsort of keys of 16 bits or fewer is a radix sort
+        self.order = np.argsort(cell.astype(np.min_scalar_type(CELLS_PER_AXIS ** 3)), kind="stable")
         self.rank = np.empty_like(self.order)
         self.rank[self.order] = np.arange(len(self.order))
         _, self.start, self.count = np.unique(cell[self.order], return_index=True, return_counts=True)
@@ -276,105 +289,210 @@ class _Cells:
         self.low = np.minimum.reduceat(self.coords, self.start, axis=1)
         self.high = np.maximum.reduceat(self.coords, self.start, axis=1)
 
-    def locate(self, mass: np.ndarray, cumulative: np.ndarray, lower: np.ndarray,
-               bound: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Positions (P,) at masses (P,) in [0, total) of the envelope, and their cells' bounds (P,): inverse-CDF
-        sampling with each point of cell c holding mass h_c. cumulative, lower (C,): each cell's mass interval
-        [lower_c, cumulative_c); bound (C,): h_c."""
-        cell = np.searchsorted(cumulative, mass, side="right")
-        np.minimum(cell, len(cumulative) - 1, out=cell)  # a mass rounded onto the total
-        within = mass - lower.take(cell)
-        cell_bound = bound.take(cell)
+    def bounds(self, centres: np.ndarray, dmax: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Upper and lower bounds of g over each cell, (B, C) float64 each, for B queries at centres (3, B) with
+        float32 d_max (B,): row b is query b's envelope h_c (from the box's nearest point) and floor (from its
+        farthest corner, no nearer than any point of the cell)."""
+        low, high = self.low[:, None, :], self.high[:, None, :]
+        below, above = low - centres[:, :, None], centres[:, :, None] - high
+        gap = np.maximum(np.maximum(below, above), 0.0)
+        reach = np.maximum(np.abs(below), np.abs(above))
+        scale = np.asarray(dmax, dtype=np.float64)[:, None]
+        # A cloud of coincident points has dmax = 0 and every weight 1, as in ``_weights``.
+        near, far = (np.divide(np.sqrt((d * d).sum(axis=0)), scale, out=np.zeros(d.shape[1:]), where=scale > 0)
+                     for d in (gap, reach))
+        # Widened by a part in 1e9 so that rounding can never put a point's g above its cell's bound.
+        return (np.minimum(np.clip(1.0 - FALLOFF * near, FLOOR, 1.0) * (1 + 1e-9), 1.0),
+                np.clip(1.0 - FALLOFF * far, FLOOR, 1.0))
+
+
+class _Guide:
+    """Each mass's cell, ``min(searchsorted(cumulative[row], mass, side="right"), C - 1)``, for many masses of a
+    block's rows at once, without a binary search's unpredictable branches (they cost ~60 ns a mass on random
+    masses), as a block-flat index row * C + cell.
+
+    cumulative (B, C) float64, each row non-decreasing and positive at its end. Each row's range [0, total) is
+    cut into GUIDE_BINS * C equal bins, and each bin keeps how many of the row's inner boundaries (its first C - 1
+    cumulative masses: a mass at or past the last one belongs to the last cell) fall in earlier bins (lo) and in
+    it or earlier (hi). A value's bin is the truncated product value * (bins / total), the same rounded product
+    for masses and boundaries, so a mass in bin b has at least lo_b and at most hi_b boundaries at or below it:
+    exact when the two agree, and otherwise counted by stepping over the few boundaries inside the bin.
+    """
+
+    def __init__(self, cumulative: np.ndarray):
+        rows, cells = cumulative.shape
+        self.cumulative, self.cells, self.bins = cumulative.ravel(), cells, GUIDE_BINS * cells
+        self.scale = self.bins / cumulative[:, -1]
+        rows_ = np.arange(rows)[:, None]
+        bins = self._bin(cumulative[:, :-1], np.broadcast_to(rows_, (rows, cells - 1)))
+        # below[row * bins + b] + row: the cells of earlier rows and the row's boundaries in bins before b
+        self.below = np.concatenate([[0], np.cumsum(np.bincount(bins.ravel(), minlength=rows * self.bins))])
+
+    def _bin(self, value: np.ndarray, row: np.ndarray) -> np.ndarray:
+        """The block-flat bin row * bins + b of values and their rows (same shape)."""
+        scaled = value * self.scale.take(row)
+        return np.clip(scaled.astype(np.int64), 0, self.bins - 1) + row * self.bins
+
+    def cell_of(self, value: np.ndarray, row: np.ndarray) -> np.ndarray:
+        """(P,) int64 block-flat cells row * C + cell of values (P,) in rows (P,)."""
+        flat_bin = self._bin(value, row)
+        lo = self.below.take(flat_bin)
+        ambiguous = np.flatnonzero(self.below.take(flat_bin + 1) > lo)
+        cell, end = lo[ambiguous], self.below.take(flat_bin[ambiguous] + 1)
+        # the i-th inner boundary of the block, counted over rows, is cumulative[k] with k = i + its row
+        target, shift = value[ambiguous], row.take(ambiguous)
+        pending = np.arange(len(ambiguous))
+        # Within a bin, boundaries are sorted: step past each one at or below the value.
+        while len(pending):
+            step = cell[pending] < end[pending]
+            step[step] = self.cumulative.take(cell[pending][step] + shift[pending][step]) <= target[pending][step]
+            pending = pending[step]
+            cell[pending] += 1
+        lo[ambiguous] = cell
+        lo += row
+        return lo
+
+
+class _Envelope:
+    """The proposal envelopes of a block of B rows over C cells of N points, from each row's cell bounds h
+    (B, C): the cells' part of row b has mass ``cells_mass[b]``, its whole envelope ``total[b]`` = m + that.
+
+    lower, bound, last, start (B * C,), flattened by row: each cell's mass interval [lower, lower + count h),
+    its h, its last point's offset in the cell (count - 1) and its first position.
+    """
+
+    def __init__(self, cells: _Cells, bounds: np.ndarray, m: int):
+        rows = len(bounds)
+        mass_of_cell = bounds * cells.count
+        cumulative = np.cumsum(mass_of_cell, axis=1)
+        self.cells_mass = cumulative[:, -1]
+        self.total = m + self.cells_mass
+        self.lower, self.bound = (cumulative - mass_of_cell).ravel(), bounds.ravel()
+        self.last, self.start = np.tile(cells.count - 1, rows), np.tile(cells.start, rows)
+        self.guide = _Guide(cumulative)
+
+    def locate(self, mass: np.ndarray, row: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (P,) at masses (P,) in [0, cells_mass) of the cells' parts of rows (P,), and their cells'
+        bounds (P,): inverse-CDF sampling with each point of cell c holding mass h_c. A negative mass gives a
+        position to overwrite."""
+        flat = self.guide.cell_of(mass, row)
+        within = mass - self.lower.take(flat)
+        cell_bound = self.bound.take(flat)
         within /= cell_bound
         # truncation takes a mass rounded just below its cell's interval to the cell's first point
-        offset = np.minimum(within.astype(np.int64), self.count.take(cell) - 1)
-        return self.start.take(cell) + offset, cell_bound
-
-    def bounds(self, centre: np.ndarray, dmax: np.float64) -> np.ndarray:
-        """(C,) float64 upper bounds h_c of g over each cell for a query at centre (3,) with d_max ``dmax``."""
-        gap = np.maximum(np.maximum(self.low - centre[:, None], centre[:, None] - self.high), 0.0)
-        if dmax == 0:
-            return np.ones(len(self.count))
-        near = np.sqrt((gap * gap).sum(axis=0)) / dmax
-        # Widened by a part in 1e9 so that rounding can never put a point's g above its cell's bound.
-        return np.minimum(np.clip(1.0 - FALLOFF * near, FLOOR, 1.0) * (1 + 1e-9), 1.0)
+        offset = np.minimum(within.astype(np.int64), self.last.take(flat))
+        offset += self.start.take(flat)
+        return offset, cell_bound
 
 
 class _Scratch(NamedTuple):
-    """A thread's (N,) marks by position, blank again after each row: in_r (bool, the row's R), taken (bool, the
-    points drawn so far) and first (int64, a position's first index among a round's accepted ones, else
-    NO_POSITION)."""
+    """Marks of a block of B rows by (row, position), flattened to row * N + position (B * N,), blank again after
+    each block: taken (bool, a row's points drawn in earlier rounds) and first (int32, a mark's first index among
+    a round's accepted proposals, else NO_INDEX)."""
 
-    in_r: np.ndarray
     taken: np.ndarray
     first: np.ndarray
 
     @classmethod
-    def blank(cls, n: int) -> "_Scratch":
-        return cls(np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), np.full(n, NO_POSITION, dtype=np.int64))
+    def blank(cls, size: int) -> "_Scratch":
+        return cls(np.zeros(size, dtype=bool), np.full(size, NO_INDEX, dtype=np.int32))
 
 
-def _draw_row(cells: _Cells, centre: np.ndarray, query: int, dmax: np.float32, r: int, m: int,
-              rng: np.random.Generator, scratch: _Scratch) -> tuple[np.ndarray, np.ndarray]:
-    """One row of the query at centre (3,): (r,) ids in draw order with the query forced in, and its (m,) R.
-    Needs N >= r.
+def _draw_rows(cells: _Cells, ids: np.ndarray, dmax: np.ndarray, bounds: np.ndarray, floors: np.ndarray, r: int,
+               m: int, rngs: list[np.random.Generator], scratch: _Scratch) -> tuple[np.ndarray, np.ndarray]:
+    """One draw for a block of B queries ids (B,) with float32 d_max (B,), each cell's bounds on g above and below
+    ``bounds`` and ``floors`` (B, C) and one generator per row: (B, r) ids in draw order with the query forced
+    in, and the (B, m) R sets. Needs N >= r.
 
-    Proposals come from the envelope h: mass 1 on each member of R (accepted as proposed, g = 1 there) and mass
-    h_c on each point of cell c (accepted with probability g_j / h_c; a member of R proposed this way is
-    refused, the first part covers it). Accepted points are then independent draws from g / sum g.
+    Proposals come from an envelope of two parts. The cells' part puts mass h_c on each point of cell c and
+    accepts point j with probability g_j / h_c, g before R; the R part puts mass 1 on each member of R and
+    accepts it with probability 1 - g_j. A member of R is then accepted with density h_c g_j / h_c + (1 - g_j)
+    = 1 and any other point with density g_j: accepted points are independent draws from g / sum g, R
+    included. Each row draws its variates from its own generator, in the same order whatever the block holds;
+    the arithmetic on them runs over the whole block at once, element by element, so a row never depends on
+    the others.
     """
-    n = len(cells.x)
-    scale = np.float64(dmax)
-    r_set = rng.choice(n, m, replace=False)
-    r_slots = cells.rank.take(r_set)
-    scratch.in_r[r_slots] = True
-    bound = cells.bounds(centre, scale)
-    mass_of_cell = cells.count * bound
-    cumulative = np.cumsum(mass_of_cell)
-    lower = cumulative - mass_of_cell
-    total = m + cumulative[-1]
-    chosen = np.empty(r, dtype=np.int64)
-    count = proposed = 0
-    chunk = int(r * total / (m + CELL_ACCEPTANCE * (total - m))) + 16
-    while count < r and proposed < PROPOSAL_BUDGET * n:
-        mass = rng.random(chunk) * total
-        in_cells = mass >= m
-        slots = np.empty(chunk, dtype=np.int64)
-        slots[~in_cells] = r_slots[mass[~in_cells].astype(np.int64)]
-        slots[in_cells], cell_bound = cells.locate(mass[in_cells] - m, cumulative, lower, bound)
-        accept = rng.random(chunk)
-        ratio = np.ones(chunk)
-        ratio[in_cells] = _proposal_weights(cells, slots[in_cells], centre, scale) / cell_bound
-        ratio[in_cells & scratch.in_r[slots]] = 0.0
-        accepted = slots[accept < ratio]
+    n, rows = len(cells.x), len(ids)
+    base = np.arange(rows) * n  # each row's offset in the scratch marks
+    r_sets = np.stack([rng.choice(n, m, replace=False) for rng in rngs])
+    r_slots = cells.rank.take(r_sets)
+    envelope = _Envelope(cells, bounds, m)
+    # The envelope's expected yield per proposal, each cell's g taken halfway between its bounds.
+    expected = (m + 0.5 * (envelope.cells_mass + (floors * cells.count).sum(axis=1))) / envelope.total
+    chunk = (FIRST_ROUND_MARGIN * r / expected).astype(np.int64) + 16
+    centres, scale = cells.coords[:, cells.rank.take(ids)], dmax.astype(np.float64)
+    chosen = np.empty((rows, r), dtype=np.int64)
+    count, proposed = [0] * rows, np.zeros(rows, dtype=np.int64)
+    active, carried_over = np.arange(rows), np.zeros(rows, dtype=bool)
+    while len(active):
+        masses, accepts = [], []
+        for row in active:
+            masses.append(rngs[row].random(chunk[row]) * envelope.total[row])
+            accepts.append(rngs[row].random(chunk[row]))
+        row_of = np.repeat(active, chunk[active])
+        mass = np.concatenate(masses)
+        # Masses below m fall in the R part, the rest in the cells' part, located for every proposal (cheaper
+        # than splitting by a mask) and overwritten for the R part's few.
+        slots, ratio = envelope.locate(mass - m, row_of)
+        r_part = np.flatnonzero(mass < m)
+        slots[r_part] = r_slots.ravel().take(mass.take(r_part).astype(np.int64) + row_of.take(r_part) * m)
+        weight = _proposal_weights(cells, slots, centres.take(row_of, axis=1), scale.take(row_of))
+        np.divide(weight, ratio, out=ratio)
+        ratio[r_part] = 1.0 - weight.take(r_part)
+        kept = np.flatnonzero(np.concatenate(accepts) < ratio)
+        accepted_row = row_of.take(kept)
+        accepted = slots.take(kept)
+        accepted += base.take(accepted_row)
         # First occurrences, in order, of the accepted points not drawn before: the sequential draw's next ones.
-        index = np.arange(len(accepted))
+        index = np.arange(len(accepted), dtype=np.int32)
         np.minimum.at(scratch.first, accepted, index)
-        fresh = accepted[(scratch.first[accepted] == index) & ~scratch.taken[accepted]][:r - count]
-        scratch.first[accepted] = NO_POSITION
-        chosen[count:count + len(fresh)] = fresh
-        scratch.taken[fresh] = True
-        count += len(fresh)
-        proposed += chunk
+        fresh = scratch.first.take(accepted) == index
+        if carried_over.any():
+            fresh &= ~scratch.taken.take(accepted)
+        scratch.first[accepted] = NO_INDEX
+        fresh_marks = accepted[fresh]
+        # Rows follow each other in the round's order: each row's fresh points are one slice.
+        per_row = np.bincount(accepted_row[fresh], minlength=rows)
+        ends = np.cumsum(per_row).tolist()
+        for row, found, end in zip(active.tolist(), per_row[active].tolist(), np.take(ends, active).tolist()):
+            take = min(found, r - count[row])
+            mine = fresh_marks[end - found:end - found + take]
+            chosen[row, count[row]:count[row] + take] = mine - base[row]
+            count[row] += take
+            if count[row] < r:  # a row going on remembers what it drew, for its next round's duplicates
+                scratch.taken[mine] = carried_over[row] = True
+        proposed[active] += chunk[active]
+        active = active[np.take(count, active) < r]
+        within_budget = proposed[active] < PROPOSAL_BUDGET * n
+        for row in active[~within_budget]:
+            _finish_by_keys(cells, centres[:, row], dmax[row], r_slots[row], chosen[row], count[row], rngs[row])
+        active = active[within_budget]
         # Enough proposals for the points still wanted at the row's rate so far, with a margin.
-        chunk = int(1.25 * (r - count) * proposed / max(count, 1)) + 16
-    if count < r:
-        weights = _weights(_distances(cells.coords, centre[:, None]), np.asarray([[dmax]]))[0]
-        weights[scratch.in_r] = 1.0
-        keys = rng.standard_exponential(n) / weights
-        keys[scratch.taken] = np.inf
-        chosen[count:] = _smallest(keys, r - count, max(1, n // (8 * r)))
-    scratch.in_r[r_slots] = False
-    scratch.taken[chosen] = False
+        done = np.take(count, active)
+        chunk[active] = (1.25 * (r - done) * proposed[active] / np.maximum(done, 1)).astype(np.int64) + 16
+    scratch.taken[(chosen[carried_over] + base[carried_over, None]).ravel()] = False
     chosen = cells.order.take(chosen)
-    if query not in chosen:
-        chosen[0] = query
-    return chosen, r_set
+    absent = ~(chosen == ids[:, None]).any(axis=1)
+    chosen[absent, 0] = ids[absent]
+    return chosen, r_sets
 
 
-def _proposal_weights(cells: _Cells, slots: np.ndarray, centre: np.ndarray, scale: np.float64) -> np.ndarray:
-    """(P,) float64 g before R of the points at positions ``slots`` (P,) for a query at centre (3,) with dmax
-    ``scale``: the distance by ``_distances``'s operations in the same order, so ``_weights`` gives the same bits."""
+def _finish_by_keys(cells: _Cells, centre: np.ndarray, dmax: np.float32, r_slots: np.ndarray, chosen: np.ndarray,
+                    count: int, rng: np.random.Generator) -> None:
+    """Draw the positions chosen[count:] (r,) of a row, a query at centre (3,) whose R sits at positions r_slots
+    (m,), by exponential keys over the points it has not drawn: the same law continued."""
+    n, r = len(cells.x), len(chosen)
+    weights = _weights(_distances(cells.coords, centre[:, None]), np.asarray([[dmax]]))[0]
+    weights[r_slots] = 1.0
+    keys = rng.standard_exponential(n) / weights
+    keys[chosen[:count]] = np.inf
+    chosen[count:] = _smallest(keys, r - count, max(1, n // (8 * r)))
+
+
+def _proposal_weights(cells: _Cells, slots: np.ndarray, centre: np.ndarray, scale: np.float64 | np.ndarray) -> np.ndarray:
+    """(P,) float64 g before R of the points at positions ``slots`` (P,) for queries at centre (3,) or (3, P)
+    with dmax ``scale`` (a float64, or one per proposal (P,)): ``_distances``'s and ``_weights``'s operations in
+    the same order, so the bits are the same."""
     squared = cells.x.take(slots)
     squared -= centre[0]
     squared *= squared
@@ -383,7 +501,13 @@ def _proposal_weights(cells: _Cells, slots: np.ndarray, centre: np.ndarray, scal
         term -= c
         term *= term
         squared += term
-    return _weights(np.sqrt(squared, out=squared), scale)
+    distance = np.sqrt(squared, out=squared)
+    # A cloud of coincident points has dmax = 0 and every weight 1, as in ``_weights``.
+    weight = np.divide(distance, scale, out=np.zeros_like(distance), where=np.asarray(scale) > 0)
+    weight *= -FALLOFF
+    weight += 1.0
+    np.maximum(weight, FLOOR, out=weight)
+    return np.minimum(weight, 1.0, out=weight)
 
 
 def _draw_by_keys(weights: np.ndarray, ids: np.ndarray, r: int, m: int, entropy: list[int],

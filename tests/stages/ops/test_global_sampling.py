@@ -205,10 +205,30 @@ def test_cell_bounds_cover_every_weight_and_proposals_weigh_as_rebuilt(name, poi
     for query in np.random.default_rng(2).choice(len(points), 12, replace=False):
         dmax = global_sample(points, np.array([query]), 4).dmax[0]
         g = sampling_weights(points, int(query), dmax, np.array([-1]))[cells.order]
-        assert (cells.bounds(coords[:, query], np.float64(dmax))[cell_of] >= g).all()
+        upper, lower = cells.bounds(coords[:, [query]], np.array([dmax]))
+        assert (upper[0, cell_of] >= g).all() and (lower[0, cell_of] <= g).all()
         slots = np.arange(len(points))
         np.testing.assert_array_equal(
             global_sampling._proposal_weights(cells, slots, coords[:, query], np.float64(dmax)), g)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_guide_finds_each_masss_cell_as_a_binary_search_does(seed):
+    """Cells from the guide table against searchsorted on each row, masses on cell boundaries and at the total
+    included; rows of many tiny cells in one bin need several steps past boundaries."""
+    rng = np.random.default_rng(seed)
+    rows, cells = int(rng.integers(1, 6)), int(rng.integers(1, 80))
+    mass = rng.choice([0.05, 0.05 * 7, 1.0, 40.0], size=(rows, cells)) * rng.integers(1, 50, (rows, cells))
+    mass[:, : cells // 2] = 0.05  # a run of tiny cells shares bins
+    cumulative = np.cumsum(mass, axis=1)
+    row = rng.integers(0, rows, 2000)
+    value = rng.random(2000) * cumulative[row, -1]
+    on_boundary = np.arange(300)
+    value[on_boundary] = cumulative[row[on_boundary], rng.integers(0, cells, 300)]
+    value[300:320] = cumulative[row[300:320], -1]
+    want = np.minimum([np.searchsorted(cumulative[b], v, side="right") for b, v in zip(row, value)], cells - 1)
+    got = global_sampling._Guide(cumulative).cell_of(value, row)
+    np.testing.assert_array_equal(got, row * cells + want)
 
 
 def test_a_large_cloud_draws_by_proposals_within_the_budget(monkeypatch):
