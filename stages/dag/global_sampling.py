@@ -19,7 +19,8 @@ from stages.ops.global_sampling import global_sample
 NAME = "global_sampling"
 # 2: rows of clouds of 32 r' points or more drawn by rejection from a cell envelope (the same law, other bits:
 # docs/method.md §2.4); R rebuilt from the seed instead of stored. 3: those rows drawn a block at a time, R's extra
-# mass kept with probability 1 - g, first rounds sized from each row's expected yield (the same law, other bits)
+# mass kept with probability 1 - g, first rounds sized from each row's expected yield, and proposals from 8 r' points
+# on (32 r' before: the same law, other bits)
 VERSION = 3
 
 

@@ -65,10 +65,10 @@ FALLOFF = 1.5
 FLOOR = 0.05
 
 # Clouds of fewer than KEYS_BELOW * r points draw by exponential keys over all N, a block of queries vectorised at
-# a time (version 1's way, whose rows these are bit for bit): at N = 20k, r = 1200 that is cheaper than proposals,
-# which cost about the same per row whatever N is, and at 100k it costs 2.3 times as much
-# (benchmarks/global_sampling.py).
-KEYS_BELOW = 32
+# a time (version 1's way, whose rows these are bit for bit). Proposals cost about the same per row whatever N is
+# (about 300 us at r = 1200 on 2 cores), keys grow with N: measured on a torus at r = 1200, keys 350 against
+# proposals 430 us a row at N = 5000, 310-410 against 280-300 at 10k, 515 against 300 at 20k.
+KEYS_BELOW = 8
 # Proposals a row may make, per point of the cloud, before it draws the rest by exponential keys: past N proposals
 # the O(N) key pass costs no more than the proposals already made.
 PROPOSAL_BUDGET = 1.0

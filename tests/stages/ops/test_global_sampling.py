@@ -153,7 +153,8 @@ def test_rows_do_not_depend_on_block_threads_draw_count_or_other_queries(keys_be
     assert not np.array_equal(whole.idx[0], whole.idx[1])
 
 
-def test_weights_rebuild_the_draw_bit_for_bit():
+def test_weights_rebuild_the_draw_bit_for_bit(monkeypatch):
+    monkeypatch.setattr(global_sampling, "KEYS_BELOW", 1e9)  # rows by keys, replayed below
     points = np.random.default_rng(1).random((500, 3)).astype(np.float32)
     queries, r, seed = np.array([10, 321]), 60, 4
     out = global_sample(points, queries, r, draws=2, seed=seed)
@@ -168,7 +169,7 @@ def test_weights_rebuild_the_draw_bit_for_bit():
         rng = query_rng(seed, d, queries[q])
         np.testing.assert_array_equal(rng.choice(500, m, replace=False), out.r_set[d, q])
         np.testing.assert_array_equal(random_set(seed, d, int(queries[q]), 500, r), out.r_set[d, q])
-        # A cloud this small (N < KEYS_BELOW * r) is drawn by keys: replay them, Exp(1) keys over g, in order.
+        # Rows drawn by keys replay as Exp(1) keys over g, in order.
         keys = rng.standard_exponential(500) / g
         want = np.argsort(keys)[:r]
         if queries[q] not in want:
