@@ -15,6 +15,9 @@ handles the signals only while it runs, and never exits the interpreter for a st
 Threads: ``worker_threads(workers)`` is max(1, cores // workers) torch / BLAS intra-op threads per worker, or
 None when the user set OMP_NUM_THREADS or MKL_NUM_THREADS (then theirs stand); ``use_threads`` applies a count.
 The threads scheduler's workers share one process, so they get one count; processes get theirs at start.
+``unit_threads()`` is the same share for a stage's own thread pools (global sampling's blocks, the kNN queries),
+whatever the user set for torch and BLAS: a unit that took every core beside the run's other workers would slow
+them all, and its Python-heavy threads would fight theirs for the GIL.
 """
 from __future__ import annotations
 
@@ -35,6 +38,8 @@ USER_THREAD_VARIABLES = THREAD_VARIABLES[:2]
 _PR_SET_PDEATHSIG = 1
 
 _state = {"installed": False, "signals": 0}
+# the run's per-worker share of the cores (``unit_threads``); None outside a run
+_share: dict[str, int | None] = {"threads": None}
 
 
 class Interrupted(KeyboardInterrupt):
@@ -117,7 +122,28 @@ def worker_threads(workers: int) -> int | None:
     """Intra-op threads per worker for ``workers`` concurrent workers; None if the user set the count."""
     if any(os.environ.get(v) for v in USER_THREAD_VARIABLES):
         return None
+    return worker_share(workers)
+
+
+def worker_share(workers: int) -> int:
+    """max(1, cores // workers): the threads each of ``workers`` concurrent workers may keep busy."""
     return max(1, cores() // max(1, workers))
+
+
+def unit_threads() -> int:
+    """Threads a unit's own pools may use: its run's ``worker_share`` (set by ``sharing_cores`` or a worker
+    process's start), or every core outside a run (the Python API, a dask.distributed worker)."""
+    return _share["threads"] or cores()
+
+
+@contextmanager
+def sharing_cores(workers: int) -> Iterator[None]:
+    """Within the block, ``unit_threads()`` is ``worker_share(workers)`` (the threads scheduler's run)."""
+    previous, _share["threads"] = _share["threads"], worker_share(workers)
+    try:
+        yield
+    finally:
+        _share["threads"] = previous
 
 
 def use_threads(threads: int) -> int | None:
@@ -131,8 +157,9 @@ def use_threads(threads: int) -> int | None:
     return previous
 
 
-def init_worker_process(parent: int, threads: int | None) -> None:
-    """Initializer of a processes-scheduler worker: die with the parent, leave Ctrl-C to it, take its threads.
+def init_worker_process(parent: int, threads: int | None, share: int | None = None) -> None:
+    """Initializer of a processes-scheduler worker: die with the parent, leave Ctrl-C to it, take its threads
+    (``threads`` for torch and BLAS, ``share`` for ``unit_threads``).
 
     A terminal's Ctrl-C reaches the whole process group; the parent terminates the workers itself, so they ignore
     SIGINT instead of each printing a traceback. PR_SET_PDEATHSIG makes the kernel kill the worker when the
@@ -143,6 +170,7 @@ def init_worker_process(parent: int, threads: int | None) -> None:
         threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
     if os.getppid() != parent:  # the parent died before the kernel was told to watch it
         os._exit(EXIT_CODE)
+    _share["threads"] = share
     if threads is not None:
         # read by torch and BLAS when the unit's imports load them, after this
         os.environ.update({variable: str(threads) for variable in THREAD_VARIABLES})

@@ -28,7 +28,8 @@ from pipeline.context import Context
 from pipeline.datasets import DatasetView
 from pipeline.errors import SetupError, classify, describe
 from pipeline.graph import PlanItem
-from pipeline.interrupts import cancel, cores, handling_signals, init_worker_process, use_threads, worker_threads
+from pipeline.interrupts import (cancel, cores, handling_signals, init_worker_process, sharing_cores, use_threads,
+                                 worker_share, worker_threads)
 from pipeline.stage import Pipeline
 from pipeline.store import publish
 
@@ -231,7 +232,8 @@ def _run_threads(graph: dict, names: list[str], workers: int) -> None:
     previous = use_threads(threads) if threads is not None else None
     pool = dask.threaded.ContextAwareThreadPoolExecutor(workers)
     try:
-        dask.threaded.get(graph, names, pool=pool)
+        with sharing_cores(workers):
+            dask.threaded.get(graph, names, pool=pool)
     except KeyboardInterrupt:
         pool.shutdown(wait=False, cancel_futures=True)
         # running units stop at their next check_interrupted; one that never checks is left behind
@@ -259,7 +261,8 @@ def _run_processes(graph: dict, names: list[str], workers: int, cache: Cache) ->
     if os.environ.get("PYTHONHASHSEED") in (None, "0"):
         os.environ["PYTHONHASHSEED"] = "6640"
     initializer = partial(dask.multiprocessing.initialize_worker_process,
-                          user_initializer=partial(init_worker_process, os.getpid(), worker_threads(workers)))
+                          user_initializer=partial(init_worker_process, os.getpid(), worker_threads(workers),
+                                                           worker_share(workers)))
     pool = ProcessPoolExecutor(workers, mp_context=dask.multiprocessing.get_context(), initializer=initializer)
     try:
         dask.multiprocessing.get(graph, names, pool=pool)

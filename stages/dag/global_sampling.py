@@ -13,6 +13,7 @@ import zlib
 from pydantic import Field
 
 from pipeline.context import Context
+from pipeline.interrupts import unit_threads
 from pipeline.stage import Dep, Output, Params, Result, Stage
 from stages.ops.global_sampling import global_sample
 
@@ -42,7 +43,7 @@ def compute(ctx: Context, params: GlobalSamplingParams) -> Result:
     queries = ctx.load("queries")
     draws = params.draws_train if queries.attrs["role"] == "train" else params.draws_test
     seed = [params.seed, zlib.crc32(ctx.member.encode())]
-    sample = global_sample(points, queries["ids"], params.r, draws=draws, seed=seed)
+    sample = global_sample(points, queries["ids"], params.r, draws=draws, seed=seed, workers=unit_threads())
     return Result({"idx": sample.idx, "dmax": sample.dmax}, {"draws": draws, "seed": seed})
 
 

@@ -11,6 +11,7 @@ from pydantic import Field
 
 from pipeline.context import Context
 from pipeline.errors import InputError
+from pipeline.interrupts import unit_threads
 from pipeline.stage import Dep, Output, Params, Result, Stage
 from stages.ops.knn import KnnIndex
 
@@ -33,7 +34,7 @@ def compute(ctx: Context, params: KnnParams) -> Result:
     ids = ctx.load("queries")["ids"]
     if params.k > len(points):
         raise InputError(f"{ctx.member}: knn.k = {params.k} exceeds the cloud's {len(points)} points")
-    found = KnnIndex(points).query(ids, params.k, block=params.block)
+    found = KnnIndex(points).query(ids, params.k, block=params.block, workers=unit_threads())
     return Result({"idx": found.idx, "kth": np.ascontiguousarray(found.dist[:, -1])})
 
 

@@ -16,7 +16,8 @@ new ``confidence.sigma_n`` recomputes the cheap confidences and reuses this unit
 
 The bytes depend on torch's intra-op thread count, so the stage fixes it (``threads``, default 1: one thread per
 training degrades gracefully on a shared machine, reports/benchmarks/threads.md) instead of taking the
-environment's; what cannot be fixed (torch version, device, CPU kernels) is part of the key (``key_extra``).
+environment's; what cannot be fixed (torch version, device, CPU kernels) is part of the key (``key_extra``), as is
+the whole setting the profile and params resolve to.
 """
 from __future__ import annotations
 
@@ -137,8 +138,9 @@ _DEPS = (*(Dep(name, members=training_shapes) for name in ("source", "queries", 
 
 
 def key_extra(view: DatasetView, shape: str | None, params: TrainParams) -> dict:
-    """The torch build and device the weights come from (the trainer uses CUDA when torch sees a device)."""
-    return torch_build(uses_cuda=True)
+    """The whole training setting (so that a profile's edit reruns its units instead of reusing them), and the
+    torch build and device the weights come from (the trainer uses CUDA when torch sees a device)."""
+    return {"config": config_json(train_config(params)), **torch_build(uses_cuda=True)}
 
 
 def has_training_shapes(view: DatasetView, member: None) -> bool:

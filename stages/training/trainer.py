@@ -63,7 +63,7 @@ class TrainConfig:
 
 
 # Measured here (2 CPU cores): the cpu network takes 0.50 s per batch of 64 (127 patches/s), so 50 epochs of
-# 250 patches per shape on synth's 36 training shapes is about an hour; the quick network 0.09 s per batch of 32.
+# 250 patches per shape on synth's 36 training shapes is about an hour; the quick network 0.16 s per batch of 64.
 PROFILES = {
     "paper": TrainConfig(),
     # reduced for 2 CPU cores, about an hour on synth (not the paper setting; docs/method.md §4 CPU note)
@@ -72,9 +72,11 @@ PROFILES = {
                                              encoder_width=64, decoder_width=64, attention_width=32,
                                              qstn_widths=(32, 64, 128, 64, 32)),
                        epochs=50, batch_size=64, samples_per_shape=250, milestones=(25, 40)),
-    # a minute or two on synth-mini: the default main job's model
-    "quick": TrainConfig(network=NetworkConfig.tiny(), epochs=10, batch_size=32, samples_per_shape=200,
-                         milestones=(7,)),
+    # about a minute on synth-mini: the default main job's model. Its 128-point patches are what lets it beat PCA
+    # (k=112) there: 64-point ones scored an Average of 12.65 against PCA's 10.30 whatever the schedule, 128 gives
+    # 10.08 at this schedule and 9.96 at 10 epochs of batch 32 (twice the time; docs/method.md §4)
+    "quick": TrainConfig(network=NetworkConfig.tiny(patch_points=128, global_points=128), epochs=6, batch_size=64,
+                         samples_per_shape=200, milestones=(5,)),
 }
 
 

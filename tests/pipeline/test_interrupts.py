@@ -163,3 +163,14 @@ def test_workers_share_the_cores_unless_the_user_chose_a_thread_count(monkeypatc
     assert [interrupts.worker_threads(w) for w in (1, 2, 3, 8, 16)] == [8, 4, 2, 1, 1]
     monkeypatch.setenv("OMP_NUM_THREADS", "3")
     assert interrupts.worker_threads(2) is None
+
+
+def test_a_units_own_pools_get_the_runs_share_of_the_cores_whatever_the_user_set_for_torch(monkeypatch):
+    from pipeline import runner
+
+    monkeypatch.setattr(interrupts, "cores", lambda: 8)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    seen = []
+    runner._run_threads({"a": (lambda: seen.append(interrupts.unit_threads()),)}, ["a"], 4)
+    assert seen == [2]
+    assert interrupts.unit_threads() == 8  # outside a run: every core

@@ -10,10 +10,10 @@ from stages.app import PIPELINE, SHIPPED_MANIFEST, main
 from stages.commands import block_report
 from stages.commands.report import PAPER_COLUMNS, QUOTED
 
-PARAMS = {"knn": {"k": 120}, "global_sampling": {"r": 64}, "queries": {"pool": 100},
-          "baseline": {"pca_k": [18, 112]}, "pca_frames": {"k": 64}, "train": {"epochs": 1}}
-P = ["-p", "knn.k=120", "-p", "global_sampling.r=64", "-p", "queries.pool=100", "-p", "baseline.pca_k=[18,112]",
-     "-p", "pca_frames.k=64", "-p", "train.epochs=1"]
+PARAMS = {"knn": {"k": 128}, "global_sampling": {"r": 128}, "queries": {"pool": 100},
+          "baseline": {"pca_k": [18, 112]}, "pca_frames": {"k": 128}, "train": {"epochs": 1}}
+P = ["-p", "knn.k=128", "-p", "global_sampling.r=128", "-p", "queries.pool=100", "-p", "baseline.pca_k=[18,112]",
+     "-p", "pca_frames.k=128", "-p", "train.epochs=1"]
 TINY = ("  tiny:\n    kind: generated\n    points: 2000\n    pidx: 80\n    train: [torus]\n    test: [d20]\n"
         "    analytic: [sphere_analytic]\n    train_noise: [0.0]\n")
 CLEAN = ["d202k", "sphere_analytic2k"]
@@ -117,7 +117,7 @@ def test_the_markdown_names_datasets_models_and_the_command(blocks):
     assert header.split(" | ")[1:3] == ["tiny/None", "tiny/0.12%"] and "| scenes/Clean | scenes/Noise |" in header
     assert "`tiny` (" in md and "`scenes` (" in md and "its own trained network" in md
     assert "the paper's SceneNN block" in md
-    assert "`normals report --test tiny --test scenes -p knn.k=120 " in md and "'baseline.pca_k=[18, 112]'" in md
+    assert "`normals report --test tiny --test scenes -p knn.k=128 " in md and "'baseline.pca_k=[18, 112]'" in md
     assert "| PCA (quoted) | – | – | – | – | – | – | – | 15.93 | 16.32 | 16.12 |" in md
     assert sorted(p.name for p in out["blocks"].glob("errors_*.png")) == ["errors_scenes_d202k.png",
                                                                           "errors_tiny_d202k.png"]
@@ -171,7 +171,7 @@ def test_train_predicts_every_block_with_that_datasets_network(blocks, tmp_path,
     md = (folder / "table1_unoriented.md").read_text()
     assert "`scenes` (4 test clouds, the network trained on `tiny`, the paper's SceneNN block)" in md
     assert "`tiny` (10 test clouds, its own trained network)" in md
-    assert "`normals report --train tiny --test tiny --test scenes -p knn.k=120 " in md
+    assert "`normals report --train tiny --test tiny --test scenes -p knn.k=128 " in md
 
 
 @pytest.mark.parametrize("block", sorted(QUOTED))

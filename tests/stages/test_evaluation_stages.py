@@ -12,10 +12,10 @@ from stages.formats.cloud_io import read_cloud, write_normals
 from stages.ops.estimate import estimate_normals
 from tests.tiny import tiny_workspace
 
-PARAMS = {"knn": {"k": 120}, "global_sampling": {"r": 64}, "queries": {"pool": 100},
-          "baseline": {"pca_k": [18, 112]}, "pca_frames": {"k": 64}, "train": {"epochs": 1}}
-P = ["-p", "knn.k=120", "-p", "global_sampling.r=64", "-p", "queries.pool=100", "-p", "baseline.pca_k=[18,112]",
-     "-p", "pca_frames.k=64", "-p", "train.epochs=1"]
+PARAMS = {"knn": {"k": 128}, "global_sampling": {"r": 128}, "queries": {"pool": 100},
+          "baseline": {"pca_k": [18, 112]}, "pca_frames": {"k": 128}, "train": {"epochs": 1}}
+P = ["-p", "knn.k=128", "-p", "global_sampling.r=128", "-p", "queries.pool=100", "-p", "baseline.pca_k=[18,112]",
+     "-p", "pca_frames.k=128", "-p", "train.epochs=1"]
 
 
 def _unoriented(pred, gt):
@@ -142,7 +142,7 @@ def test_baseline_k_beyond_the_cached_knn_fails_clearly(tiny):
     ws = tiny[0]
     report = ws.run(datasets=["tiny"], params={**PARAMS, "baseline": {"pca_k": [18, 200]}}, only=["baseline"],
                     scheduler="sync", keep_going=True)
-    assert report.failures and "needs knn.k >= 200; the cached kNN has k = 120" in report.failures[0].error
+    assert report.failures and "needs knn.k >= 200; the cached kNN has k = 128" in report.failures[0].error
 
 
 def test_estimate_pca_on_a_sphere_is_radial_and_round_trips_through_ply(tmp_path):
@@ -327,7 +327,7 @@ def test_exported_model_estimates_a_users_cloud_as_the_predict_stage_does(tiny, 
     assert main(["export-model", *common, "--out", str(tmp_path / "m.pt")]) == 0
     assert "Ours(N) [quick]" in capsys.readouterr().out
     model = load_model_file(tmp_path / "m.pt")
-    assert model.r_prime == 64 and model.label == "Ours(N) [quick]"
+    assert model.r_prime == 128 and model.label == "Ours(N) [quick]"
     shape = "d202k_noise_white_1.00e-01"
     source = ws.open("source", "tiny", shape)
     from stages.dag.global_sampling import GlobalSamplingParams

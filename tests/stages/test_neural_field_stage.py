@@ -20,8 +20,8 @@ from stages.normal_rows import KIND, matches, rows_of
 from stages.ops.orient_mst import sign_correct
 from tests.tiny import tiny_workspace
 
-PARAMS = {"knn": {"k": 120}, "global_sampling": {"r": 64}, "queries": {"pool": 100}, "baseline": {"pca_k": [18, 112]},
-          "pca_frames": {"k": 64}, "train": {"epochs": 1}}
+PARAMS = {"knn": {"k": 128}, "global_sampling": {"r": 128}, "queries": {"pool": 100}, "baseline": {"pca_k": [18, 112]},
+          "pca_frames": {"k": 128}, "train": {"epochs": 1}}
 NGF = {**PARAMS, "orient": {"methods": ["mst", "neural_gf"]}}
 FIELDS = "points: 2000\npidx: 80\ntrain: [torus]\ntest: [d20]\nanalytic: []\ntrain_noise: [0.0]"
 

@@ -18,8 +18,8 @@ from stages.dag.orient import OrientParams
 from stages.normal_rows import KIND, OUTPUT, Row, matches, rows_result
 from stages.selectors import is_test_shape
 
-PARAMS = {"knn": {"k": 120}, "global_sampling": {"r": 64}, "queries": {"pool": 100},
-          "baseline": {"pca_k": [18, 112]}, "pca_frames": {"k": 64}, "train": {"epochs": 1}}
+PARAMS = {"knn": {"k": 128}, "global_sampling": {"r": 128}, "queries": {"pool": 100},
+          "baseline": {"pca_k": [18, 112]}, "pca_frames": {"k": 128}, "train": {"epochs": 1}}
 NETWORK = Row("network", train="Ours(N) [quick]")
 
 

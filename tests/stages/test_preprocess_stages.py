@@ -8,7 +8,7 @@ from stages.app import PIPELINE, SHIPPED_MANIFEST
 from stages.ops.global_sampling import global_sample, random_set
 from tests.tiny import tiny_workspace
 
-PARAMS = {"knn": {"k": 64}, "global_sampling": {"r": 128}, "queries": {"pool": 300},
+PARAMS = {"knn": {"k": 128}, "global_sampling": {"r": 128}, "queries": {"pool": 300},
           "baseline": {"pca_k": [8, 32], "jet_k": 32}, "train": {"epochs": 1}}
 
 
@@ -60,11 +60,11 @@ def test_knn_rows_start_with_the_query_and_are_sorted(tiny):
     ids = ws.open("queries", "tiny", "torus1500", params=PARAMS)["ids"]
     knn = ws.open("knn", "tiny", "torus1500", params=PARAMS)
     idx = knn["idx"]
-    assert idx.shape == (300, 64) and np.array_equal(idx[:, 0], ids)
+    assert idx.shape == (300, 128) and np.array_equal(idx[:, 0], ids)
     dist = np.linalg.norm(points[idx] - points[ids][:, None], axis=2)
     assert (np.diff(dist, axis=1) >= -1e-6).all()
     assert np.allclose(knn["kth"], dist[:, -1], atol=1e-5)
-    brute = np.sort(np.linalg.norm(points[None] - points[ids][:, None], axis=2), axis=1)[:, :64]
+    brute = np.sort(np.linalg.norm(points[None] - points[ids][:, None], axis=2), axis=1)[:, :128]
     assert np.allclose(np.sort(dist, axis=1), brute, atol=1e-5)
 
 

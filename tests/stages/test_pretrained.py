@@ -32,10 +32,10 @@ def _card_folder(tmp_path, tamper: bool = False):
     weights, layout = flatten_state(build_model(config))
     folder = tmp_path / "cards"
     network = config_json(config)["network"]
-    save_model_file(folder / "toy.pt", ModelFile("Toy [quick]", network, weights, layout, 64))
+    save_model_file(folder / "toy.pt", ModelFile("Toy [quick]", network, weights, layout, 128))
     digest = hashlib.sha256((folder / "toy.pt").read_bytes()).hexdigest()
     card = {"file": "toy.pt", "sha256": "0" * 64 if tamper else digest, "label": "Toy [quick]",
-            "patch_points": network["patch_points"], "global_points": network["global_points"], "r_prime": 64,
+            "patch_points": network["patch_points"], "global_points": network["global_points"], "r_prime": 128,
             "trained": {"dataset": "nowhere"}, "accuracy": {}}
     (folder / "toy.json").write_text(json.dumps(card))
     return folder
@@ -47,7 +47,7 @@ def test_the_stage_predicts_as_an_independent_computation_and_joins_the_tables(t
     from stages.training.inference import network_from_parts, predict_normals
 
     monkeypatch.setattr(pretrained, "FOLDER", _card_folder(tmp_path))
-    params = {"knn": {"k": 120}, "global_sampling": {"r": 64}, "queries": {"pool": 100},
+    params = {"knn": {"k": 128}, "global_sampling": {"r": 128}, "queries": {"pool": 100},
               "baseline": {"pca_k": [18]}, "pretrained": {"model": "toy"}, "train": {"epochs": 1}}
     ws, _ = tiny_workspace(tmp_path, "points: 2000\npidx: 80\ntrain: [torus]\ntest: [d20]\nanalytic: []\n"
                            "train_noise: [0.0]", params, only=("pretrained",))

@@ -10,10 +10,10 @@ from stages.commands.seed_report import SeedRun, pair_intervals, seed_values
 from stages.datasets import COLUMNS
 from stages.ops.intervals import paired_bootstrap
 
-PARAMS = {"knn": {"k": 120}, "global_sampling": {"r": 64}, "queries": {"pool": 100},
-          "baseline": {"pca_k": [18, 112]}, "pca_frames": {"k": 64}, "train": {"epochs": 1}}
-P = ["-p", "knn.k=120", "-p", "global_sampling.r=64", "-p", "queries.pool=100", "-p", "baseline.pca_k=[18,112]",
-     "-p", "pca_frames.k=64", "-p", "train.epochs=1"]
+PARAMS = {"knn": {"k": 128}, "global_sampling": {"r": 128}, "queries": {"pool": 100},
+          "baseline": {"pca_k": [18, 112]}, "pca_frames": {"k": 128}, "train": {"epochs": 1}}
+P = ["-p", "knn.k=128", "-p", "global_sampling.r=128", "-p", "queries.pool=100", "-p", "baseline.pca_k=[18,112]",
+     "-p", "pca_frames.k=128", "-p", "train.epochs=1"]
 SEEDS = (2022, 2023)
 WEIGHTING = {"ours_n": "c_n", "unweighted": "none"}
 

@@ -11,7 +11,7 @@ from stages.app import PIPELINE, SHIPPED_MANIFEST
 from tests.tiny import tiny_workspace
 
 FIELDS = "points: 2000\npidx: 80\ntrain: [torus]\ntest: [d20]\nanalytic: []\ntrain_noise: [0.0, 0.05]"
-BASE = {"knn": {"k": 120}, "global_sampling": {"r": 64}, "queries": {"pool": 100}, "train": {"epochs": 1}}
+BASE = {"knn": {"k": 128}, "global_sampling": {"r": 128}, "queries": {"pool": 100}, "train": {"epochs": 1}}
 READERS = ("train", "predict", "evaluate")
 CPU = {**BASE, "train": {**BASE["train"], "profile": "cpu"}, "global_sampling": {"r": 192}, "knn": {"k": 128}}
 
@@ -119,3 +119,18 @@ def test_an_epochs_override_scales_the_profiles_learning_rate_milestones():
     assert train_config(TrainParams(profile="cpu", epochs=12)).milestones == (6, 10)
     assert train_config(TrainParams(profile="paper", epochs=100)).milestones == (50, 75, 100)
     assert scaled_milestones((7,), 10, 1) == (1,)  # never the first epoch
+
+
+def test_an_edited_profile_reruns_its_models_and_their_readers_but_nothing_upstream(ws, monkeypatch):
+    import dataclasses
+
+    from stages.training import trainer
+
+    before = _keys(ws, BASE)
+    quick = trainer.PROFILES["quick"]
+    edited = dataclasses.replace(quick, samples_per_shape=quick.samples_per_shape + 1)
+    monkeypatch.setitem(trainer.PROFILES, "quick", edited)
+    # a new workspace: one remembers each unit's key_extra
+    after = _keys(Workspace(PIPELINE, ws.manifest_paths, ws.cache.root), BASE)
+    changed = {u.split(":")[0] for u in before if before[u] != after[u]}
+    assert {"train", "predict", "evaluate"} <= changed and not changed & {"source", "knn", "pca_frames", "confidence"}

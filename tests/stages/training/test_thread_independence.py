@@ -13,7 +13,7 @@ import pytest
 from tests.pipeline.helpers import REPO, file_bytes, zarr_read
 from tests.tiny import tiny_workspace
 
-PARAMS = {"knn": {"k": 70}, "global_sampling": {"r": 64}, "queries": {"pool": 100}, "pca_frames": {"k": 64},
+PARAMS = {"knn": {"k": 128}, "global_sampling": {"r": 128}, "queries": {"pool": 100}, "pca_frames": {"k": 128},
           "train": {"epochs": 1}}
 PREREQUISITES = ("source", "queries", "knn", "global_sampling", "pca_frames", "twin_match", "confidence")
 # trains with each given ``threads`` param in the given cache; prints each run's key and store path

@@ -14,7 +14,7 @@ from stages.training.threads import torch_build
 
 ROOT = Path(__file__).resolve().parents[3]
 FIELDS = "points: 2000\npidx: 80\ntrain: [torus]\ntest: [d20]\nanalytic: []\ntrain_noise: [0.0]"
-PARAMS = {"knn": {"k": 120}, "global_sampling": {"r": 64}, "queries": {"pool": 100}, "train": {"epochs": 1},
+PARAMS = {"knn": {"k": 128}, "global_sampling": {"r": 128}, "queries": {"pool": 100}, "train": {"epochs": 1},
           "orient": {"methods": ["mst", "neural_gf"]}}
 # A plan in a fresh process: the torch stages' keys, what torch_build says, and whether torch got imported.
 PLAN = f"""

@@ -27,7 +27,7 @@ def _quick(epochs):
 
 
 def test_resume_after_a_stop_continues_bit_identically(tmp_path):
-    shapes = [_training_shape(300, 64, 64, q=24, seed=s) for s in range(2)]
+    shapes = [_training_shape(300, 128, 128, q=24, seed=s) for s in range(2)]
     straight, straight_log = train(shapes, _quick(3), tmp_path / "straight")
     train(shapes, _quick(1), tmp_path / "resumed")  # stops after epoch 1, checkpoint on disk
     resumed, resumed_log = train(shapes, _quick(3), tmp_path / "resumed")
@@ -39,7 +39,7 @@ def test_resume_after_a_stop_continues_bit_identically(tmp_path):
 
 
 def test_workers_assembling_the_batches_train_the_same_weights(tmp_path):
-    shapes = [_training_shape(300, 64, 64, q=24, seed=s) for s in range(2)]
+    shapes = [_training_shape(300, 128, 128, q=24, seed=s) for s in range(2)]
     in_process, _ = train(shapes, _quick(1), tmp_path / "main")
     by_workers, _ = train(shapes, dataclasses.replace(_quick(1), workers=2), tmp_path / "workers")
     for a, b in zip(in_process.state_dict().values(), by_workers.state_dict().values()):
@@ -47,7 +47,7 @@ def test_workers_assembling_the_batches_train_the_same_weights(tmp_path):
 
 
 def test_confidence_zero_samples_do_not_move_the_weights_through_weighted_terms(tmp_path):
-    shape = _training_shape(300, 64, 64, q=16)
+    shape = _training_shape(300, 128, 128, q=16)
     zero = TrainingShape(shape.arrays, np.zeros(16, np.float32))
     config = dataclasses.replace(_quick(1), loss=dataclasses.replace(PROFILES["quick"].loss, lambda_transform=0.0,
                                                                      lambda_z=0.0))
@@ -72,7 +72,7 @@ def test_state_flattens_and_loads_back_exactly():
 def test_an_interrupted_run_stops_before_its_next_step_and_keeps_the_last_checkpoint(tmp_path):
     from pipeline import interrupts
 
-    shapes = [_training_shape(300, 64, 64, q=24)]
+    shapes = [_training_shape(300, 128, 128, q=24)]
     train(shapes, _quick(1), tmp_path)
     checkpoint = (tmp_path / "checkpoint.pt").read_bytes()
     interrupts.CANCELLED.set()
