@@ -4,8 +4,10 @@ Ours: ``stages.ops.global_sampling.global_sample`` (cell-envelope proposals, doc
 stage's version 1, kept here verbatim in substance: per row the weights of all N points and an exponential key
 each (Efraimidis-Spirakis), the r smallest kept. Both draw the same law. They run on the same cloud and queries,
 in this process, alternating slice by slice so that a busy machine slows both alike; the ratio is of their summed
-times. Each side runs as the stage runs it (``workers=-1``, every core). Ours builds its cells and centroid order
-once per call, so once per slice here against once per cloud in the stage (about 35 ms each time).
+times. Each side runs on every core (``workers=-1``), as the stage does outside a run; in a run each unit gets its
+run's share of the cores instead (``pipeline.interrupts.unit_threads``: one thread per unit with one worker per
+core). Ours builds its cells and centroid order once per call, so once per slice here against once per cloud in the
+stage (about 35 ms each time).
 
     python benchmarks/global_sampling.py [--queries 20000] [--slices 5]
 
