@@ -9,8 +9,14 @@ import pytest
 
 @pytest.mark.parametrize("delay_s", [0.1, 0.6])
 def test_a_signal_during_start_up_is_one_line_and_exit_130(tmp_path, delay_s):
-    proc = subprocess.Popen([sys.executable, "-m", "stages.command", "plan", "--cache", str(tmp_path / "cache")],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # The delay counts from the interpreter's own start-up (site, which may compile a fresh venv's files for seconds
+    # on a busy machine): a signal before it is Python's, not the application's.
+    code = ("import runpy, sys\n"
+            f"sys.argv = ['normals', 'plan', '--cache', {str(tmp_path / 'cache')!r}]\n"
+            "print('ready', file=sys.stderr, flush=True)\n"
+            "runpy.run_module('stages.command', run_name='__main__')\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stderr.readline() == "ready\n"
     time.sleep(delay_s)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)
