@@ -262,7 +262,7 @@ def _run_processes(graph: dict, names: list[str], workers: int, cache: Cache) ->
         os.environ["PYTHONHASHSEED"] = "6640"
     initializer = partial(dask.multiprocessing.initialize_worker_process,
                           user_initializer=partial(init_worker_process, os.getpid(), worker_threads(workers),
-                                                           worker_share(workers)))
+                                                   worker_share(workers)))
     pool = ProcessPoolExecutor(workers, mp_context=dask.multiprocessing.get_context(), initializer=initializer)
     try:
         dask.multiprocessing.get(graph, names, pool=pool)

@@ -226,7 +226,10 @@ def _weights(dist: np.ndarray, dmax: np.ndarray) -> np.ndarray:
     scale = np.broadcast_to(np.asarray(dmax, dtype=np.float64), dist.shape)
     # A cloud of coincident points has dmax = 0: every point sits at the query, so every weight is 1.
     ratio = np.divide(dist, scale, out=np.zeros_like(dist), where=scale > 0)
-    return np.clip(1.0 - FALLOFF * ratio, FLOOR, 1.0, out=ratio)
+    # 1 - FALLOFF * ratio in place (the same bits): proposals call this on ~100k distances a block
+    ratio *= -FALLOFF
+    ratio += 1.0
+    return np.clip(ratio, FLOOR, 1.0, out=ratio)
 
 
 class _FarthestPoint:
@@ -489,10 +492,11 @@ def _finish_by_keys(cells: _Cells, centre: np.ndarray, dmax: np.float32, r_slots
     chosen[count:] = _smallest(keys, r - count, max(1, n // (8 * r)))
 
 
-def _proposal_weights(cells: _Cells, slots: np.ndarray, centre: np.ndarray, scale: np.float64 | np.ndarray) -> np.ndarray:
+def _proposal_weights(cells: _Cells, slots: np.ndarray, centre: np.ndarray,
+                      scale: np.float64 | np.ndarray) -> np.ndarray:
     """(P,) float64 g before R of the points at positions ``slots`` (P,) for queries at centre (3,) or (3, P)
-    with dmax ``scale`` (a float64, or one per proposal (P,)): ``_distances``'s and ``_weights``'s operations in
-    the same order, so the bits are the same."""
+    with dmax ``scale`` (a float64, or one per proposal (P,)): the distance by ``_distances``'s operations in the
+    same order, so ``_weights`` gives the same bits."""
     squared = cells.x.take(slots)
     squared -= centre[0]
     squared *= squared
@@ -501,13 +505,7 @@ def _proposal_weights(cells: _Cells, slots: np.ndarray, centre: np.ndarray, scal
         term -= c
         term *= term
         squared += term
-    distance = np.sqrt(squared, out=squared)
-    # A cloud of coincident points has dmax = 0 and every weight 1, as in ``_weights``.
-    weight = np.divide(distance, scale, out=np.zeros_like(distance), where=np.asarray(scale) > 0)
-    weight *= -FALLOFF
-    weight += 1.0
-    np.maximum(weight, FLOOR, out=weight)
-    return np.minimum(weight, 1.0, out=weight)
+    return _weights(np.sqrt(squared, out=squared), scale)
 
 
 def _draw_by_keys(weights: np.ndarray, ids: np.ndarray, r: int, m: int, entropy: list[int],
