@@ -274,7 +274,8 @@ def derive_params(stages: Sequence[Stage], params: dict[str, Any], given: Mappin
 
 def _settle(stage: Stage, params: dict[str, Any], asks: Mapping[str, list[_Ask]], given: Mapping[str, Any],
             given_as: Callable[[str, str], str]) -> dict[str, str]:
-    """Give ``stage`` the exact values its consumers ask, then check their bounds; param -> what it follows from."""
+    """Give ``stage`` the exact values its consumers ask, check their bounds, then give a parameter left unset
+    (None, not given) that is only bounded the largest bound asked; param -> what it follows from."""
     exact: dict[str, _Ask] = {}
     for param, asked in asks.items():
         for ask in (a for a in asked if not a.at_least):
@@ -285,18 +286,15 @@ def _settle(stage: Stage, params: dict[str, Any], asks: Mapping[str, list[_Ask]]
         if param in exact and param in given and getattr(params[stage.name], param) != exact[param].value:
             raise SetupError(f"{given_as(stage.name, param)} conflicts with {exact[param].by}, which needs "
                              f"{exact[param].need(stage.name, param)}")
-    if exact:
-        values = {param: ask.value for param, ask in exact.items()}
-        try:
-            params[stage.name] = stage.params(**{**given, **values})
-        except ValidationError as exc:
-            err = exc.errors()[0]
-            param = str(err["loc"][0]) if err["loc"] else next(iter(values))
-            cause = f" (from {exact[param].by})" if param in exact else ""
-            raise SetupError(f"{stage.name}.{param}={err.get('input')}{cause}: {err['msg']}") from None
+    _apply(stage, params, given, exact)
+    # as small as its readers allow: a parameter None by default takes the largest bound (checked below as well)
+    filled = {param: max((a for a in asked if a.at_least), key=lambda a: a.value)
+              for param, asked in asks.items()
+              if param not in exact and param not in given and getattr(params[stage.name], param) is None
+              and any(a.at_least for a in asked)}
     for param, asked in asks.items():
         value = getattr(params[stage.name], param)
-        for ask in (a for a in asked if a.at_least):
+        for ask in (a for a in asked if a.at_least and param not in filled):
             if value is not None and value >= ask.value:
                 continue
             if param in exact:
@@ -306,7 +304,23 @@ def _settle(stage: Stage, params: dict[str, Any], asks: Mapping[str, list[_Ask]]
             else:
                 setting = f"{stage.name}.{param}={value} (its default)"
             raise SetupError(f"{setting} conflicts with {ask.by}, which needs {ask.need(stage.name, param)}")
-    return {param: ask.by for param, ask in exact.items()}
+    _apply(stage, params, given, {**exact, **filled})
+    return {param: ask.by for param, ask in {**exact, **filled}.items()}
+
+
+def _apply(stage: Stage, params: dict[str, Any], given: Mapping[str, Any], asked: Mapping[str, _Ask]) -> None:
+    """Rebuild ``stage``'s params from the given values and the asked ones (validated: a SetupError naming the
+    consumer a refused value follows from)."""
+    if not asked:
+        return
+    values = {param: ask.value for param, ask in asked.items()}
+    try:
+        params[stage.name] = stage.params(**{**given, **values})
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        param = str(err["loc"][0]) if err["loc"] else next(iter(values))
+        cause = f" (from {asked[param].by})" if param in asked else ""
+        raise SetupError(f"{stage.name}.{param}={err.get('input')}{cause}: {err['msg']}") from None
 
 
 def _dep_members(pipeline: Pipeline, stage: Stage, dep: Dep, view: DatasetView, member: str | None,

@@ -68,7 +68,9 @@ class Derived:
 
     The plan applies an exact value to every unit of the upstream stage in the dataset (another consumer of the same
     stores reads them at that value too); a given value (``-p`` or a manifest's params) that differs, a bound the
-    upstream's value misses, and two consumers asking different values are refused when the plan is made.
+    upstream's value misses, and two consumers asking different values are refused when the plan is made. An
+    upstream parameter that is None by default and not given takes the largest bound asked of it: as small as its
+    readers allow (e.g. how many of each global draw's ids to store).
 
     A name in ``of`` may be ``STAGE.FIELD``: that field of another stage of the same dataset, which nothing may derive
     (e.g. a predictor whose network comes from another dataset sizes its inputs by the trainer's profile).

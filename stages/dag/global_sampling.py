@@ -1,5 +1,9 @@
 """Stage ``global_sampling``: D global samples of r' points per query by the paper's eq. 1 (docs/method.md §2.4)
--> idx (D,Q,R) int32 (-1 fill when N < r'), dmax (Q,) f32; attrs ``draws`` and ``seed`` (the shape's entropy).
+-> idx (D,Q,L) int32 (-1 fill when N < L), dmax (Q,) f32; attrs ``draws`` and ``seed`` (the shape's entropy).
+
+Only the first L = ``keep`` ids of each r'-draw are drawn and stored: the first L of the sequential draw are
+themselves its law's first L, and a network reads no more than its R. ``keep`` left unset is the largest R the plan's
+readers (train, predict, pretrained) take, and r' where nothing reads the stores.
 
 ``dmax`` and each row's random set R define its probabilities. R is not stored (it was 40% of the stage's bytes):
 it is the first draw of the row's own generator, ``stages.ops.global_sampling.random_set(attrs["seed"], draw,
@@ -10,7 +14,7 @@ from __future__ import annotations
 
 import zlib
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from pipeline.context import Context
 from pipeline.interrupts import unit_threads
@@ -21,15 +25,24 @@ NAME = "global_sampling"
 # 2: rows of clouds of 32 r' points or more drawn by rejection from a cell envelope (the same law, other bits:
 # docs/method.md §2.4); R rebuilt from the seed instead of stored. 3: those rows drawn a block at a time, R's extra
 # mass kept with probability 1 - g, first rounds sized from each row's expected yield, and proposals from 8 r' points
-# on (32 r' before: the same law, other bits)
-VERSION = 3
+# on (32 r' before: the same law, other bits). 4: only the first ``keep`` ids drawn, the query forced into them (the
+# same bits where keep = r'); dmax bounded by every cell's outermost point (the same floats)
+VERSION = 4
 
 
 class GlobalSamplingParams(Params):
     r: int = Field(1200, ge=1, description="r', points per global sample")
+    keep: int | None = Field(None, ge=1, description="the first ids of each draw stored (None: as many as the plan's "
+                                                     "readers take, r' if none)")
     draws_train: int = Field(1, ge=1, description="draws per query on training shapes")
     draws_test: int = Field(1, ge=1, description="draws per query on test shapes")
     seed: int = Field(0, ge=0)
+
+    @model_validator(mode="after")
+    def _keep_within_r(self) -> "GlobalSamplingParams":
+        if self.keep is not None and self.keep > self.r:
+            raise ValueError(f"keep = {self.keep} must be <= r = {self.r}")
+        return self
 
 
 OUTPUTS = (
@@ -43,7 +56,8 @@ def compute(ctx: Context, params: GlobalSamplingParams) -> Result:
     queries = ctx.load("queries")
     draws = params.draws_train if queries.attrs["role"] == "train" else params.draws_test
     seed = [params.seed, zlib.crc32(ctx.member.encode())]
-    sample = global_sample(points, queries["ids"], params.r, draws=draws, seed=seed, workers=unit_threads())
+    sample = global_sample(points, queries["ids"], params.r, keep=params.keep, draws=draws, seed=seed,
+                           workers=unit_threads())
     return Result({"idx": sample.idx, "dmax": sample.dmax}, {"draws": draws, "seed": seed})
 
 

@@ -75,7 +75,8 @@ def has_model(view: DatasetView, params: PredictParams) -> bool:
 
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=PredictParams, key_extra=key_extra,
               deps=(Dep("source"), Dep("queries"), Dep("knn"),
-                    Dep("global_sampling", derive=(Derived("r", ("train.profile",), global_points, at_least=True),)),
+                    Dep("global_sampling", derive=(Derived("r", ("train.profile",), global_points, at_least=True),
+                                                   Derived("keep", ("train.profile",), global_points, at_least=True))),
                     Dep("pca_frames", derive=(Derived("k", ("train.profile",), patch_points),)),
                     Dep("train", dataset=model_dataset)),
               applies=is_test_shape, enabled=has_model, in_dataset=own_model, provides=(KIND,),

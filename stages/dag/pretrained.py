@@ -80,6 +80,7 @@ def key_extra(view: DatasetView, shape: str | None, params: PretrainedParams) ->
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=PretrainedParams, key_extra=key_extra,
               input_files=model_files,
               deps=(Dep("source"), Dep("queries"), Dep("knn", derive=(Derived("k", ("model",), patch_points, True),)),
-                    Dep("global_sampling", derive=(Derived("r", ("model",), global_points, True),))),
+                    Dep("global_sampling", derive=(Derived("r", ("model",), global_points, True),
+                                                   Derived("keep", ("model",), global_points, True)))),
               applies=is_test_shape, enabled=has_model, provides=(KIND,),
               description="a shipped pretrained network's normals at the evaluation points")

@@ -8,8 +8,9 @@ The profile picks the setting: ``paper`` (700 / 1200 points, batch 145, 800 epoc
 about an hour on 2 cores) or ``quick`` (minutes). The patches use the first K cached neighbours and the frames of
 ``pca_frames`` at that K, the global samples the first R of the cached eq. 1 draws (the draw order is sequential, so a
 prefix is itself a weighted draw without replacement). Both follow from the profile, so the Deps declare them: the plan
-sets ``pca_frames.k`` = K (for predict's test shapes too) and refuses a ``global_sampling.r`` below R. Checkpoints live
-in the unit's workdir, so a killed run resumes.
+sets ``pca_frames.k`` = K (for predict's test shapes too), refuses a ``global_sampling.r`` below R, and has the draws
+store their first R ids only (``global_sampling.keep``, unless a reader needs more). Checkpoints live in the unit's
+workdir, so a killed run resumes.
 
 The weights read one confidence (or none), so only its sigma enters the key (``keyed_by``): with ``weighting=c_s`` a
 new ``confidence.sigma_n`` recomputes the cheap confidences and reuses this unit, its predictions and evaluations.
@@ -99,7 +100,7 @@ def scaled_milestones(milestones: tuple[int, ...], base_epochs: int, epochs: int
 
 def load_training_shape(ctx: Context, shape: str, config: TrainConfig, params: TrainParams) -> TrainingShape:
     """One shape's arrays for the stream: patches of the first K neighbours, global samples of the first R draws (the
-    plan made pca_frames.k = K and global_sampling.r >= R, so the stores fit)."""
+    plan made pca_frames.k = K and global_sampling.r, keep >= R, so the stores fit)."""
     k, r = config.network.patch_points, config.network.global_points
     frames, sample = ctx.load("pca_frames", shape), ctx.load("global_sampling", shape)
     source = ctx.load("source", shape)
@@ -132,7 +133,8 @@ def confidence_read(params: TrainParams) -> tuple[str, ...]:
 
 _DEPS = (*(Dep(name, members=training_shapes) for name in ("source", "queries", "knn", "twin_match")),
          Dep("global_sampling", members=training_shapes,
-             derive=(Derived("r", ("profile",), global_points, at_least=True),)),
+             derive=(Derived("r", ("profile",), global_points, at_least=True),
+                     Derived("keep", ("profile",), global_points, at_least=True))),
          Dep("pca_frames", members=training_shapes, derive=(Derived("k", ("profile",), patch_points),)),
          Dep("confidence", members=training_shapes, keyed_by=confidence_read))
 

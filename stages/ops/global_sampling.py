@@ -1,11 +1,13 @@
 """Global samples of a cloud per query point (seed eq. 1 as docs/method.md §2.4 resolves it), by rejection sampling.
 
 In:  points (N, 3) float32/float64, the whole cloud; queries (Q,) integer point ids; r = r', the sample size
-     (1200); draws D; seed, the shape's seed entropy.
+     (1200); keep L <= r, the ids kept per row (default r); draws D; seed, the shape's seed entropy.
 Out: ``GlobalSample(idx, dmax, r_set)``:
-     idx (D, Q, r) int32. idx[d, q, j] = i means point i was the j-th point drawn for query q in draw d
-       (j = 0 drawn first). Each row holds r distinct ids and always the query. When N < r a row is a random
-       permutation of all N points followed by -1 in slots N..r-1 (docs/method.md §2.4 pads with 0, a real id; -1 cannot be).
+     idx (D, Q, L) int32. idx[d, q, j] = i means point i was the j-th point drawn for query q in draw d
+       (j = 0 drawn first): the first L of the r drawn, which are themselves the sequential draw's first L, so
+       only they are drawn. Each row holds L distinct ids and always the query. When N < r a row is a random
+       permutation of all N points (its first L), followed by -1 in slots N..L-1 (docs/method.md §2.4 pads with
+       0, a real id; -1 cannot be).
      dmax (Q,) float32, d_max of each query: its distance to the farthest point of the cloud.
      r_set (D, Q, m) int32, m = int(r / 1.5). r_set[d, q, j] = i means point i is in the random set R of query q
        in draw d, so its weight was set to 1. All -1 when N < r (no weighted draw happens).
@@ -13,7 +15,8 @@ Out: ``GlobalSample(idx, dmax, r_set)``:
 Per query and draw, with d_j = ||p_j - p_query|| and the weights
     g_j = clip(1 - 1.5 d_j / dmax, 0.05, 1), then g_j = 1 for j in R (m uniform distinct ids),
 the r ids are drawn sequentially without replacement with probability proportional to g among the ids not yet
-drawn. If the query was not drawn it replaces slot 0. ``sampling_weights`` rebuilds g from (points, query, dmax, R)
+drawn, and the first L kept. If the query is not among them it replaces slot 0, so the ids a reader takes always
+hold it (kept from a longer row, a prefix could miss a query drawn late). ``sampling_weights`` rebuilds g from (points, query, dmax, R)
 bit for bit, for inspection.
 
 How (docs/method.md §2.4, "computing the draw"): ids proposed from an envelope h >= g and accepted with
@@ -80,8 +83,6 @@ FIRST_ROUND_MARGIN = 1.08
 CELLS_PER_AXIS = 8
 # Bins per cell of the guide that finds a proposal's cell: more bins, fewer proposals in a bin with a cell boundary.
 GUIDE_BINS = 8
-# Points nearest the top of the centroid order whose distances give each query a lower bound on its dmax.
-BOUND_POINTS = 64
 
 
 class GlobalSample(NamedTuple):
@@ -123,14 +124,17 @@ def global_sample(
     queries: np.ndarray,
     r: int = 1200,
     *,
+    keep: int | None = None,
     draws: int = 1,
     seed: int | Sequence[int] = 0,
     block: int = DEFAULT_BLOCK,
     workers: int = -1,
 ) -> GlobalSample:
-    """Draw D global samples of r distinct ids per query; see the module docstring for shapes and law.
+    """Draw D global samples of r distinct ids per query, the first ``keep`` of each kept; see the module docstring
+    for shapes and law.
 
-    points: (N, 3) float, finite. queries: (Q,) integer ids in [0, N). r: int >= 1. draws: int >= 1.
+    points: (N, 3) float, finite. queries: (Q,) integer ids in [0, N). r: int >= 1. keep: int in [1, r], or None
+    for r (then the rows are bit for bit those of a longer keep's first ids only where keep = r). draws: int >= 1.
     seed: a non-negative int or a sequence of them (the shape's entropy). block: int >= 1, queries per
     thread task (never changes the result; proposals use fewer on clouds past MAX_MARKS / block points).
     workers: threads that draw blocks at once, an int >= 1 or -1 for one per core (never changes the result).
@@ -139,18 +143,20 @@ def global_sample(
     n = len(points)
     queries = _check_ids("queries", queries, n)
     check("r", r, Count)
+    width = r if keep is None else check("keep", keep, int_in(1, r), f" (r = {r})")
     check("draws", draws, Count)
     check("block", block, Count)
     check("workers", workers, _WORKERS)
     entropy = _check_seed(seed)
     m = random_set_size(r)
-    idx = np.full((draws, len(queries), r), -1, dtype=np.int32)
+    idx = np.full((draws, len(queries), width), -1, dtype=np.int32)
     r_set = np.full((draws, len(queries), m), -1, dtype=np.int32)
     dmax = np.empty(len(queries), dtype=np.float32)
     coords = np.asarray(points, dtype=np.float64).T.copy()
     by_proposals = n >= max(KEYS_BELOW * r, r)
     # Only proposals need the cells and the pruned dmax; keys measure every point of the cloud anyway.
-    cells, farthest = (_Cells(coords), _FarthestPoint(coords)) if by_proposals else (None, None)
+    cells = _Cells(coords) if by_proposals else None
+    farthest = _FarthestPoint(coords, cells) if by_proposals else None
     step = max(1, min(block, MAX_MARKS // n)) if by_proposals else block
 
     def fill_block(start: int) -> None:
@@ -163,18 +169,21 @@ def global_sample(
             if n < r:
                 for draw in range(draws):
                     for row, query in enumerate(ids):
-                        idx[draw, start + row, :n] = _rng(entropy, draw, query).permutation(n)
+                        kept = _rng(entropy, draw, query).permutation(n)[:width]
+                        if query not in kept:
+                            kept[0] = query
+                        idx[draw, start + row, :len(kept)] = kept
                 return
             weights = _weights(dist, dmax[rows][:, None])
             for draw in range(draws):
-                idx[draw, rows], r_set[draw, rows] = _draw_by_keys(weights, ids, r, m, entropy, draw)
+                idx[draw, rows], r_set[draw, rows] = _draw_by_keys(weights, ids, width, m, entropy, draw)
             return
         dmax[rows] = farthest.distances(ids)
         bounds, floors = cells.bounds(coords[:, ids], dmax[rows])
         if not hasattr(per_thread, "scratch"):
             per_thread.scratch = _Scratch.blank(min(step, len(queries)) * n)
         for draw in range(draws):
-            idx[draw, rows], r_set[draw, rows] = _draw_rows(cells, ids, dmax[rows], bounds, floors, r, m,
+            idx[draw, rows], r_set[draw, rows] = _draw_rows(cells, ids, dmax[rows], bounds, floors, width, m,
                                                             [_rng(entropy, draw, query) for query in ids],
                                                             per_thread.scratch)
 
@@ -235,24 +244,30 @@ def _weights(dist: np.ndarray, dmax: np.ndarray) -> np.ndarray:
 class _FarthestPoint:
     """Exact distance from a query to the farthest point of the cloud, without measuring every point.
 
-    coords (3, N) float64. Points are sorted by their distance rho to the centroid. A point p can only be farther
-    from q than a bound b if rho_p >= b - rho_q (triangle inequality), so with b the farthest of the BOUND_POINTS
-    outermost points, only the outermost prefix passing that test is measured. The maximum is the same float as a
-    full scan's: the same formula, over a set holding the farthest point.
+    coords (3, N) float64; cells: the same cloud's ``_Cells``. Points are sorted by their distance rho to the
+    centroid. A point p can only be farther from q than a bound b if rho_p >= b - rho_q (triangle inequality), so
+    only the outermost prefix passing that test is measured. b is the farthest of the outermost points of the cells,
+    within a cell's diagonal of the maximum: on a 100k torus the prefix is 14% of the points, against 63% when b was
+    the farthest of the cloud's 64 outermost points (0.77 of the maximum on average). The maximum is the same float
+    as a full scan's: the same formula, over a set holding the farthest point.
     """
 
-    def __init__(self, coords: np.ndarray):
+    def __init__(self, coords: np.ndarray, cells: _Cells):
         centroid = coords.mean(axis=1)
         rho = np.sqrt(((coords - centroid[:, None]) ** 2).sum(axis=0))
         order = np.argsort(-rho, kind="stable")
         self.coords, self.centroid = coords, centroid
         self.outer = np.ascontiguousarray(coords[:, order])
         self.rho = rho[order]
+        # each cell's outermost point: the one of its points that comes first in the rho order
+        place = np.empty_like(order)
+        place[order] = np.arange(len(order))
+        self.bound_points = np.ascontiguousarray(self.outer[:, np.minimum.reduceat(place[cells.order], cells.start)])
 
     def distances(self, ids: np.ndarray) -> np.ndarray:
         """(B,) float64 dmax of the query ids (B,)."""
         centres = self.coords[:, ids]
-        bound = _distances(self.outer[:, :BOUND_POINTS], centres).max(axis=1)
+        bound = _distances(self.bound_points, centres).max(axis=1)
         rho_q = np.sqrt(((centres - self.centroid[:, None]) ** 2).sum(axis=0))
         # The margin covers rounding in rho and in the bound (a few ulp of the cloud's extent).
         threshold = bound - rho_q - 1e-9 * (bound + rho_q)
@@ -404,8 +419,8 @@ class _Scratch(NamedTuple):
 def _draw_rows(cells: _Cells, ids: np.ndarray, dmax: np.ndarray, bounds: np.ndarray, floors: np.ndarray, r: int,
                m: int, rngs: list[np.random.Generator], scratch: _Scratch) -> tuple[np.ndarray, np.ndarray]:
     """One draw for a block of B queries ids (B,) with float32 d_max (B,), each cell's bounds on g above and below
-    ``bounds`` and ``floors`` (B, C) and one generator per row: (B, r) ids in draw order with the query forced
-    in, and the (B, m) R sets. Needs N >= r.
+    ``bounds`` and ``floors`` (B, C) and one generator per row: the first r ids (B, r) of each row's draw, in
+    order, with the query forced in, and the (B, m) R sets (m follows from r', which may exceed r). Needs N >= r.
 
     Proposals come from an envelope of two parts. The cells' part puts mass h_c on each point of cell c and
     accepts point j with probability g_j / h_c, g before R; the R part puts mass 1 on each member of R and
@@ -510,8 +525,8 @@ def _proposal_weights(cells: _Cells, slots: np.ndarray, centre: np.ndarray,
 
 def _draw_by_keys(weights: np.ndarray, ids: np.ndarray, r: int, m: int, entropy: list[int],
                   draw: int) -> tuple[np.ndarray, np.ndarray]:
-    """One draw for a block of B queries by exponential keys over all N points: (B, r) ids in draw order with the
-    query forced in, and the (B, m) R sets. weights (B, N): g before R."""
+    """One draw for a block of B queries by exponential keys over all N points: the first r ids (B, r) of each
+    row's draw, in order, with the query forced in, and the (B, m) R sets. weights (B, N): g before R."""
     n = weights.shape[1]
     chosen = np.empty((len(ids), r), dtype=np.int64)
     r_set = np.empty((len(ids), m), dtype=np.int64)

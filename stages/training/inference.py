@@ -97,7 +97,7 @@ def cloud_normals(points: np.ndarray, model_file: ModelFile, *, seed: int | Sequ
         ids = order[start:start + BLOCK]
         found = index.query(ids, k, workers=1)
         radius = found.dist[:, -1]
-        sample = global_sample(points, ids, model_file.r_prime, draws=1, seed=seed, workers=1)
+        sample = global_sample(points, ids, model_file.r_prime, keep=r, draws=1, seed=seed, workers=1)
         arrays = ShapeArrays(points, zeros, ids, found.idx, radius, pca_frames(points, found.idx, radius),
                              np.ascontiguousarray(sample.idx[:, :, :r]), sample.dmax)
         return ids, predict_normals(model, arrays, network["global_branch"])

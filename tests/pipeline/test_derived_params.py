@@ -2,8 +2,9 @@
 consumer's, plan-wide, and a given value that disagrees is refused before anything runs) and ``keyed_by`` (only the
 upstream parameters a consumer reads enter its key).
 
-Toy: per-shape ``gen`` (params k, rows) and ``weights`` (params a, b) -> global ``fit`` (profile decides gen.k and a
-lower bound on gen.rows; ``use`` picks which weight it reads) and per-shape ``probe`` (asks gen.k = its own k, if set).
+Toy: per-shape ``gen`` (params k, rows, width) and ``weights`` (params a, b) -> global ``fit`` (profile decides gen.k
+and lower bounds on gen.rows and gen.width; ``use`` picks which weight it reads) and per-shape ``probe`` (asks gen.k =
+its own k and gen.width >= its own width, where set). gen.width is None by default: the largest bound asked.
 """
 from __future__ import annotations
 
@@ -24,11 +25,13 @@ from tests.pipeline.helpers import plan_actions, toy_log
 
 K_OF = {"small": 4, "big": 8}
 ROWS_OF = {"small": 1, "big": 2}
+WIDTH_OF = {"small": 2, "big": 3}
 
 
 class GenParams(Params):
     k: int = Field(4, ge=1)
     rows: int = Field(1, ge=1)
+    width: int | None = Field(None, ge=1)
 
 
 class WeightParams(Params):
@@ -43,6 +46,7 @@ class FitParams(Params):
 
 class ProbeParams(Params):
     k: int | None = None
+    width: int | None = None
 
 
 def gen(ctx, params: GenParams) -> Result:
@@ -89,12 +93,14 @@ def make_pipeline(with_probe: bool = False) -> Pipeline:
         Stage("fit", 1, fit, (Output("total", (1,), "float64"),), params=FitParams, scope="global",
               deps=(Dep("gen", members=fitted_shapes,
                         derive=(Derived("k", ("profile",), K_OF.get),
-                                Derived("rows", ("profile",), ROWS_OF.get, at_least=True))),
+                                Derived("rows", ("profile",), ROWS_OF.get, at_least=True),
+                                Derived("width", ("profile",), WIDTH_OF.get, at_least=True))),
                     Dep("weights", members=fitted_shapes, keyed_by=weight_read))),
     )
     if with_probe:
         stages += (Stage("probe", 1, probe, (Output("n", (1,), "int64"),), params=ProbeParams,
-                         deps=(Dep("gen", derive=(Derived("k", ("k",), same_k),)),)),)
+                         deps=(Dep("gen", derive=(Derived("k", ("k",), same_k),
+                                                  Derived("width", ("width",), same_k, at_least=True))),)),)
     return Pipeline(stages=stages, resolve_dataset=toy.resolve, dataset_kinds={"toy": toy.ToyKind})
 
 
@@ -117,8 +123,8 @@ def test_a_derived_value_reaches_every_upstream_unit_and_its_key(tmp_path):
     big = ws.plan(params=BIG)
     gens = [i for i in big if i.unit.stage == "gen"]
     assert [i.params.k for i in gens] == [8, 8]
-    assert gens[0].derived == {"k": "fit.profile=big"}
-    assert gens[0].to_json()["params"] == {"k": 8, "rows": 2} and gens[0].to_json()["derived"] == gens[0].derived
+    assert gens[0].derived == {"k": "fit.profile=big", "width": "fit.profile=big"}
+    assert gens[0].to_json()["params"] == {"k": 8, "rows": 2, "width": 3} and gens[0].to_json()["derived"] == gens[0].derived
     assert _keys(big, "gen") != _keys(ws.plan(params={"gen": {"rows": 2}}), "gen")
     # an explicit value equal to the derived one is the same plan, keys included
     assert [i.key for i in ws.plan(params={**BIG, "gen": {"k": 8, "rows": 2}})] == [i.key for i in big]
@@ -128,7 +134,8 @@ def test_a_derived_value_is_computed_with_and_names_its_cause_in_the_reason(tmp_
     ws = _workspace(tmp_path)
     assert ws.run(scheduler="sync", params={"gen": {"rows": 2}}).ok
     reason = next(i for i in ws.plan(params=BIG) if i.unit.stage == "gen").reasons[0]
-    assert reason.kind == "params" and reason.detail == "params changed: gen.k 4→8 (from fit.profile=big)"
+    assert reason.kind == "params" and reason.detail == ("params changed: gen.k 4→8 (from fit.profile=big), "
+                                                  "gen.width 2→3 (from fit.profile=big)")
     assert ws.run(scheduler="sync", params=BIG).ok
     assert len(ws.open("gen", "t", "a", params=BIG)["values"]) == 16
 
@@ -148,6 +155,28 @@ def test_a_disagreeing_value_is_refused_when_the_plan_is_made(tmp_path, params, 
     with pytest.raises(SetupError) as err:
         ws.plan(params=params)
     assert str(err.value) == message
+
+
+@pytest.mark.parametrize(("params", "width", "cause"), [
+    ({}, 2, "fit.profile=small"),
+    ({"probe": {"width": 5}}, 5, "probe.width=5"),
+    ({"probe": {"width": 1}}, 2, "fit.profile=small"),
+    ({"probe": {"width": 5}, "gen": {"width": 7}}, 7, None),
+])
+def test_an_unset_parameter_takes_the_largest_bound_its_readers_ask(tmp_path, params, width, cause):
+    ws = _workspace(tmp_path, with_probe=True)
+    gens = [i for i in ws.plan(params=params) if i.unit.stage == "gen"]
+    assert {i.params.width for i in gens} == {width}
+    assert gens[0].derived.get("width") == cause
+    # the value the plan chose, given explicitly, is the same plan
+    assert _keys(ws.plan(params={**params, "gen": {"width": width}}), "gen") == [i.key for i in gens]
+
+
+def test_a_given_value_under_a_readers_bound_is_refused_not_raised(tmp_path):
+    ws = _workspace(tmp_path, with_probe=True)
+    with pytest.raises(SetupError) as err:
+        ws.plan(params={"probe": {"width": 5}, "gen": {"width": 4}})
+    assert str(err.value) == "-p gen.width=4 conflicts with probe.width=5, which needs gen.width >= 5"
 
 
 def test_a_manifest_value_that_disagrees_names_its_file_and_line(tmp_path):

@@ -25,15 +25,16 @@ def _eq1_weights(points: np.ndarray, query: int) -> np.ndarray:
     return np.clip(1.0 - 1.5 * d / d.max(), 0.05, 1.0)
 
 
-def _exact_law(points: np.ndarray, query: int, r: int) -> dict[tuple, float]:
-    """P(final ordered row) by enumerating every R and every ordered sequential draw, then forcing the query."""
+def _exact_law(points: np.ndarray, query: int, r: int, keep: int | None = None) -> dict[tuple, float]:
+    """P(final ordered row) by enumerating every R (of r' = r's size) and every ordered sequential draw of its first
+    ``keep`` ids (default r), then forcing the query into them."""
     n = len(points)
     law: Counter = Counter()
     subsets = list(itertools.combinations(range(n), random_set_size(r)))
     for subset in subsets:
         g = _eq1_weights(points, query)
         g[list(subset)] = 1.0
-        for seq in itertools.permutations(range(n), r):
+        for seq in itertools.permutations(range(n), keep or r):
             p, left = 1.0, g.sum()
             for j in seq:
                 p *= g[j] / left
@@ -72,11 +73,13 @@ def _way(monkeypatch, keys_below, budget):
 
 
 @WAYS
-def test_ordered_rows_follow_the_exact_law(keys_below, budget, monkeypatch):
+@pytest.mark.parametrize(("r", "keep"), [(3, None), (4, 2)], ids=["whole-rows", "first-2-of-4"])
+def test_ordered_rows_follow_the_exact_law(keys_below, budget, r, keep, monkeypatch):
+    """Kept prefixes too: the first 2 of r' = 4 (R of 2 ids) with the query forced into them."""
     _way(monkeypatch, keys_below, budget)
-    query, r, draws = 1, 3, 12000
-    law = _exact_law(LINE, query, r)
-    rows = global_sample(LINE, np.array([query]), r, draws=draws, seed=11).idx[:, 0]
+    query, draws = 1, 12000
+    law = _exact_law(LINE, query, r, keep)
+    rows = global_sample(LINE, np.array([query]), r, keep=keep, draws=draws, seed=11).idx[:, 0]
     observed = Counter(map(tuple, rows.tolist()))
     assert set(observed) <= set(law)
     cells = sorted(law, key=law.get, reverse=True)
@@ -135,6 +138,22 @@ def test_rows_hold_the_query_distinct_ids_and_fill_only_past_n(n, r):
             assert len(set(r_set)) == m and ((r_set >= 0) & (r_set < n)).all()
             if queries[q] not in row[1:]:
                 assert row[0] == queries[q]
+
+
+@pytest.mark.parametrize(("n", "r", "keep"), list(itertools.product((5, 50, 400), (7, 64), (1, 3, 6))))
+def test_kept_rows_are_prefixes_holding_the_query_with_r_primes_random_set(n, r, keep):
+    """keep ids of an r'-draw: distinct, the query among them, -1 past N only, R as large as r' makes it."""
+    rng = np.random.default_rng(n * r + keep)
+    points = rng.random((n, 3))
+    queries = rng.permutation(n)[:9]
+    out = global_sample(points, queries, r, keep=keep, draws=2, seed=n, block=4)
+    assert out.idx.shape == (2, len(queries), keep) and out.r_set.shape == (2, len(queries), random_set_size(r))
+    for d, q in itertools.product(range(2), range(len(queries))):
+        row = out.idx[d, q]
+        real = row[row >= 0]
+        assert queries[q] in real and len(set(real)) == len(real) == min(n, keep)
+        np.testing.assert_array_equal(row < 0, np.arange(keep) >= n)
+        assert (out.r_set[d, q] >= 0).all() == (n >= r)
 
 
 @WAYS
@@ -267,6 +286,8 @@ def test_far_points_get_the_floor_and_coincident_clouds_weigh_one():
         ({"queries": np.array([-1])}, r"queries must be ids in \[0, N\); got values in \[-1, -1\] \(N = 5\)"),
         ({"r": 0}, r"r must be >= 1; got 0"),
         ({"r": 3.0}, r"r must be an int; got 3\.0"),
+        ({"keep": 0}, r"keep must be >= 1; got 0 \(r = 3\)"),
+        ({"keep": 4}, r"keep must be <= 3; got 4 \(r = 3\)"),
         ({"draws": 0}, r"draws must be >= 1; got 0"),
         ({"block": 0}, r"block must be >= 1; got 0"),
         ({"workers": 0}, r"workers must be -1 or >= 1; got 0"),
