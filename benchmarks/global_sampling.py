@@ -2,7 +2,9 @@
 
 Ours: ``stages.ops.global_sampling.global_sample`` (cell-envelope proposals, docs/method.md §2.4). Reference: the
 stage's version 1, kept here verbatim in substance: per row the weights of all N points and an exponential key
-each (Efraimidis-Spirakis), the r smallest kept. Both draw the same law. They run on the same cloud and queries,
+each (Efraimidis-Spirakis), the r smallest kept. Ours runs three times: keeping all r' ids (like for like), and
+keeping the first 192 or 128, what the plan stores for the cpu and quick profiles, whose networks read no more
+(version 1 drew all r' for them). All draw the same law. They run on the same cloud and queries,
 in this process, alternating slice by slice so that a busy machine slows both alike; the ratio is of their summed
 times. Each side runs on every core (``workers=-1``), as the stage does outside a run; in a run each unit gets its
 run's share of the cores instead (``pipeline.interrupts.unit_threads``: one thread per unit with one worker per
@@ -32,6 +34,8 @@ from stages.ops.global_sampling import FALLOFF, FLOOR, global_sample, random_set
 from stages.synth.generate import generate_cloud  # noqa: E402
 
 R, BLOCK = 1200, 16
+# ours keeps r' (like for like), and the R of the cpu and quick profiles (what the plan stores for them)
+KEEPS = (1200, 192, 128)
 
 
 def reference_global_sample(points: np.ndarray, queries: np.ndarray, r: int, seed: list[int]) -> np.ndarray:
@@ -75,28 +79,31 @@ def main() -> None:
     points = generate_cloud("torus", name, n=100_000, seed=0)["points"]
     queries = np.sort(np.random.default_rng(0).choice(len(points), args.queries, replace=False))
     seed = [0, 1]
-    times = {"ours": 0.0, "reference": 0.0}
-    first_draws = {"ours": [], "reference": []}
+    sides = {f"ours_keep{keep}": keep for keep in KEEPS}
+    times = dict.fromkeys([*sides, "reference"], 0.0)
+    second_draws = {side: [] for side in times}
     for part in np.array_split(queries, args.slices):
-        start = time.perf_counter()
-        ours = global_sample(points, part, R, seed=seed).idx[0]
-        times["ours"] += time.perf_counter() - start
+        for side, keep in sides.items():
+            start = time.perf_counter()
+            ours = global_sample(points, part, R, keep=keep, seed=seed).idx[0]
+            times[side] += time.perf_counter() - start
+            second_draws[side].append(ours[:, 1])
         start = time.perf_counter()
         reference = reference_global_sample(points, part, R, seed)
         times["reference"] += time.perf_counter() - start
-        first_draws["ours"].append(ours[:, 1])
-        first_draws["reference"].append(reference[:, 1])
-    # Same law: the second drawn id's distance to its query, summarised for both (a sanity check, not a test).
+        second_draws["reference"].append(reference[:, 1])
+    # Same law: the second drawn id's distance to its query, summarised for every side (a sanity check, not a test).
     distance = {side: float(np.mean(np.linalg.norm(points[np.concatenate(ids)] - points[queries], axis=1)))
-                for side, ids in first_draws.items()}
+                for side, ids in second_draws.items()}
     write_result("global_sampling", {
         "command": "python benchmarks/global_sampling.py" + (f" --queries {args.queries}" if args.queries != 20000
                                                               else ""),
         "cores": os.cpu_count(), "cloud": f"{name} (100k points, generated)", "queries": args.queries, "r": R,
-        "ours_s": round(times["ours"], 2), "reference_s": round(times["reference"], 2),
-        "speedup": round(times["reference"] / times["ours"], 2),
-        "ours_us_per_row": round(times["ours"] / args.queries * 1e6, 1),
-        "reference_us_per_row": round(times["reference"] / args.queries * 1e6, 1),
+        "sides": {side: f"ours, the first {keep} ids of each r' = {R} draw" for side, keep in sides.items()}
+        | {"reference": f"version 1, all {R} ids (readers took the first R of them)"},
+        "seconds": {side: round(t, 2) for side, t in times.items()},
+        "us_per_row": {side: round(t / args.queries * 1e6, 1) for side, t in times.items()},
+        "speedup_over_reference": {side: round(times["reference"] / times[side], 2) for side in sides},
         "mean_distance_of_second_draw": {side: round(d, 4) for side, d in distance.items()},
         "target": ">= 5x per 100k training cloud (20000 queries)",
     })

@@ -25,8 +25,9 @@ NAME = "global_sampling"
 # 2: rows of clouds of 32 r' points or more drawn by rejection from a cell envelope (the same law, other bits:
 # docs/method.md §2.4); R rebuilt from the seed instead of stored. 3: those rows drawn a block at a time, R's extra
 # mass kept with probability 1 - g, first rounds sized from each row's expected yield, and proposals from 8 r' points
-# on (32 r' before: the same law, other bits). 4: only the first ``keep`` ids drawn, the query forced into them (the
-# same bits where keep = r'); dmax bounded by every cell's outermost point (the same floats)
+# on (32 r' before: the same law, other bits). 4: only the first ``keep`` ids drawn, the query forced into them; each
+# row's variates from its place in one PCG64DXSM stream per shape, R the first m distinct of a batch of uniforms
+# (the same law, other bits); dmax bounded by every cell's outermost point (the same floats)
 VERSION = 4
 
 

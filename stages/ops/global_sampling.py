@@ -16,8 +16,8 @@ Per query and draw, with d_j = ||p_j - p_query|| and the weights
     g_j = clip(1 - 1.5 d_j / dmax, 0.05, 1), then g_j = 1 for j in R (m uniform distinct ids),
 the r ids are drawn sequentially without replacement with probability proportional to g among the ids not yet
 drawn, and the first L kept. If the query is not among them it replaces slot 0, so the ids a reader takes always
-hold it (kept from a longer row, a prefix could miss a query drawn late). ``sampling_weights`` rebuilds g from (points, query, dmax, R)
-bit for bit, for inspection.
+hold it (kept from a longer row, a prefix could miss a query drawn late). ``sampling_weights`` rebuilds g from
+(points, query, dmax, R) bit for bit, for inspection, and ``random_set`` rebuilds R from the seed.
 
 How (docs/method.md §2.4, "computing the draw"): ids proposed from an envelope h >= g and accepted with
 probability g_j / h_j are independent draws from g / sum g, and the first occurrences of such a stream are exactly
@@ -32,8 +32,11 @@ There dmax is the exact maximum distance, found among the points that can reach 
 distance to the centroid; the triangle inequality rules out the rest). Clouds of fewer than KEYS_BELOW * r
 points, where an O(N) row is cheap, are drawn by keys throughout, with dmax from the same full distances.
 
-Randomness: query q's row in draw d comes from ``query_rng(seed, d, queries[q])`` alone, so a row never depends
-on the block size, on D, or on which other queries are asked for (and a repeated query id repeats its row).
+Randomness: query q's row in draw d reads its own stream alone (``query_rng(seed, d, queries[q])``: the shape's
+PCG64DXSM stream from its own far-apart place), so a row never depends on the block size, on D, or on which other
+queries are asked for (and a repeated query id repeats its row). A row's stream holds, in order, R's batch
+(``draw_random_set``) and then the draw's variates: each round's masses and acceptance variates, or the keys'
+exponentials. A thread moves one generator from row to row instead of seeding one per row (38 us a row).
 """
 from __future__ import annotations
 
@@ -45,6 +48,8 @@ from typing import Annotated, Literal, NamedTuple
 
 import numpy as np
 from annotated_types import MinLen
+from numpy.random import PCG64DXSM, SeedSequence
+from scipy.special import digamma
 
 from pipeline.interrupts import check_interrupted
 from pipeline.validation import Count, NonNegativeFloat, NonNegativeInt, check, int_in
@@ -99,24 +104,83 @@ def random_set_size(r: int) -> int:
 
 
 def query_rng(seed: int | Sequence[int], draw: int, query: int) -> np.random.Generator:
-    """The generator behind one query's row in one draw: ``np.random.default_rng([*seed, draw, query])``.
+    """A new generator at the start of one query's row in one draw: the shape's PCG64DXSM stream (seeded by
+    ``SeedSequence(seed)``) advanced to the row's place, ((draw << 32) + query) * JUMP steps (mod 2^128).
 
-    seed: a non-negative int or a non-empty sequence of them. draw, query: ints >= 0.
+    seed: a non-negative int or a non-empty sequence of them. draw: an int in [0, 2^32). query: an int in [0, 2^32).
     """
     entropy = _check_seed(seed)
-    check("draw", draw, NonNegativeInt)
-    check("query", query, NonNegativeInt)
-    return _rng(entropy, draw, query)
+    check("draw", draw, int_in(0, 2 ** 32 - 1))
+    check("query", query, int_in(0, 2 ** 32 - 1))
+    return _Streams(entropy).fresh(draw, query)
 
 
 def random_set(seed: int | Sequence[int], draw: int, query: int, n: int, r: int) -> np.ndarray:
-    """(m,) int64 R of one row, m = int(r / 1.5): the first draw of its generator, as ``global_sample`` makes it
-    for a cloud of n >= r points (n < r draws no R: an empty array)."""
+    """(m,) int64 R of one row, m = int(r / 1.5), as ``global_sample`` makes it for a cloud of n >= r points (n < r
+    draws no R: an empty array): ``draw_random_set`` on the row's stream."""
     check("n", n, Count)
     check("r", r, Count)
     if n < r:
         return np.empty(0, dtype=np.int64)
-    return query_rng(seed, draw, query).choice(n, random_set_size(r), replace=False)
+    m = random_set_size(r)
+    return draw_random_set(query_rng(seed, draw, query), n, m, random_set_batch(n, m))
+
+
+def draw_random_set(rng: np.random.Generator, n: int, m: int, batch: int) -> np.ndarray:
+    """(m,) int64 distinct ids uniform over [0, n) (n >= m), from the generator at a row's start: the first m
+    distinct of floor(u n) over its first ``batch`` doubles u; if they hold fewer (``random_set_batch`` makes that
+    rare), the first m distinct over the doubles from 2^64 steps on, ``batch`` at a time. The first m distinct
+    values of an i.i.d. uniform stream are a uniform m-subset in uniform order, and whether a batch holds m of
+    them does not depend on which, so either way R is uniform. The row's later draws start after the first batch."""
+    values = _uniform_ids(rng.random(batch), n)
+    if len(_first_distinct(values, n)) < m:
+        rng.bit_generator.advance(1 << 64)
+        values = np.empty(0, dtype=np.int64)
+        while len(_first_distinct(values, n)) < m:
+            values = np.concatenate([values, _uniform_ids(rng.random(batch), n)])
+    return values[_first_distinct(values, n)[:m]]
+
+
+def random_set_batch(n: int, m: int) -> int:
+    """Doubles R takes first for m distinct ids of n: the expected count, n (H_n - H_{n-m}), with a margin of 4
+    standard deviations of the repeats and 16, so that one batch almost always holds m distinct ids."""
+    expected = n * (digamma(n + 1) - digamma(n - m + 1))
+    return int(expected + 4 * np.sqrt(expected - m + 1) + 16)
+
+
+def _uniform_ids(u: np.ndarray, n: int) -> np.ndarray:
+    """floor(u n) of doubles u in [0, 1): u < 1 and n < 2^53, so the product rounds below n (the minimum only
+    documents it)."""
+    return np.minimum((u * n).astype(np.int64), n - 1)
+
+
+def _random_sets(u: np.ndarray, n: int, m: int, marks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R of B rows from their batches of doubles u (B, batch): (B, m) int64, each row's first m distinct ids as
+    ``draw_random_set`` takes them, and (B,) bool, the rows whose batch holds fewer (their R left -1). marks:
+    (>= B * n,) int32 scratch holding NO_INDEX, left so."""
+    rows, batch = u.shape
+    if m == 0:
+        return np.empty((rows, 0), dtype=np.int64), np.zeros(rows, dtype=bool)
+    values = _uniform_ids(u, n)
+    fresh = np.zeros(rows * batch, dtype=bool)
+    fresh[_first_distinct((values + (np.arange(rows) * n)[:, None]).ravel(), rows * n, marks)] = True
+    fresh = fresh.reshape(rows, batch)
+    enough = fresh.sum(axis=1) >= m
+    r_sets = np.full((rows, m), -1, dtype=np.int64)
+    r_sets[enough] = values[enough][(fresh & (np.cumsum(fresh, axis=1) <= m))[enough]].reshape(-1, m)
+    return r_sets, ~enough
+
+
+def _first_distinct(values: np.ndarray, size: int, marks: np.ndarray | None = None) -> np.ndarray:
+    """Positions (in order) of the first occurrence of each value of ``values`` (P,), ints in [0, size). marks:
+    (size,) int32 scratch holding NO_INDEX, left so (a new one when None)."""
+    if marks is None:
+        marks = np.full(size, NO_INDEX, dtype=np.int32)
+    index = np.arange(len(values), dtype=np.int32)
+    np.minimum.at(marks, values, index)
+    first = np.flatnonzero(marks.take(values) == index)
+    marks[values] = NO_INDEX
+    return first
 
 
 def global_sample(
@@ -147,8 +211,9 @@ def global_sample(
     check("draws", draws, Count)
     check("block", block, Count)
     check("workers", workers, _WORKERS)
-    entropy = _check_seed(seed)
+    streams = _Streams(_check_seed(seed))
     m = random_set_size(r)
+    batch = random_set_batch(n, m) if n >= r else 0
     idx = np.full((draws, len(queries), width), -1, dtype=np.int32)
     r_set = np.full((draws, len(queries), m), -1, dtype=np.int32)
     dmax = np.empty(len(queries), dtype=np.float32)
@@ -169,14 +234,14 @@ def global_sample(
             if n < r:
                 for draw in range(draws):
                     for row, query in enumerate(ids):
-                        kept = _rng(entropy, draw, query).permutation(n)[:width]
+                        kept = streams.at(draw, query).permutation(n)[:width]
                         if query not in kept:
                             kept[0] = query
                         idx[draw, start + row, :len(kept)] = kept
                 return
             weights = _weights(dist, dmax[rows][:, None])
             for draw in range(draws):
-                idx[draw, rows], r_set[draw, rows] = _draw_by_keys(weights, ids, width, m, entropy, draw)
+                idx[draw, rows], r_set[draw, rows] = _draw_by_keys(weights, ids, width, m, batch, streams, draw)
             return
         dmax[rows] = farthest.distances(ids)
         bounds, floors = cells.bounds(coords[:, ids], dmax[rows])
@@ -184,8 +249,7 @@ def global_sample(
             per_thread.scratch = _Scratch.blank(min(step, len(queries)) * n)
         for draw in range(draws):
             idx[draw, rows], r_set[draw, rows] = _draw_rows(cells, ids, dmax[rows], bounds, floors, width, m,
-                                                            [_rng(entropy, draw, query) for query in ids],
-                                                            per_thread.scratch)
+                                                            batch, streams, draw, per_thread.scratch)
 
     # Blocks write disjoint rows and each row depends on its own generator alone, so threads cannot change a bit.
     threads = _thread_count(workers)
@@ -212,8 +276,35 @@ def sampling_weights(points: np.ndarray, query: int, dmax: float, r_set: np.ndar
     return weights
 
 
-def _rng(entropy: list[int], draw: int, query: int) -> np.random.Generator:
-    return np.random.default_rng([*entropy, int(draw), int(query)])
+# Odd, about 2^128 / golden ratio: rows' streams start at its multiples (mod 2^128), spread over the whole period
+# rather than at multiples of a power of two, where streams of an LCG are most alike.
+JUMP = 0x9E3779B97F4A7C15F39CC0605CEDC835
+
+
+class _Streams:
+    """The random streams of one shape's rows: row (draw, query) reads the shape's PCG64DXSM stream from
+    ((draw << 32) + query) * JUMP steps on. A thread keeps one generator and moves it to a row's place, after a
+    number of doubles already taken from the row (``random`` takes one 64-bit step per double): about 5 us, where
+    a new generator seeded per row took 38."""
+
+    def __init__(self, entropy: list[int]):
+        self.start = PCG64DXSM(SeedSequence(entropy)).state
+        self._local = threading.local()
+
+    def at(self, draw: int, query: int, taken: int = 0) -> np.random.Generator:
+        """This thread's generator, at row (draw, query)'s stream after ``taken`` doubles."""
+        if not hasattr(self._local, "rng"):
+            self._local.rng = np.random.Generator(PCG64DXSM())
+        return self._move(self._local.rng, draw, query, taken)
+
+    def fresh(self, draw: int, query: int) -> np.random.Generator:
+        """A generator of its own at the start of row (draw, query)'s stream."""
+        return self._move(np.random.Generator(PCG64DXSM()), draw, query, 0)
+
+    def _move(self, rng: np.random.Generator, draw: int, query: int, taken: int) -> np.random.Generator:
+        rng.bit_generator.state = self.start
+        rng.bit_generator.advance((((int(draw) << 32) + int(query)) * JUMP + taken) % (1 << 128))
+        return rng
 
 
 def _distances(coords: np.ndarray, centres: np.ndarray) -> np.ndarray:
@@ -417,36 +508,51 @@ class _Scratch(NamedTuple):
 
 
 def _draw_rows(cells: _Cells, ids: np.ndarray, dmax: np.ndarray, bounds: np.ndarray, floors: np.ndarray, r: int,
-               m: int, rngs: list[np.random.Generator], scratch: _Scratch) -> tuple[np.ndarray, np.ndarray]:
+               m: int, batch: int, streams: _Streams, draw: int,
+               scratch: _Scratch) -> tuple[np.ndarray, np.ndarray]:
     """One draw for a block of B queries ids (B,) with float32 d_max (B,), each cell's bounds on g above and below
-    ``bounds`` and ``floors`` (B, C) and one generator per row: the first r ids (B, r) of each row's draw, in
+    ``bounds`` and ``floors`` (B, C), R's batch of doubles and each row's stream in ``draw``: the first r ids
+    (B, r) of each row's draw, in
     order, with the query forced in, and the (B, m) R sets (m follows from r', which may exceed r). Needs N >= r.
 
     Proposals come from an envelope of two parts. The cells' part puts mass h_c on each point of cell c and
     accepts point j with probability g_j / h_c, g before R; the R part puts mass 1 on each member of R and
     accepts it with probability 1 - g_j. A member of R is then accepted with density h_c g_j / h_c + (1 - g_j)
     = 1 and any other point with density g_j: accepted points are independent draws from g / sum g, R
-    included. Each row draws its variates from its own generator, in the same order whatever the block holds;
-    the arithmetic on them runs over the whole block at once, element by element, so a row never depends on
-    the others.
+    included. Each row draws its variates from its own stream (R, then each round's masses and acceptance
+    variates), in the same order whatever the block holds; the arithmetic on them runs over the whole block at
+    once, element by element, so a row never depends on the others.
     """
     n, rows = len(cells.x), len(ids)
     base = np.arange(rows) * n  # each row's offset in the scratch marks
-    r_sets = np.stack([rng.choice(n, m, replace=False) for rng in rngs])
-    r_slots = cells.rank.take(r_sets)
     envelope = _Envelope(cells, bounds, m)
     # The envelope's expected yield per proposal, each cell's g taken halfway between its bounds.
     expected = (m + 0.5 * (envelope.cells_mass + (floors * cells.count).sum(axis=1))) / envelope.total
     chunk = (FIRST_ROUND_MARGIN * r / expected).astype(np.int64) + 16
+    # A row's stream: R's batch, then each round's masses and acceptance variates; round 1's in the same call.
+    first_round = [streams.at(draw, query).random(batch + 2 * size)
+                   for query, size in zip(ids.tolist(), chunk.tolist())]
+    taken = batch + 2 * chunk
+    r_sets, short = _random_sets(np.stack([variates[:batch] for variates in first_round]), n, m, scratch.first)
+    for row in np.flatnonzero(short):  # a batch short of m distinct ids (rare): R's second source
+        r_sets[row] = draw_random_set(streams.at(draw, int(ids[row])), n, m, batch)
+    r_slots = cells.rank.take(r_sets)
     centres, scale = cells.coords[:, cells.rank.take(ids)], dmax.astype(np.float64)
     chosen = np.empty((rows, r), dtype=np.int64)
     count, proposed = [0] * rows, np.zeros(rows, dtype=np.int64)
     active, carried_over = np.arange(rows), np.zeros(rows, dtype=bool)
     while len(active):
         masses, accepts = [], []
-        for row in active:
-            masses.append(rngs[row].random(chunk[row]) * envelope.total[row])
-            accepts.append(rngs[row].random(chunk[row]))
+        for row in active.tolist():
+            # each proposal's mass, then its acceptance variate
+            if first_round:
+                variates = first_round[row][batch:]
+            else:
+                variates = streams.at(draw, int(ids[row]), int(taken[row])).random(2 * chunk[row])
+                taken[row] += 2 * chunk[row]
+            masses.append(variates[:chunk[row]] * envelope.total[row])
+            accepts.append(variates[chunk[row]:])
+        first_round = None
         row_of = np.repeat(active, chunk[active])
         mass = np.concatenate(masses)
         # Masses below m fall in the R part, the rest in the cells' part, located for every proposal (cheaper
@@ -483,7 +589,8 @@ def _draw_rows(cells: _Cells, ids: np.ndarray, dmax: np.ndarray, bounds: np.ndar
         active = active[np.take(count, active) < r]
         within_budget = proposed[active] < PROPOSAL_BUDGET * n
         for row in active[~within_budget]:
-            _finish_by_keys(cells, centres[:, row], dmax[row], r_slots[row], chosen[row], count[row], rngs[row])
+            _finish_by_keys(cells, centres[:, row], dmax[row], r_slots[row], chosen[row], count[row],
+                            streams.at(draw, int(ids[row]), int(taken[row])))
         active = active[within_budget]
         # Enough proposals for the points still wanted at the row's rate so far, with a margin.
         done = np.take(count, active)
@@ -523,7 +630,7 @@ def _proposal_weights(cells: _Cells, slots: np.ndarray, centre: np.ndarray,
     return _weights(np.sqrt(squared, out=squared), scale)
 
 
-def _draw_by_keys(weights: np.ndarray, ids: np.ndarray, r: int, m: int, entropy: list[int],
+def _draw_by_keys(weights: np.ndarray, ids: np.ndarray, r: int, m: int, batch: int, streams: _Streams,
                   draw: int) -> tuple[np.ndarray, np.ndarray]:
     """One draw for a block of B queries by exponential keys over all N points: the first r ids (B, r) of each
     row's draw, in order, with the query forced in, and the (B, m) R sets. weights (B, N): g before R."""
@@ -532,9 +639,8 @@ def _draw_by_keys(weights: np.ndarray, ids: np.ndarray, r: int, m: int, entropy:
     r_set = np.empty((len(ids), m), dtype=np.int64)
     stride = max(1, n // (8 * r))
     for row, query in enumerate(ids):
-        rng = _rng(entropy, draw, query)
-        r_set[row] = rng.choice(n, m, replace=False)
-        exponential = rng.standard_exponential(n)
+        r_set[row] = draw_random_set(streams.at(draw, query), n, m, batch)
+        exponential = streams.at(draw, query, batch).standard_exponential(n)
         keys = exponential / weights[row]
         # Members of R have weight 1, whatever their distance: their key is the bare exponential.
         keys[r_set[row]] = exponential[r_set[row]]

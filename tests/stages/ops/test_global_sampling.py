@@ -10,9 +10,11 @@ from scipy import stats
 
 from stages.ops import global_sampling
 from stages.ops.global_sampling import (
+    draw_random_set,
     global_sample,
     query_rng,
     random_set,
+    random_set_batch,
     random_set_size,
     sampling_weights,
 )
@@ -184,16 +186,57 @@ def test_weights_rebuild_the_draw_bit_for_bit(monkeypatch):
         off_r = np.setdiff1d(np.arange(500), out.r_set[d, q])
         np.testing.assert_allclose(g[off_r], closed[off_r], rtol=1e-6)
         assert (g[out.r_set[d, q]] == 1).all() and g[queries[q]] == 1
-        # R replays from the public generator: its first call.
-        rng = query_rng(seed, d, queries[q])
-        np.testing.assert_array_equal(rng.choice(500, m, replace=False), out.r_set[d, q])
+        # R replays from the public generator: the first batch it draws.
+        rng, batch = query_rng(seed, d, queries[q]), random_set_batch(500, m)
+        np.testing.assert_array_equal(draw_random_set(rng, 500, m, batch), out.r_set[d, q])
         np.testing.assert_array_equal(random_set(seed, d, int(queries[q]), 500, r), out.r_set[d, q])
-        # Rows drawn by keys replay as Exp(1) keys over g, in order.
+        # Rows drawn by keys replay as Exp(1) keys over g, in order, from the doubles after R's batch.
+        rng = query_rng(seed, d, queries[q])
+        rng.random(batch)
         keys = rng.standard_exponential(500) / g
         want = np.argsort(keys)[:r]
         if queries[q] not in want:
             want[0] = queries[q]
         np.testing.assert_array_equal(out.idx[d, q], want)
+
+
+@pytest.mark.parametrize("batch", [None, 1, 4], ids=["one-batch", "second-source-one-at-a-time", "sometimes-short"])
+def test_the_random_set_is_a_uniform_subset_in_uniform_order(batch):
+    """R's law (every ordered m-subset equally likely), also where the first batch is short and R comes from the
+    second source (always with batches of 1 double, about 60% of rows with 4)."""
+    n, m, trials = 6, 3, 12000
+    batch = batch or random_set_batch(n, m)
+    rows = np.array([draw_random_set(global_sampling._Streams([3]).fresh(0, t), n, m, batch) for t in range(trials)])
+    assert all(len(set(row)) == m for row in rows.tolist()) and rows.min() >= 0 and rows.max() < n
+    ordered = Counter(map(tuple, rows.tolist()))
+    cells = list(itertools.permutations(range(n), m))  # 120 ordered triples, each 1/120
+    counts = np.array([ordered[c] for c in cells], dtype=float)
+    assert stats.chisquare(counts).pvalue > 1e-3
+
+
+@WAYS
+@pytest.mark.parametrize("batch", [None, 930], ids=["batch", "short-batches"])
+def test_random_set_rebuilds_every_rows_r(keys_below, budget, batch, monkeypatch):
+    """The R a block draws (vectorised over its rows, or row by row) is the one ``random_set`` rebuilds, also for
+    rows whose first batch was short (930 doubles, the expected count for 800 ids of 3000: about half the rows)."""
+    _way(monkeypatch, keys_below, budget)
+    if batch is not None:
+        monkeypatch.setattr(global_sampling, "random_set_batch", lambda n, m: batch)
+    points = np.random.default_rng(6).random((3000, 3))
+    queries = np.arange(0, 3000, 150)
+    out = global_sample(points, queries, 1200, keep=50, draws=2, seed=(5, 1), block=8)
+    for d, q in itertools.product(range(2), range(len(queries))):
+        np.testing.assert_array_equal(random_set((5, 1), d, int(queries[q]), 3000, 1200), out.r_set[d, q])
+
+
+def test_a_rows_stream_continues_where_its_doubles_left_off():
+    """A thread's generator moved to a row after k doubles is the row's own generator after k doubles; rows differ."""
+    streams = global_sampling._Streams([4, 2])
+    whole = streams.fresh(1, 77).random(40)
+    np.testing.assert_array_equal(streams.at(1, 77, 25).random(15), whole[25:])
+    np.testing.assert_array_equal(query_rng((4, 2), 1, 77).random(40), whole)
+    assert not np.array_equal(streams.fresh(1, 78).random(40), whole)
+    assert not np.array_equal(streams.fresh(0, 77).random(40), whole)
 
 
 def _clouds():
