@@ -113,6 +113,7 @@ def synth_preprocessing(root: Path, dataset: str = "synth") -> dict:
     """Wall time of a whole dataset's preprocessing in a fresh cache, and each stage's summed unit seconds."""
     ws = workspace(cache=root / "synth-cache")
     plan = ws.plan([dataset], only=STAGES)
+    sampling = next(item for item in plan if item.unit.stage == "global_sampling")
     workers = os.cpu_count() or 1
     start = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()):
@@ -125,6 +126,8 @@ def synth_preprocessing(root: Path, dataset: str = "synth") -> dict:
     return {"command": f"normals run --dataset {dataset} --only {' --only '.join(STAGES)} --scheduler processes "
                        f"--workers {workers}", "units": len(report.results), "wall_s": round(wall, 1),
             "unit_s_by_stage": {k: round(v, 1) for k, v in unit_s.items()},
+            "global_sampling": {"r": sampling.params.r, "keep": sampling.params.keep,
+                                "keep_from": sampling.derived.get("keep", "given")},
             "stored_mb": round(sum(stored_mb(root / "synth-cache", stage) for stage in STAGES), 1)}
 
 
@@ -153,6 +156,11 @@ def markdown(result: dict) -> str:
                   f"**{synth['wall_s'] / 60:.1f} min** wall for {synth['units']} units (`{synth['command']}`); "
                   f"{synth['stored_mb']} MB stored. Summed unit seconds by stage: "
                   + ", ".join(f"{k} {v}" for k, v in synth["unit_s_by_stage"].items()) + "."]
+        if "global_sampling" in synth:
+            sampling = synth["global_sampling"]
+            lines += ["", f"The draws are r' = {sampling['r']} points, of which the first {sampling['keep']} are "
+                      f"drawn and stored (`global_sampling.keep`, from {sampling['keep_from']}: the most any reader "
+                      "of this plan takes; docs/method.md §2.4)."]
     return "\n".join(lines) + "\n"
 
 
