@@ -198,7 +198,7 @@ def global_sample(
     for shapes and law.
 
     points: (N, 3) float, finite. queries: (Q,) integer ids in [0, N). r: int >= 1. keep: int in [1, r], or None
-    for r (then the rows are bit for bit those of a longer keep's first ids only where keep = r). draws: int >= 1.
+    for r (a smaller keep draws the same law's first ids, not the bits of a longer row's prefix). draws: int >= 1.
     seed: a non-negative int or a sequence of them (the shape's entropy). block: int >= 1, queries per
     thread task (never changes the result; proposals use fewer on clouds past MAX_MARKS / block points).
     workers: threads that draw blocks at once, an int >= 1 or -1 for one per core (never changes the result).
@@ -251,7 +251,7 @@ def global_sample(
             idx[draw, rows], r_set[draw, rows] = _draw_rows(cells, ids, dmax[rows], bounds, floors, width, m,
                                                             batch, streams, draw, per_thread.scratch)
 
-    # Blocks write disjoint rows and each row depends on its own generator alone, so threads cannot change a bit.
+    # Blocks write disjoint rows and each row depends on its own stream alone, so threads cannot change a bit.
     threads = _thread_count(workers)
     per_thread = threading.local()  # each thread reuses its block's scratch marks (B * N)
     with ThreadPoolExecutor(threads) as pool:
@@ -512,8 +512,8 @@ def _draw_rows(cells: _Cells, ids: np.ndarray, dmax: np.ndarray, bounds: np.ndar
                scratch: _Scratch) -> tuple[np.ndarray, np.ndarray]:
     """One draw for a block of B queries ids (B,) with float32 d_max (B,), each cell's bounds on g above and below
     ``bounds`` and ``floors`` (B, C), R's batch of doubles and each row's stream in ``draw``: the first r ids
-    (B, r) of each row's draw, in
-    order, with the query forced in, and the (B, m) R sets (m follows from r', which may exceed r). Needs N >= r.
+    (B, r) of each row's draw, in order, with the query forced in, and the (B, m) R sets (m follows from r', which
+    may exceed r). Needs N >= r.
 
     Proposals come from an envelope of two parts. The cells' part puts mass h_c on each point of cell c and
     accepts point j with probability g_j / h_c, g before R; the R part puts mass 1 on each member of R and
