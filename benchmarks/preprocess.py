@@ -11,7 +11,11 @@ printed; stored bytes per stage are summed from the cache folder.
 
 With ``--synth`` it also times the whole ``synth`` preprocessing (every preprocessing stage of all 144 clouds,
 generation included) in a fresh cache through ``normals run --scheduler processes`` with one worker per core.
-Writes reports/benchmarks/preprocess.json and reports/benchmarks/preprocess.md.
+Writes reports/benchmarks/preprocess.json and reports/benchmarks/preprocess.md; with ``--keep L`` the synth run
+stores the first L ids of every global draw instead of what its readers take (``-p global_sampling.keep=L``; 1200:
+all of them, as before version 4) and the files are preprocess_keepL.json and .md.
+
+    python benchmarks/preprocess.py [--synth [--keep L]]
 """
 from __future__ import annotations
 
@@ -109,10 +113,12 @@ def knn_ratio(cache: Path, manifest: Path) -> dict:
     return out
 
 
-def synth_preprocessing(root: Path, dataset: str = "synth") -> dict:
-    """Wall time of a whole dataset's preprocessing in a fresh cache, and each stage's summed unit seconds."""
+def synth_preprocessing(root: Path, dataset: str = "synth", keep: int | None = None) -> dict:
+    """Wall time of a whole dataset's preprocessing in a fresh cache, and each stage's summed unit seconds; ``keep``:
+    a given global_sampling.keep (None: the plan's)."""
     ws = workspace(cache=root / "synth-cache")
-    plan = ws.plan([dataset], only=STAGES)
+    given = {} if keep is None else {"global_sampling": {"keep": keep}}
+    plan = ws.plan([dataset], only=STAGES, params=given)
     sampling = next(item for item in plan if item.unit.stage == "global_sampling")
     workers = os.cpu_count() or 1
     start = time.perf_counter()
@@ -124,7 +130,8 @@ def synth_preprocessing(root: Path, dataset: str = "synth") -> dict:
     for r in report.results:
         unit_s[r.unit.stage] = unit_s.get(r.unit.stage, 0.0) + r.seconds
     return {"command": f"normals run --dataset {dataset} --only {' --only '.join(STAGES)} --scheduler processes "
-                       f"--workers {workers}", "units": len(report.results), "wall_s": round(wall, 1),
+                       f"--workers {workers}" + ("" if keep is None else f" -p global_sampling.keep={keep}"),
+            "units": len(report.results), "wall_s": round(wall, 1),
             "unit_s_by_stage": {k: round(v, 1) for k, v in unit_s.items()},
             "global_sampling": {"r": sampling.params.r, "keep": sampling.params.keep,
                                 "keep_from": sampling.derived.get("keep", "given")},
@@ -158,16 +165,20 @@ def markdown(result: dict) -> str:
                   + ", ".join(f"{k} {v}" for k, v in synth["unit_s_by_stage"].items()) + "."]
         if "global_sampling" in synth:
             sampling = synth["global_sampling"]
+            source = ("given with -p" if sampling["keep_from"] == "given" else
+                      f"from {sampling['keep_from']}: the most any reader of this plan takes")
             lines += ["", f"The draws are r' = {sampling['r']} points, of which the first {sampling['keep']} are "
-                      f"drawn and stored (`global_sampling.keep`, from {sampling['keep_from']}: the most any reader "
-                      "of this plan takes; docs/method.md §2.4)."]
+                      f"drawn and stored (`global_sampling.keep`, {source}; docs/method.md §2.4)."]
     return "\n".join(lines) + "\n"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--synth", action="store_true", help="also time the whole synth preprocessing")
+    parser.add_argument("--keep", type=int, default=None, help="with --synth: global_sampling.keep for its run")
     args = parser.parse_args()
+    if args.keep is not None and not args.synth:
+        parser.error("--keep needs --synth")
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
@@ -184,14 +195,16 @@ def main() -> None:
             print(stage, row)
         ratio = knn_ratio(cache, manifest)
         print("knn_vs_ckdtree", ratio, flush=True)
-        synth = synth_preprocessing(root) if args.synth else None
-    result = {"command": "python benchmarks/preprocess.py" + (" --synth" if args.synth else ""),
+        synth = synth_preprocessing(root, keep=args.keep) if args.synth else None
+    suffix = "" if args.keep is None else f"_keep{args.keep}"
+    result = {"command": "python benchmarks/preprocess.py" + (" --synth" if args.synth else "")
+              + ("" if args.keep is None else f" --keep {args.keep}"),
               "cores": os.cpu_count(), "k": 700, "stages": stages, "knn_vs_ckdtree": ratio,
               "target": "knn stage / bare cKDTree <= 1.2"}
     if synth is not None:
         result["synth_preprocessing"] = synth
-    write_result("preprocess", result)
-    (REPO / "reports" / "benchmarks" / "preprocess.md").write_text(markdown(result))
+    write_result(f"preprocess{suffix}", result)
+    (REPO / "reports" / "benchmarks" / f"preprocess{suffix}.md").write_text(markdown(result))
 
 
 if __name__ == "__main__":
