@@ -287,7 +287,7 @@ def _settle(stage: Stage, params: dict[str, Any], asks: Mapping[str, list[_Ask]]
             raise SetupError(f"{given_as(stage.name, param)} conflicts with {exact[param].by}, which needs "
                              f"{exact[param].need(stage.name, param)}")
     _apply(stage, params, given, exact)
-    # as small as its readers allow: a parameter None by default takes the largest bound (checked below as well)
+    # as small as its readers allow: a parameter left None takes the largest bound, which meets every bound
     filled = {param: max((a for a in asked if a.at_least), key=lambda a: a.value)
               for param, asked in asks.items()
               if param not in exact and param not in given and getattr(params[stage.name], param) is None
@@ -304,7 +304,8 @@ def _settle(stage: Stage, params: dict[str, Any], asks: Mapping[str, list[_Ask]]
             else:
                 setting = f"{stage.name}.{param}={value} (its default)"
             raise SetupError(f"{setting} conflicts with {ask.by}, which needs {ask.need(stage.name, param)}")
-    _apply(stage, params, given, {**exact, **filled})
+    if filled:
+        _apply(stage, params, given, {**exact, **filled})
     return {param: ask.by for param, ask in {**exact, **filled}.items()}
 
 
