@@ -133,12 +133,15 @@ def draw_random_set(rng: np.random.Generator, n: int, m: int, batch: int) -> np.
     values of an i.i.d. uniform stream are a uniform m-subset in uniform order, and whether a batch holds m of
     them does not depend on which, so either way R is uniform. The row's later draws start after the first batch."""
     values = _uniform_ids(rng.random(batch), n)
-    if len(_first_distinct(values, n)) < m:
+    first = _first_occurrences(values, n)
+    if np.count_nonzero(first) < m:
         rng.bit_generator.advance(1 << 64)
         values = np.empty(0, dtype=np.int64)
-        while len(_first_distinct(values, n)) < m:
+        first = np.empty(0, dtype=bool)
+        while np.count_nonzero(first) < m:
             values = np.concatenate([values, _uniform_ids(rng.random(batch), n)])
-    return values[_first_distinct(values, n)[:m]]
+            first = _first_occurrences(values, n)
+    return values[first][:m]
 
 
 def random_set_batch(n: int, m: int) -> int:
@@ -162,25 +165,30 @@ def _random_sets(u: np.ndarray, n: int, m: int, marks: np.ndarray) -> tuple[np.n
     if m == 0:
         return np.empty((rows, 0), dtype=np.int64), np.zeros(rows, dtype=bool)
     values = _uniform_ids(u, n)
-    fresh = np.zeros(rows * batch, dtype=bool)
-    fresh[_first_distinct((values + (np.arange(rows) * n)[:, None]).ravel(), rows * n, marks)] = True
-    fresh = fresh.reshape(rows, batch)
+    fresh = _first_occurrences((values + (np.arange(rows) * n)[:, None]).ravel(), rows * n, marks).reshape(rows, batch)
     enough = fresh.sum(axis=1) >= m
     r_sets = np.full((rows, m), -1, dtype=np.int64)
     r_sets[enough] = values[enough][(fresh & (np.cumsum(fresh, axis=1) <= m))[enough]].reshape(-1, m)
     return r_sets, ~enough
 
 
-def _first_distinct(values: np.ndarray, size: int, marks: np.ndarray | None = None) -> np.ndarray:
-    """Positions (in order) of the first occurrence of each value of ``values`` (P,), ints in [0, size). marks:
-    (size,) int32 scratch holding NO_INDEX, left so (a new one when None)."""
+def _first_occurrences(values: np.ndarray, size: int, marks: np.ndarray | None = None) -> np.ndarray:
+    """(P,) bool: whether each of ``values`` (P,), ints in [0, size), is its value's first occurrence. marks:
+    (>= size,) int32 scratch holding NO_INDEX, left so (a new one when None)."""
     if marks is None:
         marks = np.full(size, NO_INDEX, dtype=np.int32)
     index = np.arange(len(values), dtype=np.int32)
     np.minimum.at(marks, values, index)
-    first = np.flatnonzero(marks.take(values) == index)
+    first = marks.take(values) == index
     marks[values] = NO_INDEX
     return first
+
+
+def _force_query(chosen: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """Rows chosen (B, L) of queries ids (B,) with the query in slot 0 where a row does not hold it (in place)."""
+    absent = ~(chosen == ids[:, None]).any(axis=1)
+    chosen[absent, 0] = ids[absent]
+    return chosen
 
 
 def global_sample(
@@ -233,11 +241,8 @@ def global_sample(
             dmax[rows] = dist.max(axis=1)
             if n < r:
                 for draw in range(draws):
-                    for row, query in enumerate(ids):
-                        kept = streams.at(draw, query).permutation(n)[:width]
-                        if query not in kept:
-                            kept[0] = query
-                        idx[draw, start + row, :len(kept)] = kept
+                    kept = np.stack([streams.at(draw, query).permutation(n)[:width] for query in ids])
+                    idx[draw, rows, :kept.shape[1]] = _force_query(kept, ids)
                 return
             weights = _weights(dist, dmax[rows][:, None])
             for draw in range(draws):
@@ -568,12 +573,9 @@ def _draw_rows(cells: _Cells, ids: np.ndarray, dmax: np.ndarray, bounds: np.ndar
         accepted = slots.take(kept)
         accepted += base.take(accepted_row)
         # First occurrences, in order, of the accepted points not drawn before: the sequential draw's next ones.
-        index = np.arange(len(accepted), dtype=np.int32)
-        np.minimum.at(scratch.first, accepted, index)
-        fresh = scratch.first.take(accepted) == index
+        fresh = _first_occurrences(accepted, len(scratch.first), scratch.first)
         if carried_over.any():
             fresh &= ~scratch.taken.take(accepted)
-        scratch.first[accepted] = NO_INDEX
         fresh_marks = accepted[fresh]
         # Rows follow each other in the round's order: each row's fresh points are one slice.
         per_row = np.bincount(accepted_row[fresh], minlength=rows)
@@ -596,10 +598,7 @@ def _draw_rows(cells: _Cells, ids: np.ndarray, dmax: np.ndarray, bounds: np.ndar
         done = np.take(count, active)
         chunk[active] = (1.25 * (r - done) * proposed[active] / np.maximum(done, 1)).astype(np.int64) + 16
     scratch.taken[(chosen[carried_over] + base[carried_over, None]).ravel()] = False
-    chosen = cells.order.take(chosen)
-    absent = ~(chosen == ids[:, None]).any(axis=1)
-    chosen[absent, 0] = ids[absent]
-    return chosen, r_sets
+    return _force_query(cells.order.take(chosen), ids), r_sets
 
 
 def _finish_by_keys(cells: _Cells, centre: np.ndarray, dmax: np.float32, r_slots: np.ndarray, chosen: np.ndarray,
@@ -645,9 +644,7 @@ def _draw_by_keys(weights: np.ndarray, ids: np.ndarray, r: int, m: int, batch: i
         # Members of R have weight 1, whatever their distance: their key is the bare exponential.
         keys[r_set[row]] = exponential[r_set[row]]
         chosen[row] = _smallest(keys, r, stride)
-    absent = ~(chosen == ids[:, None]).any(axis=1)
-    chosen[absent, 0] = ids[absent]
-    return chosen, r_set
+    return _force_query(chosen, ids), r_set
 
 
 def _smallest(keys: np.ndarray, r: int, stride: int) -> np.ndarray:
