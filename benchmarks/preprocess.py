@@ -134,7 +134,7 @@ def synth_preprocessing(root: Path, dataset: str = "synth", keep: int | None = N
             "units": len(report.results), "wall_s": round(wall, 1),
             "unit_s_by_stage": {k: round(v, 1) for k, v in unit_s.items()},
             "global_sampling": {"r": sampling.params.r, "keep": sampling.params.keep,
-                                "keep_from": sampling.derived.get("keep", "given")},
+                                "keep_from": "given" if keep is not None else sampling.derived.get("keep")},
             "stored_mb": round(sum(stored_mb(root / "synth-cache", stage) for stage in STAGES), 1)}
 
 
@@ -165,8 +165,8 @@ def markdown(result: dict) -> str:
                   + ", ".join(f"{k} {v}" for k, v in synth["unit_s_by_stage"].items()) + "."]
         if "global_sampling" in synth:
             sampling = synth["global_sampling"]
-            source = ("given with -p" if sampling["keep_from"] == "given" else
-                      f"from {sampling['keep_from']}: the most any reader of this plan takes")
+            source = {"given": "given with -p", None: "its default: nothing in this plan reads the draws"}.get(
+                sampling["keep_from"], f"from {sampling['keep_from']}: the most any reader of this plan takes")
             lines += ["", f"The draws are r' = {sampling['r']} points, of which the first {sampling['keep']} are "
                       f"drawn and stored (`global_sampling.keep`, {source}; docs/method.md §2.4)."]
     return "\n".join(lines) + "\n"
