@@ -410,3 +410,14 @@ class StoreReader:
         import zarr
 
         return zarr.open_group(store=str(self.path), mode="r")[name]
+
+
+def publish_tree(tmp: Path, final: Path, key: str, replace: bool = False) -> bool:
+    """Move a sealed store directory ``tmp`` (a ``<key>.zarr.tmp-*`` sibling of ``final`` holding the arrays and
+    the completion record) into place, as ``publish`` does its own: True if it published, False if a complete store
+    for ``key`` was already there. The caller holds the unit's lock and has verified ``tmp`` (a pulled store)."""
+    _fsync_tree(tmp)
+    if not _move_into_place(tmp, final, key, replace):
+        return False
+    _fsync_dir(final.parent)
+    return True
