@@ -16,7 +16,7 @@ from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from filelock import Timeout
 
@@ -26,6 +26,8 @@ from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault, SetupError, St
 from pipeline.graph import PlanItem, Selection, Unit, build_plan, build_plans, stage_units
 from pipeline.keys import canonical_json
 from pipeline.manifest import Manifest, load_manifest
+from pipeline.needs import lazy_plan, store_reason
+from pipeline.remote import REMOTE_ENV, Remote, configured_remote
 from pipeline.runner import RunReport, run_plan
 from pipeline.stage import Pipeline
 from pipeline.store import StoreReader, read_record, seal_of, verify_arrays
@@ -57,6 +59,16 @@ class VerifyReport:
     busy: list[Path]
 
 
+@dataclass
+class Transfer:
+    """One unit's push or pull: outcome pushed / pulled / present (already at the destination) / absent (not at
+    the source) / refused (a store that failed its checks; ``error`` says why in one line)."""
+
+    item: PlanItem
+    outcome: str
+    error: str | None = None
+
+
 class _OncePerUnit:
     """A stage's ``key_extra`` remembered by (dataset name, member, canonical params)."""
 
@@ -72,17 +84,41 @@ class _OncePerUnit:
 
 
 class Workspace:
-    """A pipeline, its manifests and one cache folder."""
+    """A pipeline, its manifests, one cache folder and the remote its plans consult.
+
+    remote: a Remote (or its URL) that plans consult for missing stores; None (the default) for the configured one
+    (``$NORMALS_REMOTE``, else a datasets file's ``remote``); False for none (``--no-remote``)."""
 
     # (pipeline, its planning copy): see _planning_pipeline
     _planning: tuple[Pipeline, Pipeline] | None = None
 
-    def __init__(self, pipeline: Pipeline, manifests: Sequence[Path], cache: Path | str | None = None):
+    def __init__(self, pipeline: Pipeline, manifests: Sequence[Path], cache: Path | str | None = None,
+                 remote: Remote | str | Literal[False] | None = None):
         self.pipeline = pipeline
         self.manifest_paths = [Path(p) for p in manifests]
         self.cache = Cache(cache if cache is not None else default_cache_dir())
         self._manifest: Manifest | None = None
         self._views: dict[str, DatasetView] = {}
+        self._remote = Remote(remote) if isinstance(remote, (str, os.PathLike)) else remote
+
+    @property
+    def remote(self) -> Remote | None:
+        """The remote plans consult, or None."""
+        if self._remote is None:
+            self._remote = configured_remote(os.environ.get(REMOTE_ENV), self.manifest.remote) or False
+        return self._remote or None
+
+    def use_remote(self, remote: Remote | str | Literal[False] | None) -> None:
+        """Consult ``remote`` from now on (False: none; None: the configured one)."""
+        self._remote = Remote(remote) if isinstance(remote, (str, os.PathLike)) else remote
+
+    def _lazy(self, plan: list[PlanItem], only: frozenset[str]) -> list[PlanItem]:
+        remote = self.remote
+
+        def on_remote(item: PlanItem) -> str | None:
+            return remote.url if remote.has(item.unit.stage, item.key) else None
+
+        return lazy_plan(plan, only, on_remote if remote is not None else None)
 
     @property
     def manifest(self) -> Manifest:
@@ -108,10 +144,13 @@ class Workspace:
         return [self.manifest.default]
 
     def plan(self, datasets: Iterable[str] | None = None, only: Iterable[str] = (), force: Iterable[str] = (),
-             params: Mapping[str, Mapping[str, Any]] | None = None) -> list[PlanItem]:
+             params: Mapping[str, Mapping[str, Any]] | None = None, lazy: bool = True) -> list[PlanItem]:
+        """Every unit of the selection with its action: ``run``, ``reuse``, and with ``lazy`` (the default) ``skip``
+        for a missing store no result needs and ``pull`` for a needed one the remote holds (pipeline.needs)."""
         views = [self.view(n) for n in self.dataset_names(datasets)]
         selection = Selection(frozenset(only), frozenset(force), params or {})
-        return build_plan(self._planning_pipeline(), views, self.cache, selection, self.view)
+        plan = build_plan(self._planning_pipeline(), views, self.cache, selection, self.view)
+        return self._lazy(plan, selection.only) if lazy else plan
 
     def plan_many(self, datasets: Iterable[str] | None,
                   settings: Sequence[tuple[Iterable[str], Mapping[str, Mapping[str, Any]] | None]],
@@ -121,7 +160,8 @@ class Workspace:
         stages' parameters agree) are planned once. The plans describe the cache as it was when this was called."""
         views = [self.view(n) for n in self.dataset_names(datasets)]
         selections = [Selection(frozenset(only), frozenset(force), params or {}) for only, params in settings]
-        return build_plans(self._planning_pipeline(), views, self.cache, selections, self.view)
+        plans = build_plans(self._planning_pipeline(), views, self.cache, selections, self.view)
+        return [self._lazy(plan, selection.only) for plan, selection in zip(plans, selections)]
 
     def _planning_pipeline(self) -> Pipeline:
         """The pipeline whose stages' ``key_extra`` are computed once per (dataset, member, params) in this
@@ -140,7 +180,7 @@ class Workspace:
         plan = plan if plan is not None else self.plan(datasets, only, force, params)
         views = {item.unit.dataset: self.view(item.unit.dataset) for item in plan}
         self.cache.clean_stale()
-        first = next((item for item in plan if item.action == "run"), None)
+        first = next((item for item in plan if item.action in ("run", "pull")), None)
         if first is not None:
             # one clear line up front on a read-only cache, instead of the same refusal once per unit
             lock = self.cache.lock(first.key)
@@ -149,7 +189,51 @@ class Workspace:
                 lock.release()
             except Timeout:  # another run is computing it: the runner waits for that one
                 pass
-        return run_plan(plan, views, self.pipeline, self.cache, scheduler, workers, keep_going, on_done)
+        remote = self.remote if any(item.action == "pull" for item in plan) else None
+        return run_plan(plan, views, self.pipeline, self.cache, scheduler, workers, keep_going, on_done,
+                        remote=remote.location if remote is not None else None)
+
+    def transfer(self, direction: Literal["push", "pull"], remote: Remote, datasets: Iterable[str] | None = None,
+                 only: Iterable[str] = (), params: Mapping[str, Mapping[str, Any]] | None = None,
+                 stages: Iterable[str] | None = None, on_done=None) -> list[Transfer]:
+        """Push the selection's complete stores to ``remote``, or pull the ones missing here that it holds, each
+        under its unit's lock; a Transfer per unit of the selection (``stages``: of those stages only).
+        ``on_done(transfer)`` is called after each. A pulled store is checked before it is published: one that fails
+        is refused (its error kept) and the others go on. A remote that cannot be reached stops it
+        (RemoteUnavailable)."""
+        wanted = None if stages is None else set(stages)
+        for name in sorted(wanted or ()):
+            if name not in self.pipeline.stage_names:
+                raise SetupError(f"--stage {name}: unknown stage (stages: {', '.join(self.pipeline.stage_names)})")
+        out = []
+        plan = self.plan(datasets, only, params=params, lazy=False)
+        if direction == "pull":
+            self.cache.clean_stale()  # what killed pulls left
+        for item in plan:
+            stage, key = item.unit.stage, item.key
+            if wanted is not None and stage not in wanted:
+                continue
+            path, error = self.cache.store_path(stage, key), None
+            try:
+                if direction == "push":
+                    if not self.cache.is_complete(stage, key):
+                        outcome = "absent"
+                    else:
+                        with self.cache.lock(key):
+                            outcome = "pushed" if remote.push(stage, path, key) else "present"
+                elif self.cache.is_complete(stage, key):
+                    outcome = "present"
+                elif not remote.has(stage, key):
+                    outcome = "absent"
+                else:
+                    with self.cache.lock(key):
+                        outcome = "pulled" if remote.pull(stage, path, key) else "present"
+            except StoreError as exc:
+                outcome, error = "refused", str(exc)
+            out.append(Transfer(item, outcome, error))
+            if on_done is not None:
+                on_done(out[-1])
+        return out
 
     def units(self, stage: str, dataset: str | None = None) -> list[Unit]:
         """Every unit of ``stage`` in ``dataset`` (default dataset when None)."""
@@ -178,7 +262,7 @@ class Workspace:
                 raise SetupError(f"stage {stage!r} has no unit for member {member!r} in {dataset!r}"
                                  f" (members: {', '.join(map(str, known[:8]))}{'…' if len(known) > 8 else ''})")
             if not self.cache.is_complete(stage, item.key):
-                why = item.reasons[0].detail if item.action == "run" else "its store is gone"
+                why = store_reason(item).detail if item.action != "reuse" else "its store is gone"
                 raise StoreError(f"{item.unit} is not computed for the current parameters ({why}); "
                                  f"run `normals run --dataset {dataset} --only {stage}`")
             stores[member] = StoreReader(self.cache.store_path(stage, item.key), item.key)
@@ -188,7 +272,7 @@ class Workspace:
                params: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Counter]:
         """Per stage: counts of complete / missing / stale units."""
         out: dict[str, Counter] = {s.name: Counter() for s in self.pipeline.stages}
-        for item in self.plan(datasets, params=params):
+        for item in self.plan(datasets, params=params, lazy=False):
             reason = item.reasons[0]
             state = ("complete" if item.action == "reuse"
                      else "missing" if reason.kind == "missing" else "stale")
@@ -247,18 +331,27 @@ class Workspace:
             return None
         return CorruptStore(stage, target, error)
 
-    def gc(self, params: Mapping[str, Mapping[str, Any]] | None = None, dry_run: bool = False) -> list[Path]:
+    def gc(self, params: Mapping[str, Mapping[str, Any]] | None = None, dry_run: bool = False,
+           keep_stages: Iterable[str] | None = None) -> list[Path]:
         """Remove stores that no current plan of any manifest dataset references, damaged stores set aside,
         temporaries of writers that are gone (``Cache.clean_stale``), and working and log folders of units no plan
-        references. Datasets that cannot be resolved keep what their unit records reference."""
+        references. Datasets that cannot be resolved keep what their unit records reference. ``keep_stages``: keep
+        referenced stores of these stages only (e.g. the pipeline's ``results``), dropping intermediate ones, which
+        the lazy plan recomputes only where a unit that runs needs them."""
+        kept_stages = None if keep_stages is None else set(keep_stages)
+        for name in sorted(kept_stages or ()):
+            if name not in self.pipeline.stage_names:
+                raise SetupError(f"gc --keep {name}: unknown stage (stages: {', '.join(self.pipeline.stage_names)})")
         keep: set[str] = set()
         for name in sorted(self.manifest.datasets):
             try:
-                keep.update(item.key for item in self.plan([name], params=params))
+                keep.update(item.key for item in self.plan([name], params=params, lazy=False)
+                            if kept_stages is None or item.unit.stage in kept_stages)
             except SetupError:
                 base = self.cache.root / "units" / name
                 for record in base.rglob("*.json") if base.is_dir() else []:
-                    keep.add(json.loads(record.read_text()).get("key", ""))
+                    if kept_stages is None or record.parent.name in kept_stages:
+                        keep.add(json.loads(record.read_text()).get("key", ""))
         removed = self.cache.clean_stale(dry_run=dry_run)
         for stage, path in list(self.cache.iter_store_dirs()):
             key, _, suffix = path.name.partition(".zarr")

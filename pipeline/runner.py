@@ -30,6 +30,7 @@ from pipeline.errors import SetupError, classify, describe
 from pipeline.graph import PlanItem
 from pipeline.interrupts import (cancel, cores, handling_signals, init_worker_process, sharing_cores, use_threads,
                                  worker_share, worker_threads)
+from pipeline.remote import Remote
 from pipeline.stage import Pipeline
 from pipeline.store import publish
 
@@ -64,7 +65,8 @@ RUNNING = _Running()
 
 @dataclass
 class UnitResult:
-    """How one unit ended: status is computed, reused, failed, skipped (upstream failed) or not run.
+    """How one unit ended: status is computed, pulled (fetched from the remote), reused, unneeded (its store is
+    missing and no result needs it), failed, skipped (upstream failed) or not run.
 
     kind: for a failed unit, its class in ``pipeline.errors.EXIT_CODES`` (input, environment, internal); error: one
     line for the user; traceback: kept for an internal error only (the CLI shows it under ``--debug``)."""
@@ -95,6 +97,7 @@ class UnitTask:
     pipeline: Pipeline
     cache_root: Path
     keep_going: bool
+    remote: str | None = None
 
 
 @dataclass
@@ -107,7 +110,7 @@ class RunReport:
 
     @property
     def ok(self) -> bool:
-        return all(r.status in ("computed", "reused") for r in self.results)
+        return all(r.status in ("computed", "pulled", "reused", "unneeded") for r in self.results)
 
     def counts_by_stage(self) -> dict[str, Counter]:
         out: dict[str, Counter] = {}
@@ -119,7 +122,7 @@ class RunReport:
 def execute_unit(task: UnitTask, dep_results: list[UnitResult]) -> UnitResult:
     """Run one unit: under its lock, reuse a complete store or compute and publish one."""
     item, start = task.item, time.perf_counter()
-    blocked = [r for r in dep_results if r.status not in ("computed", "reused")]
+    blocked = [r for r in dep_results if r.status not in ("computed", "pulled", "reused")]
     if blocked:
         return UnitResult(item.unit, item.key, "skipped", error=f"upstream {blocked[0].unit} {blocked[0].status}")
     stage = task.pipeline.stage(item.unit.stage)
@@ -130,6 +133,10 @@ def execute_unit(task: UnitTask, dep_results: list[UnitResult]) -> UnitResult:
         with RUNNING, cache.lock(item.key):
             if not item.forced and cache.is_complete(stage.name, item.key):
                 status = "reused"
+            elif item.action == "pull":
+                remote = Remote(task.remote)
+                status = "pulled" if remote.pull(stage.name, cache.store_path(stage.name, item.key), item.key) \
+                    else "reused"
             else:
                 kinds = {kind: tuple(task.pipeline.providers(kind, stage.name)) for kind in stage.reads}
                 ctx = Context(task.view, item.unit.member, item.params, cache.root, item.deps, stage.name, item.key,
@@ -143,6 +150,8 @@ def execute_unit(task: UnitTask, dep_results: list[UnitResult]) -> UnitResult:
                                     {"key": item.key, "provenance": item.provenance})
     except Exception as exc:  # one unit's failure, whatever its class, must not hide the others' results
         kind, error = classify(exc), describe(exc)
+        if item.action == "pull":
+            error += " (--no-remote computes it here instead)"
         tb = traceback.format_exc() if kind == "internal" else None
     outcome = UnitResult(item.unit, item.key, status if error is None else "failed",
                          time.perf_counter() - start, error, tb, kind)
@@ -157,29 +166,35 @@ def _task_name(item: PlanItem) -> str:
 
 
 def build_graph(plan: list[PlanItem], views: dict[str, DatasetView], pipeline: Pipeline, cache: Cache,
-                keep_going: bool) -> tuple[dict, list[str]]:
-    """A dask graph with one task per unit to run; its arguments are the results of the upstream tasks."""
-    to_run = {item.unit: item for item in plan if item.action == "run"}
+                keep_going: bool, remote: str | None = None) -> tuple[dict, list[str]]:
+    """A dask graph with one task per unit to run or pull (from ``remote``); its arguments are the results of the
+    upstream tasks."""
+    to_run = {item.unit: item for item in plan if item.action in ("run", "pull")}
     graph: dict[str, Any] = {}
     for item in to_run.values():
         dep_names = sorted({_task_name(to_run[u]) for by_member in item.deps.values() for u, _ in by_member.values()
                             if u in to_run})
-        task = UnitTask(item, views[item.unit.dataset], pipeline, cache.root, keep_going)
+        task = UnitTask(item, views[item.unit.dataset], pipeline, cache.root, keep_going, remote)
         graph[_task_name(item)] = (execute_unit, task, dep_names)
     return graph, [_task_name(item) for item in to_run.values()]
 
 
 def run_plan(plan: list[PlanItem], views: dict[str, DatasetView], pipeline: Pipeline, cache: Cache,
              scheduler: str = "threads", workers: int | None = None, keep_going: bool = False,
-             on_done=None) -> RunReport:
-    """Execute ``plan``; ``on_done(result)`` is called in this process as each unit finishes (progress bars)."""
+             on_done=None, remote: str | None = None) -> RunReport:
+    """Execute ``plan``, pulling its ``pull`` units from ``remote`` (a ``Remote.location``); ``on_done(result)`` is
+    called in this process as each unit finishes (progress bars)."""
     report = RunReport()
     for item in plan:
         if item.action == "reuse":
             cache.write_unit_record(item.unit.dataset, item.unit.stage, item.unit.member,
                                     {"key": item.key, "provenance": item.provenance})
             report.results.append(UnitResult(item.unit, item.key, "reused"))
-    graph, names = build_graph(plan, views, pipeline, cache, keep_going)
+        elif item.action == "skip":
+            report.results.append(UnitResult(item.unit, item.key, "unneeded"))
+    if any(item.action == "pull" for item in plan) and remote is None:
+        raise SetupError("the plan pulls units but names no remote")
+    graph, names = build_graph(plan, views, pipeline, cache, keep_going, remote)
     done: dict[str, UnitResult] = {}
 
     def finished(name: str, result: UnitResult) -> None:
@@ -200,7 +215,7 @@ def run_plan(plan: list[PlanItem], views: dict[str, DatasetView], pipeline: Pipe
                     raise
         except UnitFailed as exc:
             finished(f"unit-{exc.result.key}-{exc.result.unit}", exc.result)
-    by_name = {_task_name(item): item for item in plan if item.action == "run"}
+    by_name = {_task_name(item): item for item in plan if item.action in ("run", "pull")}
     for name, item in by_name.items():
         report.results.append(done.get(name) or UnitResult(item.unit, item.key, "not run",
                                                            error="stopped after the first failure"))

@@ -37,9 +37,12 @@ def test_a_deleted_completion_record_is_planned_as_incomplete_and_a_run_recomput
     store = complete_store_dirs(ws.cache.root, "gen")[0]
     expected = file_bytes(store)
     (store / RECORD).unlink()
-    item = next(i for i in ws.plan() if i.unit.stage == "gen" and i.key == store.name[:-5])
+    item = next(i for i in ws.plan(only=["gen"]) if i.unit.stage == "gen" and i.key == store.name[:-5])
     assert item.action == "run" and item.reasons[0].detail == "incomplete store (no completion record)"
-    report = ws.run(scheduler="sync")
+    # no complete result reads it, so only a run that targets it recomputes it (the lazy plan)
+    unneeded = next(i for i in ws.plan() if i.key == item.key)
+    assert unneeded.action == "skip" and unneeded.reasons[1] == item.reasons[0]
+    report = ws.run(scheduler="sync", only=["gen"])
     assert report.ok, [r.error for r in report.failures]
     assert file_bytes(store) == expected
     assert [p.name for p in store_dirs(ws.cache.root, "gen")] == sorted(p.name for p in
@@ -70,9 +73,9 @@ def test_a_damaged_upstream_found_in_a_run_is_set_aside_and_the_next_run_recompu
     assert "set aside as" in failed.error and "the next run recomputes it" in failed.error
     assert "normals verify" in failed.error
     assert not store.exists() and [p for p in store_dirs(ws.cache.root, "gen") if ".corrupt-" in p.name]
-    reasons = {i.key: i.reasons[0] for i in ws.plan()}
+    reasons = {i.key: i.reasons[0] for i in ws.plan(only=["gen"])}
     assert reasons[store.name[:-5]].kind == "corrupt"
-    assert ws.run(scheduler="sync").ok
+    assert ws.run(scheduler="sync", only=["gen"]).ok
     assert file_bytes(store) == expected
     after = ws.verify()
     assert (after.checked, after.corrupt) == (5, [])

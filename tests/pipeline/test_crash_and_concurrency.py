@@ -96,10 +96,10 @@ def test_byte_flipped_chunk_is_reported_by_verify_and_recomputed(tmp_path):
     checked, corrupt = report.checked, report.corrupt
     assert checked == 7 and len(corrupt) == 1 and corrupt[0].stage == "gen"
     assert store.name[:-5] in corrupt[0].path.name
-    plan = {str(i.unit): i for i in ws.plan()}
+    plan = {str(i.unit): i for i in ws.plan(only=["gen"])}
     flipped = [u for u, i in plan.items() if i.action == "run"]
     assert len(flipped) == 1 and plan[flipped[0]].reasons[0].kind == "corrupt"
-    assert ws.run(scheduler="sync").ok
+    assert ws.run(scheduler="sync", only=["gen"]).ok
     after = ws.verify()
     assert (after.checked, after.corrupt) == (7, [])
     toy_workspace(tmp_path / "ref").run(scheduler="sync")

@@ -205,9 +205,11 @@ def test_only_the_upstream_params_a_consumer_reads_enter_its_key(tmp_path, monke
     monkeypatch.setenv("TOY_LOG", str(tmp_path / "log"))
     ws = _workspace(tmp_path)
     assert ws.run(scheduler="sync").ok
-    unread = ws.plan(params={"weights": {"b": 5.0}})
+    unread = ws.plan(params={"weights": {"b": 5.0}}, lazy=False)
     actions = plan_actions(unread)
     assert actions["weights:t/a"] == "run" and actions["fit:t"] == "reuse"
+    # the lazy plan: the complete fit protects the weights it does not read from recomputation
+    assert plan_actions(ws.plan(params={"weights": {"b": 5.0}}))["weights:t/a"] == "skip"
     read = ws.plan(params={"weights": {"a": 5.0}})
     fit_item = next(i for i in read if i.unit.stage == "fit")
     assert fit_item.action == "run" and fit_item.reasons[0].kind == "upstream"
@@ -217,6 +219,8 @@ def test_only_the_upstream_params_a_consumer_reads_enter_its_key(tmp_path, monke
     assert _keys(ws.plan(params=none), "fit") == _keys(ws.plan(params={**none, "weights": {"a": 3.0, "b": 4.0}}), "fit")
     before = len(toy_log(tmp_path / "log"))
     assert ws.run(scheduler="sync", params={"weights": {"b": 5.0}}).ok
+    assert toy_log(tmp_path / "log")[before:] == []  # no result reads the changed weights
+    assert ws.run(scheduler="sync", params={"weights": {"b": 5.0}}, only=["weights"]).ok
     assert sorted(toy_log(tmp_path / "log")[before:]) == ["weights a", "weights b"]
 
 

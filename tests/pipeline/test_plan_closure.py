@@ -14,6 +14,7 @@ import pytest
 
 from pipeline.api import Workspace
 from pipeline.graph import PlanItem
+from pipeline.needs import lazy_plan
 from tests.pipeline import test_derived_params as derived_toy
 from tests.pipeline.helpers import complete_store_dirs, toy_workspace
 
@@ -36,11 +37,14 @@ def described(plan: list[PlanItem]) -> list[tuple]:
 
 
 def assert_restricted_plans_match(ws: Workspace, datasets=None, params=None, force=()) -> None:
-    full = ws.plan(datasets, force=force, params=params)
+    """The closure property, on plans before the lazy pass (which then differs by its targets alone)."""
+    full = ws.plan(datasets, force=force, params=params, lazy=False)
     stages = [s.name for s in ws.pipeline.stages]
     for targets in [[s] for s in stages] + [stages[:2], stages]:
-        restricted = ws.plan(datasets, only=targets, force=force, params=params)
+        restricted = ws.plan(datasets, only=targets, force=force, params=params, lazy=False)
         assert described(restricted) == described(closure_of(full, set(targets))), targets
+        lazy = ws.plan(datasets, only=targets, force=force, params=params)
+        assert described(lazy) == described(lazy_plan(restricted, frozenset(targets))), targets
 
 
 def _derived_workspace(tmp_path) -> Workspace:
