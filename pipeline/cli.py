@@ -435,7 +435,10 @@ def main(argv: Sequence[str] | None = None, *, pipeline: Pipeline, shipped_manif
         if command.cache or command.manifests:
             manifests = (manifests_in_effect(shipped_manifest, args.manifest) if command.manifests
                          else [shipped_manifest])
-            ws = Workspace(pipeline, manifests, getattr(args, "cache", None) or default_cache_dir())
+            cache = Path(getattr(args, "cache", None) or default_cache_dir())
+            if cache.exists() and not cache.is_dir():  # else mkdir fails deep inside, as an internal error
+                raise SetupError(f"{cache}: is a file, not a cache folder (--cache or $NORMALS_CACHE)")
+            ws = Workspace(pipeline, manifests, cache)
         if command.datasets == "one":
             args.dataset = _one_dataset(ws, args.dataset, command.name)
         return command.func(args, ws)

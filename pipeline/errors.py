@@ -37,8 +37,9 @@ class EnvironmentFault(Exception):
     file size limit). Its text is one line naming the path and the problem."""
 
 
+# ENOTDIR: a file where the cache or an output expects a folder, which the machine's state decides, not our code
 ENVIRONMENT_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG,
-                                errno.EMFILE, errno.ENFILE, errno.ENOMEM})
+                                errno.EMFILE, errno.ENFILE, errno.ENOMEM, errno.ENOTDIR})
 
 
 def refused_because(exc: OSError) -> str:

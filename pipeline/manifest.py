@@ -14,6 +14,7 @@ free to drop without losing which datasets exist. Commands that record datasets 
 """
 from __future__ import annotations
 
+import codecs
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -24,10 +25,14 @@ import yaml
 from pydantic import BaseModel, ValidationError
 
 from pipeline.errors import SetupError
+from pipeline.files import read_regular
 from pipeline.validation import describe
 
 DATASETS_FILE = "normals_datasets.yaml"
 DATASETS_ENV = "NORMALS_DATASETS"
+# A datasets file names folders and settings: kilobytes. The bound keeps a mistaken path (a cloud, a device) from
+# being read whole.
+MANIFEST_LIMIT = 16 << 20
 
 
 def datasets_file() -> Path:
@@ -95,10 +100,15 @@ def _line(node: yaml.Node, loc: Sequence[Any]) -> int:
 
 
 def _read(path: Path) -> tuple[Any, yaml.Node | None]:
+    data = read_regular(path, SetupError, "a YAML datasets file", limit=MANIFEST_LIMIT)
     try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise SetupError(f"{path}: cannot read manifest ({exc.strerror or exc})") from None
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        marks = {codecs.BOM_UTF16_LE: "UTF-16", codecs.BOM_UTF16_BE: "UTF-16"}
+        encoding = next((name for mark, name in marks.items() if data.startswith(mark)), None)
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise SetupError(f"{path}: {encoding} text (expected UTF-8)" if encoding else
+                         f"{path}:{line}: byte 0x{data[exc.start]:02x} is not UTF-8 text") from None
     try:
         node = yaml.compose(text, Loader=yaml.SafeLoader)
         data = yaml.safe_load(text)

@@ -7,13 +7,14 @@ a frozen pydantic ``Params`` model with defaults, its ``Output`` specs and ``com
 from __future__ import annotations
 
 import dataclasses
+import typing
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, model_validator
 
 from pipeline.errors import SetupError
 
@@ -23,9 +24,20 @@ if TYPE_CHECKING:
 
 
 class Params(BaseModel):
-    """Base of every stage's parameters: frozen, unknown fields refused, values validated on construction."""
+    """Base of every stage's parameters: frozen, unknown fields refused, values validated on construction, strictly:
+    an int field takes an int, never ``true``, ``1.0`` or ``"1"`` (a float field takes an int too)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _lists_as_tuples(cls, data: Any) -> Any:
+        # -p and manifest values are YAML, whose sequences are lists; strict mode takes only a tuple for a tuple field
+        if not isinstance(data, dict):
+            return data
+        return {name: tuple(value) if isinstance(value, list) and name in cls.model_fields
+                and typing.get_origin(cls.model_fields[name].annotation) is tuple else value
+                for name, value in data.items()}
 
 
 class NoParams(Params):
@@ -263,6 +275,28 @@ class Pipeline:
                 provider = next(s for s in self.stages if s.name == name)
                 added.append(Dep(name, members=ProvidedMembers(provider.scope, provider.applies)))
         return dataclasses.replace(stage, deps=declared + tuple(added))
+
+    def check_params(self, params: Mapping[str, Mapping[str, Any]], where: str) -> None:
+        """SetupError ``WHERE: PROBLEM`` for the first unknown stage, unknown or retired parameter or refused value
+        of ``params`` (stage -> field -> value), e.g. a datasets file's ``params``, so that its fault is reported as
+        that file's rather than as a ``-p`` the user never gave."""
+        from pydantic import ValidationError
+
+        from pipeline.validation import describe
+
+        for stage_name, values in params.items():
+            if stage_name not in self.stage_names:
+                raise SetupError(f"{where}: unknown stage {stage_name!r} (stages: {', '.join(self.stage_names)})")
+            stage = self.stage(stage_name)
+            for name in values:
+                if name not in stage.params.model_fields:
+                    known = ", ".join(sorted(stage.params.model_fields)) or "none"
+                    raise SetupError(f"{where}: {stage_name}.{name} is no parameter of stage {stage_name!r} "
+                                     f"(it has {known})")
+            try:
+                stage.params(**values)
+            except ValidationError as exc:
+                raise SetupError(f"{where}: {describe(exc, prefix=f'{stage_name}.')}") from None
 
     def stage(self, name: str) -> Stage:
         for stage in self.stages:

@@ -9,7 +9,8 @@ import dataclasses
 from pathlib import Path
 
 from pipeline.api import Workspace
-from pipeline.manifest import manifests_in_effect
+from pipeline.datasets import DatasetView
+from pipeline.manifest import ManifestEntry, manifests_in_effect
 from pipeline.stage import Pipeline
 from stages.commands import estimate, experiments, export, model, reconstruct, report, ship
 from stages.commands.inspect_confidence import inspect_confidence
@@ -21,13 +22,19 @@ from stages.datasets import KINDS, resolve_dataset
 
 SHIPPED_MANIFEST = Path(__file__).resolve().parents[1] / "data_manifest.yaml"
 
+def _resolve(entry: ManifestEntry, name: str) -> DatasetView:
+    """The entry's view, its ``params`` checked first, so that a bad one names the datasets file's entry."""
+    PIPELINE.check_params(entry.params, f"{entry.where}: dataset {name!r} params")
+    return resolve_dataset(entry, name)
+
+
 PIPELINE = Pipeline(
     stages=(source.STAGE, queries.STAGE, knn.STAGE, global_sampling.STAGE, pca_frames.STAGE, twin_match.STAGE,
             dataclasses.replace(confidence.STAGE, inspector=inspect_confidence), baseline.STAGE,
             dataclasses.replace(train.STAGE, inspector=inspect_training), predict.STAGE, pretrained.STAGE,
             neural_field.STAGE,
             orient.STAGE, imported.STAGE, evaluate.STAGE, tables.STAGE),
-    resolve_dataset=resolve_dataset,
+    resolve_dataset=_resolve,
     dataset_kinds=KINDS,
     summarise=summarise_run,
 )

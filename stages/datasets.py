@@ -26,6 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from pipeline.datasets import DatasetView
 from pipeline.errors import InputError, SetupError
 from pipeline.manifest import ManifestEntry
+from pipeline.validation import SEED_MAX
 from stages.formats.pcpnet_io import read_list_file
 
 COLUMNS = ("None", "0.12%", "0.6%", "1.2%", "Striped", "Gradient")
@@ -71,7 +72,7 @@ DENSITY_COLUMNS = {"Striped": "_ddist_minmax_layers", "Gradient": "_ddist_minmax
 class _GeneratedBase(_Entry):
     points: int = Field(100_000, ge=100, description="points per cloud (N)")
     pidx: int = Field(5000, ge=1, description="evaluation points per cloud (P)")
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, le=SEED_MAX)
     train_noise: list[float] = Field(default_factory=lambda: [0.0, 0.01, 0.05, 0.1])
 
 
@@ -131,6 +132,8 @@ def resolve_pcpnet_dir(entry: ManifestEntry) -> DatasetView:
             names = read_list_file(root / list_name)
         except InputError as exc:
             raise SetupError(str(exc)) from None
+        if not names:  # a column or a training set of no shapes is a list left empty by mistake
+            raise SetupError(f"{root / list_name}: names no shapes (an empty list file)")
         for shape, line in names:
             groups.setdefault(group, [])
             if shape not in groups[group]:

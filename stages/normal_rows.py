@@ -117,6 +117,44 @@ def parse_selector(text: str) -> tuple[str, dict[str, str]]:
     return family.strip(), wanted
 
 
+# family -> the names of the parameters its rows carry, for the families whose rows' values are known only once
+# computed; a provider declares its family here (``declare_family``), so that ``orient.sources`` is resolved
+# against every family at plan time.
+FAMILIES: dict[str, tuple[str, ...]] = {}
+
+
+def declare_family(family: str, params: Sequence[str] = ()) -> None:
+    """Declare that a provider's rows are of ``family`` and carry ``params``."""
+    FAMILIES[family] = tuple(params)
+
+
+def unmatched(selector: str, rows: Sequence[Row]) -> str | None:
+    """Why ``selector`` selects no row that can exist, in words naming what exists; None when it may select one.
+
+    rows: the unoriented rows known at plan time, values included (a baseline's); every other family of FAMILIES
+    is checked by its parameter names only. Refused: a family no row has, a parameter its rows lack, a value none
+    of the known rows holds."""
+    import difflib
+
+    family, wanted = parse_selector(selector)
+    of_family = [r for r in rows if not r.oriented and r.family == family]
+    families = sorted({r.family for r in rows} | set(FAMILIES))
+    if not of_family and family not in FAMILIES:
+        close = difflib.get_close_matches(family, families, n=1)
+        return (f"row selector {selector!r}: no row is of family {family!r}"
+                + (f" (did you mean {close[0]!r}?)" if close else f" (families: {', '.join(families)})"))
+    names = sorted({name for r in of_family for name in r.params} | set(FAMILIES.get(family, ())))
+    unknown = [name for name in wanted if name not in names]
+    if unknown:
+        return (f"row selector {selector!r}: {family} rows have no parameter {unknown[0]!r}"
+                + (f" (they have {', '.join(names)})" if names else " (they have none)"))
+    if of_family and not any(matches(r, selector) for r in of_family):
+        held = ", ".join(":".join([family, ",".join(f"{k}={v}" for k, v in r.params.items())]) for r in of_family)
+        return f"row selector {selector!r}: no {family} row has {','.join(f'{k}={v}' for k, v in wanted.items())} " \
+               f"(the rows: {held})"
+    return None
+
+
 def matches(row: Row, selector: str) -> bool:
     """Whether the unoriented ``row`` is of the selector's family with the selector's param values."""
     family, wanted = parse_selector(selector)

@@ -12,9 +12,9 @@ ROOT = Path(__file__).resolve().parents[1] / "stages"
 ALLOWED = {
     "ops": {"pipeline.interrupts", "pipeline.validation"},
     "model": {"ops", "pipeline.validation"},
-    "formats": {"pipeline.errors"},
+    "formats": {"pipeline.errors", "pipeline.files"},
     "naming": set(),
-    "synth": {"naming", "ops", "pipeline.errors", "pipeline.validation"},
+    "synth": {"naming", "ops", "pipeline.errors", "pipeline.files", "pipeline.validation"},
     "training": {"ops", "model", "formats", "pipeline.interrupts", "pipeline.errors", "pipeline.validation",
                  "pipeline.store"},  # pipeline.store: its atomic JSON write, for the torch-build memo
     "selectors": {"naming", "pipeline"},

@@ -11,9 +11,11 @@ from pathlib import Path
 
 from pipeline.cli import Command
 from pipeline.errors import InputError, SetupError
-from stages.formats.cloud_io import OUTPUT_SUFFIXES, read_cloud, write_normals
+from pipeline.files import refuse_overwriting
+from stages.formats.cloud_io import OUTPUT_SUFFIXES, output_files, read_cloud, write_normals
 from stages.formats.model_file import load_model_file
-from stages.ops.estimate import BLOCK, estimate_normals
+from stages.ops.baselines import MAX_JET_DEGREE, jet_coefficient_count
+from stages.ops.estimate import BLOCK, estimate_normals_checked
 from stages.ops.orient_mst import orient_mst
 from stages.ops.pca import cloud_degeneracy
 from stages.training.inference import cloud_normals
@@ -46,8 +48,34 @@ def _args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--orient", choices=("mst", "neural_gf"), default=None,
                         help="orient the normals consistently: Hoppe's MST, or the sign of a neural gradient field "
                              "(CPU profile, about a minute per 100k points)")
+    parser.add_argument("--strict", action="store_true",
+                        help="refuse a cloud where some point's k neighbours have no plane (they coincide or lie on one "
+                             "line; without it such points are counted in one warning line)")
     parser.add_argument("--out", type=Path, default=None,
                         help="output .ply (points + normals), .xyz (+ .normals) or .normals; default CLOUD.normals.ply")
+
+
+def _check_sizes(args: argparse.Namespace) -> None:
+    """Refuse a --k or --degree that no cloud could take (a usage error, before the cloud is read); a k beyond the
+    cloud's size is the cloud's fault and is refused once it is read."""
+    if not 1 <= args.degree <= MAX_JET_DEGREE:
+        raise SetupError(f"--degree {args.degree}: must be in [1, {MAX_JET_DEGREE}]")
+    lowest = {"pca": 3, "jet": jet_coefficient_count(args.degree)}.get(args.method)
+    if lowest is not None and args.k < lowest:
+        raise SetupError(f"--k {args.k}: --method {args.method}"
+                         + (f" at --degree {args.degree}" if args.method == "jet" else "") + f" needs k >= {lowest}")
+
+
+def _planeless(args: argparse.Namespace, planeless) -> None:
+    """Refuse (``--strict``) or flag in one stderr line the points whose neighbourhood has no plane: their normals
+    are some unit vector orthogonal to the neighbourhood's line (any where its points coincide), valid-looking and
+    meaningless."""
+    count, first = int(planeless.sum()), int(planeless.argmax())
+    problem = (f"{args.cloud}: {count} of {len(planeless)} points (the first: point {first}) have {args.k} nearest "
+               "neighbours that coincide or lie on one line: no plane fits them, so their normals are arbitrary")
+    if args.strict:
+        raise InputError(problem)
+    print(f"normals: warning: {problem} (written anyway; --strict refuses)", file=sys.stderr)
 
 
 def cmd_estimate(args: argparse.Namespace, ws: None) -> int:
@@ -56,6 +84,7 @@ def cmd_estimate(args: argparse.Namespace, ws: None) -> int:
 
     if args.checkpoint is not None and args.method != "model":
         raise SetupError("--checkpoint FILE goes with --method model")
+    _check_sizes(args)
     out = args.out or args.cloud.with_name(args.cloud.stem + ".normals.ply")
     # checked before the work, so a bad --out does not cost the whole estimate
     if out.is_dir():
@@ -64,6 +93,7 @@ def cmd_estimate(args: argparse.Namespace, ws: None) -> int:
         raise SetupError(f"--out {out}: folder {out.parent} does not exist")
     if out.suffix.lower() not in OUTPUT_SUFFIXES:
         raise SetupError(f"--out {out}: unknown output format {out.suffix!r} (use {', '.join(OUTPUT_SUFFIXES)})")
+    refuse_overwriting(output_files(out), [args.cloud])
     model = None
     if args.method == "model":
         from stages import pretrained
@@ -80,17 +110,22 @@ def cmd_estimate(args: argparse.Namespace, ws: None) -> int:
         task = progress.add_task(model.label if model else f"{args.method} k={args.k}", total=len(points))
         advance = lambda n: progress.advance(task, n)  # noqa: E731
         try:
-            normals = (cloud_normals(points, model, on_block=advance) if model else
-                       estimate_normals(points, args.method, args.k, args.degree, on_block=advance))
+            if model:
+                normals, planeless = cloud_normals(points, model, on_block=advance), None
+            else:
+                normals, planeless = estimate_normals_checked(points, args.method, args.k, args.degree,
+                                                              on_block=advance)
         except ValueError as exc:
             raise InputError(f"{args.cloud}: {exc}") from None
+    if planeless is not None and planeless.any():
+        _planeless(args, planeless)
     if args.orient == "mst":
         normals = orient_mst(points, normals)
     elif args.orient == "neural_gf":
         from stages.training.neural_field import NeuralGFConfig, orient_neural_gf
 
         normals = orient_neural_gf(points, normals, NeuralGFConfig.cpu())
-    files = write_normals(out, points, normals)
+    files = write_normals(out, points, normals, protect=(args.cloud,))
     measured = accuracy_class(args.method, args.k) if args.checkpoint is None else ""
     how = (model.label if model else f"{args.method}, k={args.k}") + (
         f", oriented by {args.orient}" if args.orient else ", unoriented") + (

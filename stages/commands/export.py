@@ -2,12 +2,14 @@
 benchmark (``--test-only``: a test block, as FamousShape, predicted by another dataset's network), other tools'
 predicted normals in as table rows.
 
-export writes, per shape, ``X.xyz`` and ``X.normals`` (``%.6f``, as PCPNet's files) and ``X.pidx`` (one index per
-line), plus list files named as PCPNet names them (``trainingset.txt``, ``testset_no_noise.txt``, ...).
+export writes, per shape, ``X.xyz`` and ``X.normals`` (each float32 value's shortest round-trip text, so the files
+read back as the stored cloud) and ``X.pidx`` (one index per line), the three whole or none, plus list files named as
+PCPNet names them (``trainingset.txt``, ``testset_no_noise.txt``, ...).
 """
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,18 +17,21 @@ import yaml
 
 from pipeline.api import Workspace
 from pipeline.cli import Command
-from pipeline.errors import SetupError
+from pipeline.errors import EXIT_CODES, SetupError, worst
+from pipeline.files import read_regular, write_whole
 from pipeline.manifest import datasets_file
 from stages.datasets import PCPNET_TEST_LISTS
+from stages.formats.cloud_io import text_rows
 
 LIST_NAMES = {"train": "trainingset.txt", **{f"test/{c}": name for c, name in PCPNET_TEST_LISTS.items()}}
 
 
 def write_pcpnet_files(out: Path, name: str, points: np.ndarray, normals: np.ndarray, pidx: np.ndarray) -> None:
-    """Write one cloud in PCPNet's text format: points (N,3), normals (N,3), pidx (P,)."""
-    np.savetxt(out / f"{name}.xyz", points, fmt="%.6f")
-    np.savetxt(out / f"{name}.normals", normals, fmt="%.6f")
-    np.savetxt(out / f"{name}.pidx", pidx, fmt="%d")
+    """Write one cloud in PCPNet's text format, the three files whole or none: points (N,3) f32, normals (N,3) f32,
+    pidx (P,) int."""
+    write_whole({out / f"{name}.xyz": lambda fh: fh.write(text_rows(points)),
+                 out / f"{name}.normals": lambda fh: fh.write(text_rows(normals)),
+                 out / f"{name}.pidx": lambda fh: fh.write("".join(f"{i}\n" for i in pidx.tolist()).encode())})
 
 
 def export(ws: Workspace, dataset: str, out: Path, shapes: list[str] | None = None, *, scheduler: str = "threads",
@@ -49,7 +54,8 @@ def export(ws: Workspace, dataset: str, out: Path, shapes: list[str] | None = No
     for group, members in view.groups.items():
         chosen = [m for m in members if m in wanted]
         if chosen and group in LIST_NAMES:
-            (out / LIST_NAMES[group]).write_text("".join(f"{m}\n" for m in chosen))
+            text = "".join(f"{m}\n" for m in chosen).encode()
+            write_whole({out / LIST_NAMES[group]: lambda fh, text=text: fh.write(text)})
     return wanted
 
 
@@ -74,33 +80,53 @@ def _manifest_flag(to: Path) -> str:
 
 
 def _read_manifest(path: Path) -> dict:
-    return (yaml.safe_load(path.read_text()) if path.is_file() else None) or {}
+    """The datasets file's YAML as data ({} where it is absent); the file was validated by the manifest loader."""
+    if not path.exists():
+        return {}
+    return yaml.safe_load(read_regular(path, SetupError, "a YAML datasets file").decode("utf-8")) or {}
+
+
+def _put_back(to: Path, before: bytes | None) -> None:
+    """The datasets file as it was before an entry was recorded (absent if it was)."""
+    if before is None:
+        to.unlink(missing_ok=True)
+    else:
+        write_whole({to: lambda fh: fh.write(before)})
 
 
 def _record_and_run(ws: Workspace, args: argparse.Namespace, name: str, entry: dict, stage: str):
     """Write ``entry`` as dataset ``name`` into the manifest file ``args.to`` (kept with its other datasets), then
-    compute ``stage`` for it with that file merged last, printing each failed unit. Returns (workspace, report)."""
+    compute ``stage`` for it with that file merged last. Returns (workspace, exit code).
+
+    Where a unit fails, the file is put back as it was, so a later command never meets an entry whose data cannot be
+    read, and each failure is one stderr line, once per problem: the generator's six clouds of one bad mesh fail
+    alike and are one line."""
     to = args.to
-    before = to.read_text() if to.is_file() else None
+    before = read_regular(to, SetupError, "a YAML datasets file") if to.exists() else None
     manifest = _read_manifest(to)
     manifest.setdefault("datasets", {})[name] = entry
-    to.write_text(yaml.safe_dump(manifest, sort_keys=False))
+    text = yaml.safe_dump(manifest, sort_keys=False).encode()
+    write_whole({to: lambda fh: fh.write(text)})
     # last, so the entry just written is the one computed, even where a --manifest file names the same dataset
     others = [p for p in ws.manifest_paths if p.resolve() != to.resolve()]
     ws = Workspace(ws.pipeline, [*others, to], ws.cache.root)
     try:
         ws.view(name)
-    except SetupError:
-        # an entry that does not resolve would break every later command that reads the file: take it back out
-        if before is None:
-            to.unlink()
-        else:
-            to.write_text(before)
+        report = ws.run(datasets=[name], only=[stage], scheduler=args.scheduler, workers=args.workers,
+                        keep_going=True)
+    except BaseException:
+        _put_back(to, before)
         raise
-    report = ws.run(datasets=[name], only=[stage], scheduler=args.scheduler, workers=args.workers, keep_going=True)
+    if report.ok:
+        return ws, EXIT_CODES["ok"]
+    _put_back(to, before)
+    alike: dict[str, list[str]] = {}
     for r in report.failures:
-        print(f"  failed {r.unit}: {r.error}")
-    return ws, report
+        alike.setdefault(r.error, []).append(str(r.unit))
+    for error, units in alike.items():
+        more = f" (and {len(units) - 1} more units alike)" if len(units) > 1 else ""
+        print(f"failed {units[0]}: {error}{more}", file=sys.stderr)
+    return ws, EXIT_CODES[worst(r.kind or "internal" for r in report.failures)]
 
 
 TEST_ONLY_MODEL = "synth"  # the dataset whose network predicts a test-only mesh block unless --model says
@@ -146,12 +172,14 @@ def cmd_add_meshes(args: argparse.Namespace, ws: Workspace) -> int:
         ws.manifest.entry(model)  # an unknown name fails here, in one line, before anything is written
         entry["params"] = {"predict": {"model": model}}
     args.to = args.to or datasets_file()
-    ws, report = _record_and_run(ws, args, args.name, entry, "source")
+    ws, code = _record_and_run(ws, args, args.name, entry, "source")
+    if code != EXIT_CODES["ok"]:
+        return code
     view = ws.view(args.name)
     role = f", test only: predicted by the network of {model!r}" if args.test_only else ""
     print(f"dataset {args.name!r} ({len(view.members)} clouds{role}) added to {args.to}; "
           f"use: normals run{_manifest_flag(args.to)} --dataset {args.name}")
-    return 0 if report.ok else 1
+    return code
 
 
 def _import_args(parser: argparse.ArgumentParser) -> None:
@@ -191,10 +219,12 @@ def cmd_import_normals(args: argparse.Namespace, ws: Workspace) -> int:
     args.to = args.to or datasets_file()
     entry = _read_manifest(args.to).get("datasets", {}).get(args.dataset) or _portable_entry(ws, args.dataset)
     entry.setdefault("imported", {})[args.method] = str(folder)
-    _, report = _record_and_run(ws, args, args.dataset, entry, "imported")
+    _, code = _record_and_run(ws, args, args.dataset, entry, "imported")
+    if code != EXIT_CODES["ok"]:
+        return code
     print(f"method {args.method!r}: normals of {len(found)} of {len(tests)} test shapes imported, recorded in "
           f"{args.to}; tables: normals report{_manifest_flag(args.to)} --dataset {args.dataset}")
-    return 0 if report.ok else 1
+    return code
 
 
 COMMANDS = (

@@ -19,6 +19,7 @@ from pydantic import Field, model_validator
 from pipeline.context import Context
 from pipeline.interrupts import unit_threads
 from pipeline.stage import Dep, Output, Params, Result, Stage
+from pipeline.validation import SEED_MAX
 from stages.ops.global_sampling import global_sample
 
 NAME = "global_sampling"
@@ -37,7 +38,7 @@ class GlobalSamplingParams(Params):
                                                      "readers take, r' if none)")
     draws_train: int = Field(1, ge=1, description="draws per query on training shapes")
     draws_test: int = Field(1, ge=1, description="draws per query on test shapes")
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, le=SEED_MAX)
 
     @model_validator(mode="after")
     def _keep_within_r(self) -> "GlobalSamplingParams":

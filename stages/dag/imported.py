@@ -12,9 +12,10 @@ import numpy as np
 from pipeline.context import Context
 from pipeline.datasets import DatasetView
 from pipeline.errors import InputError
+from pipeline.files import read_regular
 from pipeline.stage import Dep, NoParams, Result, Stage
-from stages.formats.pcpnet_io import parse_float_table
-from stages.normal_rows import KIND, OUTPUT, Row, rows_result
+from stages.formats.pcpnet_io import line_of_row, parse_float_table
+from stages.normal_rows import KIND, OUTPUT, Row, declare_family, rows_result
 from stages.selectors import has_imports, imported_methods
 
 NAME = "imported"
@@ -35,20 +36,23 @@ def compute(ctx: Context, params: NoParams) -> Result:
     rows = []
     for method, folder in imported_methods(ctx.dataset).items():
         path = folder / f"{ctx.member}.normals"
-        if not path.is_file():
+        if not path.exists():
             raise InputError(f"{path}: missing; method {method!r} has no normals for shape {ctx.member!r}")
-        normals = parse_float_table(path, path.read_bytes())
-        if len(normals) == n:
-            normals = normals[pidx]
-        elif len(normals) != len(pidx):
+        data = read_regular(path, InputError, "a .normals file")
+        normals = parse_float_table(path, data)
+        if len(normals) not in (n, len(pidx)):
             raise InputError(f"{path}: {len(normals)} rows; expected {n} (every point) or {len(pidx)} (the .pidx "
                              "points)")
-        zero = np.flatnonzero(np.linalg.norm(normals, axis=1) == 0)
+        read = pidx if len(normals) == n else np.arange(len(pidx))  # the file's rows that become table rows
+        zero = read[np.linalg.norm(normals[read], axis=1) == 0]
         if zero.size:
-            raise InputError(f"{path}:{zero[0] + 1}: zero-length normal")
-        rows.append(normals.astype(np.float32))
+            raise InputError(f"{path}:{line_of_row(data, zero[0])}: zero-length normal ({zero.size} such rows read)")
+        rows.append(normals[read].astype(np.float32))
     return rows_result([Row("imported", name=method) for method in imported_methods(ctx.dataset)], rows, len(pidx))
 
+
+
+declare_family("imported")  # its rows carry no parameters: ``imported`` selects them all
 
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, deps=(Dep("source"),), applies=has_imports, input_files=_files,
               provides=(KIND,), description="normals predicted by other tools, at the evaluation points")

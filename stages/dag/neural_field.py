@@ -22,6 +22,7 @@ from pipeline.context import Context
 from pipeline.datasets import DatasetView
 from pipeline.keys import normalise
 from pipeline.stage import Dep, Output, Params, Result, Stage
+from pipeline.validation import SEED_MAX
 from stages.selectors import is_test_shape
 from stages.training.threads import torch_build
 
@@ -31,7 +32,7 @@ VERSION = 1
 
 class NeuralFieldParams(Params):
     profile: Literal["cpu", "paper"] = Field("cpu", description="cpu: ~45 s per 100k cloud on CPU; paper: a GPU fit")
-    seed: int = Field(2023, ge=0, description="the fit's only source of randomness (NeuralGF's default 2023)")
+    seed: int = Field(2023, ge=0, le=SEED_MAX, description="the fit's only source of randomness (NeuralGF's default 2023)")
 
 
 OUTPUTS = (Output("normals", ("P", 3), "float32"),)

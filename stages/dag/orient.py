@@ -26,8 +26,10 @@ import numpy as np
 from pydantic import Field, field_validator
 
 from pipeline.context import Context
-from pipeline.stage import Dep, Params, Result, Retired, Stage
-from stages.normal_rows import KIND, OUTPUT, matches, parse_selector, rows_of, rows_result
+from pipeline.errors import SetupError
+from pipeline.stage import Dep, Derived, Params, Result, Retired, Stage
+from stages.dag.baseline import BaselineParams, method_rows
+from stages.normal_rows import KIND, OUTPUT, matches, parse_selector, rows_of, rows_result, unmatched
 from stages.ops.estimate import estimate_normals
 from stages.ops.orient_mst import graph_neighbours, orient_mst, orient_through_cloud, sign_correct
 from stages.selectors import is_test_shape
@@ -91,8 +93,24 @@ def _uses_field(params: OrientParams) -> bool:
     return "neural_gf" in params.methods
 
 
+def refuse_unmatched_sources(sources: tuple[str, ...], pca_k: tuple[int, ...], jet_k: int,
+                             jet_degree: int) -> None:
+    """SetupError for a selector of ``sources`` that selects no row that can exist under these baseline settings,
+    which would silently drop its oriented rows from Table 2; asks nothing (None). A ``Derived`` rule, so that the
+    plan calls it with the settled parameters of both stages before anything runs."""
+    rows = method_rows(BaselineParams(pca_k=pca_k, jet_k=jet_k, jet_degree=jet_degree))
+    for selector in sources:
+        problem = unmatched(selector, rows)
+        if problem is not None:
+            raise SetupError(f"orient.sources: {problem}")
+    return None
+
+
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=OrientParams,
-              deps=(Dep("source"), Dep("neural_field", when=_uses_field)), reads=(KIND,), provides=(KIND,),
+              deps=(Dep("source", derive=(Derived("normal_tolerance", ("sources", "baseline.pca_k", "baseline.jet_k",
+                                                                           "baseline.jet_degree"),
+                                                  refuse_unmatched_sources),)),
+                    Dep("neural_field", when=_uses_field)), reads=(KIND,), provides=(KIND,),
               applies=is_test_shape, retired_params={"neural_gf_profile": Retired("cpu", "neural_field.profile"),
                               "seed": Retired(2023, "neural_field.seed")},
               description="MST or neural-gradient-field orientation of unoriented rows")

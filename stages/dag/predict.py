@@ -19,7 +19,7 @@ from pydantic import Field
 
 from pipeline.errors import InputError
 from pipeline.stage import Dep, Derived, Params, Result, Stage
-from stages.normal_rows import KIND, OUTPUT, Row, rows_result
+from stages.normal_rows import KIND, OUTPUT, Row, declare_family, rows_result
 from stages.ops.patches import ShapeArrays
 from stages.selectors import is_test_shape
 from stages.training.inference import load_network, predict_normals
@@ -72,6 +72,9 @@ def has_model(view: DatasetView, params: PredictParams) -> bool:
     without ``model`` has baseline rows only)."""
     return params.model is not None or bool(view.groups.get("train"))
 
+
+
+declare_family("network")  # its rows carry no parameters: ``network`` selects them all
 
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=PredictParams, key_extra=key_extra,
               deps=(Dep("source"), Dep("queries"), Dep("knn"),

@@ -19,7 +19,7 @@ from pipeline.datasets import DatasetView
 from pipeline.stage import Dep, Derived, Params, Result, Stage
 from stages import pretrained
 from stages.formats.model_file import load_model_file
-from stages.normal_rows import KIND, OUTPUT, Row, rows_result
+from stages.normal_rows import KIND, OUTPUT, Row, declare_family, rows_result
 from stages.ops.patches import ShapeArrays
 from stages.ops.pca import patch_radius, pca_frames
 from stages.selectors import is_test_shape
@@ -76,6 +76,9 @@ def global_points(model: str | None) -> int | None:
 def key_extra(view: DatasetView, shape: str | None, params: PretrainedParams) -> dict:
     return torch_build(uses_cuda=False)
 
+
+
+declare_family("network")  # its rows carry no parameters: ``network`` selects them all
 
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=PretrainedParams, key_extra=key_extra,
               input_files=model_files,

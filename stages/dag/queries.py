@@ -13,6 +13,7 @@ from pydantic import Field
 
 from pipeline.context import Context
 from pipeline.stage import Dep, Output, Params, Result, Stage
+from pipeline.validation import SEED_MAX
 
 NAME = "queries"
 VERSION = 1
@@ -20,7 +21,7 @@ VERSION = 1
 
 class QueriesParams(Params):
     pool: int | Literal["all"] = Field(20000, description="training queries per shape (docs/method.md §2.2), or 'all'")
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, le=SEED_MAX)
 
 
 OUTPUTS = (Output("ids", ("Q",), "int32", fill=-1),)

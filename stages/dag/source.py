@@ -17,6 +17,7 @@ from pydantic import Field
 from pipeline.context import Context
 from pipeline.datasets import DatasetView
 from pipeline.errors import InputError
+from pipeline.files import read_regular
 from pipeline.stage import Output, Params, Result, Stage
 from stages.formats.cloud_formats import check_declared_counts
 from stages.naming import parse_shape_name
@@ -67,12 +68,10 @@ def _generator_settings(view: DatasetView, shape: str | None, params: SourcePara
 
 
 def _read(path: Path, meta: dict) -> bytes:
-    if path.is_dir():
-        raise InputError(f"{path}: is a directory (expected a file)")
-    if not path.is_file():
+    if not path.exists():
         list_name, line = meta["listed_in"]
         raise InputError(f"{list_name}:{line}: names shape {path.stem!r} but {path} is missing")
-    data = path.read_bytes()
+    data = read_regular(path, InputError)
     expected = meta["checksums"].get(path.name)
     if expected is not None:
         actual = hashlib.sha256(data).hexdigest()
@@ -110,10 +109,11 @@ def _read_pcpnet(shape: str, meta: dict, params: SourceParams) -> tuple[np.ndarr
     root = Path(meta["root"])
     xyz_path, normals_path, pidx_path = (root / f"{shape}{s}" for s in SUFFIXES)
     points = parse_float_table(xyz_path, _read(xyz_path, meta))
-    normals = parse_float_table(normals_path, _read(normals_path, meta))
+    normals_data = _read(normals_path, meta)
+    normals = parse_float_table(normals_path, normals_data)
     if normals.shape[0] != points.shape[0]:
         raise InputError(f"{normals_path}: {normals.shape[0]} normals for {points.shape[0]} points in {xyz_path.name}")
-    normals = check_unit_normals(normals_path, normals, params.normal_tolerance)
+    normals = check_unit_normals(normals_path, normals, params.normal_tolerance, normals_data)
     pidx = parse_pidx(pidx_path, _read(pidx_path, meta), points.shape[0])
     return points.astype(np.float32), normals.astype(np.float32), pidx
 

@@ -31,6 +31,7 @@ from pydantic import Field
 from pipeline.context import Context
 from pipeline.datasets import DatasetView
 from pipeline.stage import Dep, Derived, Output, Params, Result, Stage
+from pipeline.validation import SEED_MAX
 from stages.ops.patches import ShapeArrays
 from stages.training.stream import TrainingShape
 from stages.training.threads import torch_build
@@ -49,7 +50,7 @@ class TrainParams(Params):
     weighting: Literal["c_s", "c_n", "none"] = Field("c_n", description="per-sample confidence: Ours(S), Ours(N)")
     target: Literal["gt", "cnd"] = Field("gt", description="'cnd': CMG-Net's modified GT as the targets (§8)")
     epochs: int | None = Field(None, ge=1, description="override the profile's epochs")
-    seed: int = Field(2022, ge=0)
+    seed: int = Field(2022, ge=0, le=SEED_MAX)
     workers: int = Field(0, ge=0, description="DataLoader workers (batches are the same for any count)")
     threads: int = Field(1, ge=1, description="torch intra-op threads; the weights depend on it, so it is fixed")
     global_branch: bool = True

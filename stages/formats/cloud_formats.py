@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError
+from pipeline.files import not_regular, read_regular
 from stages.formats.pcpnet_io import parse_float_table, text_problem
 
 _PCD_TYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("I", 4): "<i4", ("U", 4): "<u4", ("I", 2): "<i2", ("U", 2): "<u2",
@@ -22,19 +23,28 @@ _PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "i2", "ushort": "u2", "int":
               "uint32": "u4", "float32": "f4", "float64": "f8"}
 _PLY_FORMATS = {"ascii": None, "binary_little_endian": "<", "binary_big_endian": ">"}
 
+# A header is a few dozen lines; one that has not ended by here is a body read as a header (its last line missing).
+HEADER_LIMIT = 1 << 20
+
+
 def _header_lines(data: bytes, last: bytes, path: Path, kind: str):
-    """Yield (line number, text, offset just past the line) of a header up to and including the line ``last``."""
+    """Yield (line number, text, offset just past the line) of a header up to and including the line ``last``,
+    within the first HEADER_LIMIT bytes."""
     offset = number = 0
+    missing = f"{path}: {kind} header has no {last.decode()} line"
     while True:
-        end = data.find(b"\n", offset)
+        end = data.find(b"\n", offset, HEADER_LIMIT)
         if end < 0:
-            raise InputError(f"{path}: {kind} header has no {last.decode()} line")
+            raise InputError(missing + (f" in its first {HEADER_LIMIT >> 20} MiB" if len(data) > HEADER_LIMIT else ""))
         raw = data[offset:end]
         offset, number = end + 1, number + 1
         try:
             text = raw.decode("ascii").strip()
         except UnicodeDecodeError:
-            raise InputError(f"{path}:{number}: {kind} header line is not ASCII text") from None
+            if number == 1:
+                raise InputError(f"{path}:1: {kind} header line is not ASCII text") from None
+            # the binary body follows a header whose last line is missing
+            raise InputError(f"{missing} (line {number} is binary data, not header text)") from None
         yield number, text, offset
         if text.split()[:1] == [last.decode()]:
             return
@@ -269,11 +279,12 @@ def check_declared_counts(path: Path) -> None:
     """Refuse a PLY, OFF or binary STL mesh whose header's counts disagree with its body, before trimesh reads it
     without a word (the generator's meshes); files of other suffixes are left to their reader."""
     path = Path(path)
-    if path.is_dir():
-        raise InputError(f"{path}: is a directory (expected a mesh file)")
+    problem = not_regular(path, "a mesh file")
+    if problem is not None:
+        raise InputError(problem)
     check = {".ply": read_ply, ".off": check_off, ".stl": check_stl}.get(path.suffix.lower())
     if check is not None:
-        data = path.read_bytes()
+        data = read_regular(path, InputError, "a mesh file")
         if not data.strip():
             raise InputError(f"{path}: empty file")
         check(path, data)

@@ -8,15 +8,22 @@ from __future__ import annotations
 
 import codecs
 import io
+import itertools
 import math
+import re
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.errors import InputError
+from pipeline.files import read_regular
 
 # Every stored cloud is float32: a finite float64 beyond this would become inf on the cast.
 FLOAT32_MAX = float(np.finfo(np.float32).max)
+# A list file names shapes, a few dozen bytes a line: 16 MiB is some 500 000 names, beyond any benchmark.
+LIST_LIMIT = 16 << 20
+# An index as every reader writes one: ASCII digits (Python's int() also reads "12_3" and other scripts' digits)
+_INDEX = re.compile(rb"[+-]?[0-9]+")
 # The 4-byte marks first: UTF-32-LE's mark begins with UTF-16-LE's.
 _BOMS = ((codecs.BOM_UTF32_LE, "UTF-32"), (codecs.BOM_UTF32_BE, "UTF-32"), (codecs.BOM_UTF16_LE, "UTF-16"),
          (codecs.BOM_UTF16_BE, "UTF-16"))
@@ -60,6 +67,8 @@ def _first_bad_line(path: Path, data: bytes, columns: int, first_line: int) -> s
         for column, token in enumerate(tokens, start=1):
             text = token.decode("utf-8", errors="replace")
             try:
+                if b"_" in token:  # Python's float() reads 1_000.5; no cloud format or other reader does
+                    raise ValueError(text)
                 value = float(token)
             except ValueError:
                 return f"{path}:{number}: column {column} is not a number: {text!r}"
@@ -93,19 +102,27 @@ def parse_float_table(path: Path, data: bytes, columns: int = 3, first_line: int
     raise InputError(_first_bad_line(path, data, columns, first_line))
 
 
-def check_unit_normals(path: Path, normals: np.ndarray, tolerance: float) -> np.ndarray:
+def line_of_row(data: bytes, row: int, first_line: int = 1) -> int:
+    """The line of ``data`` (the first counted as ``first_line``) that holds table row ``row`` (0-based), blank lines
+    skipped as ``parse_float_table`` skips them. Only for error messages: it scans the lines."""
+    rows = (n for n, line in enumerate(data.splitlines(), start=first_line) if line.strip())
+    return next(itertools.islice(rows, row, None), first_line + row)
+
+
+def check_unit_normals(path: Path, normals: np.ndarray, tolerance: float, data: bytes = b"") -> np.ndarray:
     """Renormalise rows whose length is within ``tolerance`` of 1; refuse zero or far-from-unit rows.
 
-    normals: (N, 3) float64. Returns (N, 3) float64 unit rows. Lines in messages are 1-based rows.
+    normals: (N, 3) float64, parsed from ``data`` (the file's bytes, for the line numbers of messages; without them
+    a message counts rows). Returns (N, 3) float64 unit rows.
     """
     length = np.linalg.norm(normals, axis=1)
     zero = np.flatnonzero(length == 0.0)
     if zero.size:
-        raise InputError(f"{path}:{zero[0] + 1}: zero-length normal ({zero.size} such rows)")
+        raise InputError(f"{path}:{line_of_row(data, zero[0])}: zero-length normal ({zero.size} such rows)")
     off = np.flatnonzero(np.abs(length - 1.0) > tolerance)
     if off.size:
         i = off[0]
-        raise InputError(f"{path}:{i + 1}: normal length {length[i]:.6g} is not unit "
+        raise InputError(f"{path}:{line_of_row(data, i)}: normal length {length[i]:.6g} is not unit "
                          f"(tolerance {tolerance:g}; {off.size} such rows)")
     return normals / length[:, None]
 
@@ -121,12 +138,9 @@ def parse_pidx(path: Path, data: bytes, n_points: int) -> np.ndarray:
         tokens = raw.split()
         if not tokens:
             continue
-        if len(tokens) == 1:
-            try:
-                values.append((int(tokens[0]), number))
-                continue
-            except ValueError:
-                pass
+        if len(tokens) == 1 and _INDEX.fullmatch(tokens[0]):
+            values.append((int(tokens[0]), number))
+            continue
         problem = text_problem(path, data)
         if problem is not None:
             raise InputError(problem)
@@ -149,10 +163,9 @@ def parse_pidx(path: Path, data: bytes, n_points: int) -> np.ndarray:
 
 
 def read_list_file(path: Path) -> list[tuple[str, int]]:
-    """Shape names of a PCPNet list file with their 1-based line numbers (blank lines skipped)."""
-    if path.is_dir():
-        raise InputError(f"{path}: is a directory (expected a list file)")
-    data = strip_utf8_bom(path.read_bytes())
+    """Shape names of a PCPNet list file with their 1-based line numbers (blank lines skipped); a file that is not
+    regular or holds more than LIST_LIMIT bytes is refused before it is read."""
+    data = strip_utf8_bom(read_regular(path, InputError, "a list file", limit=LIST_LIMIT))
     problem = text_problem(path, data)
     if problem is not None:
         raise InputError(problem)

@@ -4,6 +4,7 @@ Both take the cloud and a kNN index and return one unit normal per query:
 
     pca_normals(points (N,3) f32|f64, idx (Q,K) i32, k)            -> (Q,3) f32
     jet_normals(points (N,3) f32|f64, idx (Q,K) i32, k, degree=2)  -> (Q,3) f32
+    planeless_neighbourhoods(points, idx, k)                       -> (Q,) bool, True where no plane fits
 
 idx[q, j] = i means point i is the j-th nearest neighbour of query q (j=0 the query itself); rows are sorted by
 distance and hold no padding. Only the first k columns are read, so one kNN at the largest k serves every smaller k.
@@ -18,13 +19,14 @@ import numpy as np
 
 from pipeline.validation import Count, check, int_in
 from stages.ops._checks import check_float_rows
+from stages.ops.pca import LINE_SPREAD
 
-__all__ = ["pca_normals", "jet_normals", "jet_coefficient_count"]
+__all__ = ["pca_normals", "jet_normals", "jet_coefficient_count", "planeless_neighbourhoods"]
 
 # About 16 MiB of float64 per (rows, k, width) temporary: large enough that per-block overhead is negligible, small
 # enough that k = 450 over 100k queries never holds the whole gathered neighbourhood tensor.
 _BLOCK_FLOATS = 1 << 21
-_MAX_JET_DEGREE = 4
+MAX_JET_DEGREE = 4
 
 
 def jet_coefficient_count(degree: int) -> int:
@@ -93,13 +95,35 @@ def jet_normals(
     of 1e-12 times the mean diagonal: negligible for a well-posed fit, and it keeps a degenerate neighbourhood
     (repeated or collinear points) solvable instead of failing the whole block.
     """
-    check("degree", degree, int_in(1, _MAX_JET_DEGREE))
+    check("degree", degree, int_in(1, MAX_JET_DEGREE))
     n_coef = jet_coefficient_count(int(degree))
     points, idx, k, block_rows = _validate(points, idx, k, block_rows, min_k=n_coef, width=n_coef)
     out = np.empty((idx.shape[0], 3), dtype=np.float32)
     for start in range(0, idx.shape[0], block_rows):
         rows = slice(start, start + block_rows)
         out[rows] = _canonical_sign(_jet_block(_offsets(points, idx[rows, :k]), int(degree)))
+    return out
+
+
+def planeless_neighbourhoods(points: np.ndarray, idx: np.ndarray, k: int, *,
+                             block_rows: int | None = None) -> np.ndarray:
+    """(Q,) bool: True where neighbourhood q, the first k columns of idx[q], has no plane.
+
+    points, idx, k, block_rows: as ``pca_normals`` (3 <= k <= K). A neighbourhood has no plane when its points all
+    coincide (the rule ``pca_frames`` refuses a patch by: it has no radius) or lie on one line: its second principal
+    spread (standard deviation) is at most ``LINE_SPREAD`` of its first, the rule ``cloud_degeneracy`` applies to a
+    whole cloud. ``pca_normals`` and ``jet_normals`` give such a neighbourhood some unit vector orthogonal to its
+    line (any unit vector where its points coincide): a valid-looking normal that means nothing.
+    """
+    points, idx, k, block_rows = _validate(points, idx, k, block_rows, min_k=3, width=3)
+    coords = np.ascontiguousarray(points.T)
+    out = np.empty(idx.shape[0], dtype=bool)
+    for start in range(0, idx.shape[0], block_rows):
+        rows = slice(start, start + block_rows)
+        xx, yy, zz, xy, xz, yz = _centroid_covariances(coords, idx[rows, :k])
+        scatter = np.stack([np.stack([xx, xy, xz], -1), np.stack([xy, yy, yz], -1), np.stack([xz, yz, zz], -1)], 1)
+        spread = np.sqrt(np.clip(np.linalg.eigvalsh(scatter), 0, None))  # ascending
+        out[rows] = spread[:, 1] <= LINE_SPREAD * spread[:, 2]
     return out
 
 

@@ -19,10 +19,11 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ThreadPoolExecutor
+from typing import NamedTuple
 
 import numpy as np
 
-from stages.ops.baselines import jet_coefficient_count, jet_normals, pca_normals
+from stages.ops.baselines import jet_coefficient_count, jet_normals, pca_normals, planeless_neighbourhoods
 from stages.ops.knn import KnnIndex
 
 # Rows per block: measured 2000 / 5000 / 10000 on a 100k cloud at k = 112; small blocks keep the gathered
@@ -34,10 +35,30 @@ BLOCK = 2000
 ONE_SHOT_ENTRIES = 1 << 24
 
 
+class CheckedNormals(NamedTuple):
+    """normals (N,3) float32 as ``estimate_normals``; planeless (N,) bool, True where point i's neighbourhood has
+    no plane (``planeless_neighbourhoods``), so normals[i] is arbitrary."""
+
+    normals: np.ndarray
+    planeless: np.ndarray
+
+
 def estimate_normals(points: np.ndarray, method: str = "pca", k: int = 112, degree: int = 2,
                      on_block=None) -> np.ndarray:
     """(N,3) float32 unit normals of points (N,3) by ``pca`` or ``jet`` over each point's k nearest neighbours
     (itself included). ``on_block(done)`` is called after each block of queries with its row count."""
+    return _estimate(points, method, k, degree, on_block, None)
+
+
+def estimate_normals_checked(points: np.ndarray, method: str = "pca", k: int = 112, degree: int = 2,
+                             on_block=None) -> CheckedNormals:
+    """``estimate_normals`` and which points' neighbourhoods have no plane, from the same neighbour sets."""
+    planeless = np.empty(len(points), dtype=bool)
+    return CheckedNormals(_estimate(points, method, k, degree, on_block, planeless), planeless)
+
+
+def _estimate(points: np.ndarray, method: str, k: int, degree: int, on_block, planeless: np.ndarray | None):
+    """The normals; ``planeless[i]`` set for every point where it is given."""
     if method not in ("pca", "jet"):
         raise ValueError(f"method must be 'pca' or 'jet'; got {method!r}")
     lowest = 3 if method == "pca" else jet_coefficient_count(degree)
@@ -49,6 +70,8 @@ def estimate_normals(points: np.ndarray, method: str = "pca", k: int = 112, degr
     def fit(ids: np.ndarray, idx: np.ndarray) -> int:
         normals[ids] = (pca_normals(index.points, idx, k) if method == "pca"
                         else jet_normals(index.points, idx, k, degree=degree))
+        if planeless is not None:
+            planeless[ids] = planeless_neighbourhoods(index.points, idx, k)
         return len(ids)
 
     if index.n * k <= ONE_SHOT_ENTRIES:

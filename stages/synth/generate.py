@@ -97,7 +97,8 @@ def load_mesh(path: str | Path) -> trimesh.Trimesh:
     Polygons are split into triangles by trimesh; a file with several objects is concatenated into one mesh.
 
     Raises:
-        ValueError: naming the file, when it is missing, cannot be parsed, has no triangles or non-finite vertices.
+        ValueError: naming the file, when it is missing, cannot be parsed, has no triangles, vertices of other than
+            3 coordinates, non-finite vertices or no triangle of positive area.
     """
     path = Path(path)
     if not path.is_file():
@@ -110,8 +111,15 @@ def load_mesh(path: str | Path) -> trimesh.Trimesh:
         raise ValueError(f"mesh file {str(path)!r} cannot be read: {exc}") from exc
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ValueError(f"mesh file {str(path)!r} has no triangles")
-    if not np.isfinite(mesh.vertices).all():
+    vertices = np.asarray(mesh.vertices)
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        # trimesh keeps an OBJ's "v 1 2" as a 2-column array
+        raise ValueError(f"mesh file {str(path)!r} has vertices of {vertices.shape[-1]} coordinates (expected 3)")
+    if not np.isfinite(vertices).all():
         raise ValueError(f"mesh file {str(path)!r} has non-finite vertex coordinates")
+    if not (mesh.area_faces > 0).any():
+        raise ValueError(f"mesh file {str(path)!r} has no triangle of positive area ({len(mesh.faces)} triangles, "
+                         "all degenerate): there is no surface to sample")
     return mesh
 
 

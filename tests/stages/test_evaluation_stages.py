@@ -156,9 +156,12 @@ def test_estimate_pca_on_a_sphere_is_radial_and_round_trips_through_ply(tmp_path
     cloud = trimesh.load(tmp_path / "s.ply")
     assert np.allclose(cloud.vertices, points, atol=1e-6)
     header = (tmp_path / "s.ply").read_bytes().split(b"end_header\n")[0].decode()
-    assert "property float nx" in header
-    body = np.frombuffer((tmp_path / "s.ply").read_bytes()[len(header) + len("end_header\n"):], dtype="<f4")
-    normals = body.reshape(-1, 6)[:, 3:]
+    # text points are not float32 values, so they are kept as float64; the normals are float32
+    assert "property double x" in header and "property float nx" in header
+    rows = np.dtype([(a, "<f8") for a in "xyz"] + [("n" + a, "<f4") for a in "xyz"])
+    body = np.frombuffer((tmp_path / "s.ply").read_bytes()[len(header) + len("end_header\n"):], dtype=rows)
+    assert (np.stack([body[a] for a in "xyz"], axis=1) == np.loadtxt(tmp_path / "s.xyz")).all()
+    normals = np.stack([body["n" + a] for a in "xyz"], axis=1)
     assert np.abs((normals * points).sum(1)).min() > 0.99
     jet = estimate_normals(points, "jet", 30)
     assert np.abs((jet * points).sum(1)).min() > 0.999

@@ -15,7 +15,7 @@ from stages.app import PIPELINE, SHIPPED_MANIFEST
 from stages.commands import report
 from stages.dag.baseline import BaselineParams, method_rows
 from stages.dag.orient import OrientParams
-from stages.normal_rows import KIND, OUTPUT, Row, matches, rows_result
+from stages.normal_rows import KIND, OUTPUT, Row, declare_family, matches, rows_result
 from stages.selectors import is_test_shape
 
 PARAMS = {"knn": {"k": 128}, "global_sampling": {"r": 128}, "queries": {"pool": 100},
@@ -76,6 +76,7 @@ def _toy(ctx, params) -> Result:
 
 TOY = Stage("toy_rows", 1, _toy, (OUTPUT,), params=NoParams, deps=(Dep("source"),), applies=is_test_shape,
             provides=(KIND,))
+declare_family("toy", ("sign",))  # so that orient.sources may select it
 WITH_TOY = dataclasses.replace(PIPELINE, stages=(*PIPELINE.stages, TOY))
 
 
