@@ -33,6 +33,8 @@ from pipeline.api import Workspace, default_cache_dir
 from pipeline.errors import EXIT_CODES, EXIT_MEANINGS, SetupError, classify, describe, worst
 from pipeline.graph import PlanItem
 from pipeline.manifest import DATASETS_ENV, DATASETS_FILE, manifests_in_effect
+from pipeline.remote import RemoteUnavailable
+from pipeline.transfer import transfer_command
 from pipeline.stage import Pipeline, RunSummary
 
 if TYPE_CHECKING:
@@ -54,7 +56,9 @@ class Command:
       one-line error, and finds ``args.dataset`` resolved to that one name;
     - compute: ``--scheduler`` and ``--workers`` (``args.scheduler``, ``args.workers``), for a command that may
       compute units;
-    - cache / manifests: ``--cache`` and ``--manifest``, for a command that reads the cache / the datasets.
+    - cache / manifests: ``--cache`` and ``--manifest``, for a command that reads the cache / the datasets;
+    - remote: ``--no-remote`` (``args.no_remote``), for a command whose plans consult the configured remote (every
+      command that may compute does).
     """
 
     name: str
@@ -66,6 +70,7 @@ class Command:
     compute: bool = False
     cache: bool = True
     manifests: bool = True
+    remote: bool = False
 
 
 STANDARD_HELP = {
@@ -79,6 +84,8 @@ STANDARD_HELP = {
     "--scheduler": "where units compute: sync | threads | processes | a dask.distributed scheduler ADDRESS "
                    "(default threads)",
     "--workers": "local worker count (default: one per core)",
+    "--no-remote": "compute missing stores here instead of pulling them from the configured remote "
+                   "($NORMALS_REMOTE or a datasets file's 'remote')",
 }
 
 
@@ -126,6 +133,8 @@ def _standard(parser: argparse.ArgumentParser, command: Command) -> None:
     if command.compute:
         parser.add_argument("--scheduler", default="threads", help=STANDARD_HELP["--scheduler"])
         parser.add_argument("--workers", type=int, default=None, help=STANDARD_HELP["--workers"])
+    if command.compute or command.remote:
+        parser.add_argument("--no-remote", action="store_true", help=STANDARD_HELP["--no-remote"])
 
 
 def _targets(parser: argparse.ArgumentParser) -> None:
@@ -152,13 +161,20 @@ def _print_plan(plan: list[PlanItem]) -> None:
 
     table = Table("stage", "unit", "action", "reason", box=None, pad_edge=False)
     for item in plan:
-        style = "yellow" if item.action == "run" else "dim"
+        style = {"run": "yellow", "pull": "cyan"}.get(item.action, "dim")
         table.add_row(item.unit.stage, str(item.unit), item.action,
                       "; ".join(r.detail for r in item.reasons), style=style)
     console = Console()
     console.print(table)
-    runs = sum(i.action == "run" for i in plan)
-    console.print(f"{runs} to run, {len(plan) - runs} to reuse")
+    console.print(plan_counts(plan))
+
+
+def plan_counts(plan: list[PlanItem]) -> str:
+    """``3 to run, 2 to pull, 40 to reuse, 50 not needed`` (pull and not needed only when there are some)."""
+    count = {action: sum(i.action == action for i in plan) for action in ("run", "pull", "reuse", "skip")}
+    parts = [f"{count['run']} to run"] + ([f"{count['pull']} to pull"] if count["pull"] else []) \
+        + [f"{count['reuse']} to reuse"] + ([f"{count['skip']} not needed"] if count["skip"] else [])
+    return ", ".join(parts)
 
 
 def cmd_plan(args: argparse.Namespace, ws: Workspace) -> int:
@@ -171,15 +187,28 @@ def cmd_plan(args: argparse.Namespace, ws: Workspace) -> int:
     return EXIT_OK
 
 
+def plan_or_local(ws: Workspace, keep_going: bool, **kwargs) -> list[PlanItem]:
+    """``ws.plan(**kwargs)``; where the remote cannot be reached, with ``keep_going`` one stderr line and a plan that
+    computes here instead (without it, the RemoteUnavailable: exit class 3)."""
+    try:
+        return ws.plan(**kwargs)
+    except RemoteUnavailable as exc:
+        if not keep_going:
+            raise
+        print(f"normals: warning: {exc}; computing here instead (--keep-going)", file=sys.stderr)
+        ws.use_remote(False)
+        return ws.plan(**kwargs)
+
+
 def cmd_run(args: argparse.Namespace, ws: Workspace) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    plan = ws.plan(**_plan_kwargs(args))
+    plan = plan_or_local(ws, args.keep_going, **_plan_kwargs(args))
     err = Console(stderr=True)
     to_run: dict[str, int] = {}
     for item in plan:
-        if item.action == "run":
+        if item.action in ("run", "pull"):
             to_run[item.unit.stage] = to_run.get(item.unit.stage, 0) + 1
     progress = Progress(TextColumn("{task.description:<16}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                         console=err, disable=args.no_progress or args.quiet or args.json or not err.is_terminal
@@ -207,7 +236,7 @@ def cmd_run(args: argparse.Namespace, ws: Workspace) -> int:
     return EXIT_CODES[worst(r.kind or "internal" for r in failures)]
 
 
-_STATUSES = ("computed", "reused", "failed", "skipped", "not run")
+_STATUSES = ("computed", "pulled", "reused", "unneeded", "failed", "skipped", "not run")
 
 
 def _counts(report: RunReport) -> dict[str, int]:
@@ -276,7 +305,10 @@ def cmd_verify(args: argparse.Namespace, ws: Workspace) -> int:
 
 
 def cmd_gc(args: argparse.Namespace, ws: Workspace) -> int:
-    removed = ws.gc(params=parse_overrides(args.params), dry_run=args.dry_run)
+    keep = None
+    if args.results or args.keep:
+        keep = [*(ws.pipeline.results if args.results else ()), *_split(args.keep)]
+    removed = ws.gc(params=parse_overrides(args.params), dry_run=args.dry_run, keep_stages=keep)
     for path in removed:
         print(("would remove " if args.dry_run else "removed ") + str(path.relative_to(ws.cache.root)))
     print(f"{len(removed)} stores {'to remove' if args.dry_run else 'removed'}")
@@ -318,6 +350,25 @@ def cmd_inspect(args: argparse.Namespace, ws: Workspace) -> int:
     return EXIT_OK
 
 
+def cmd_push(args: argparse.Namespace, ws: Workspace) -> int:
+    return transfer_command(ws, "push", args.remote, args.dataset, _split(args.only), parse_overrides(args.params),
+                            _split(args.stage) or None, args.quiet)
+
+
+def cmd_pull(args: argparse.Namespace, ws: Workspace) -> int:
+    return transfer_command(ws, "pull", args.remote, args.dataset, _split(args.only), parse_overrides(args.params),
+                            _split(args.stage) or None, args.quiet)
+
+
+def _transfer_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("remote", nargs="?", default=None,
+                        help="a folder or URL (file://, http(s):// to pull, s3:// and others with their fsspec "
+                             "package); default: the configured remote")
+    parser.add_argument("--only", action="append", help="target stage(s): these and what they need")
+    parser.add_argument("--stage", action="append", help="copy the stores of these stages only (repeatable)")
+    parser.add_argument("--quiet", action="store_true", help="print nothing but refusals")
+
+
 def _plan_args(parser: argparse.ArgumentParser) -> None:
     _targets(parser)
     parser.add_argument("--json", action="store_true", help="a JSON list of {stage, unit, action, reason, ...}")
@@ -340,6 +391,11 @@ def _status_args(parser: argparse.ArgumentParser) -> None:
 
 def _gc_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dry-run", action="store_true", help="list what would be removed, remove nothing")
+    parser.add_argument("--keep", action="append", metavar="STAGE",
+                        help="keep the stores of these stages only (repeatable); the others are recomputed only where "
+                             "a unit that runs needs them")
+    parser.add_argument("--results", action="store_true",
+                        help="keep the result stores only (trained models and tables), dropping intermediate ones")
 
 
 def _inspect_args(parser: argparse.ArgumentParser) -> None:
@@ -351,8 +407,8 @@ def _inspect_args(parser: argparse.ArgumentParser) -> None:
 
 
 ENGINE_COMMANDS = (
-    Command("plan", "show each unit's action (run/reuse) and why", _plan_args, cmd_plan, params=True,
-            datasets="many"),
+    Command("plan", "show each unit's action (run/pull/reuse/skip) and why", _plan_args, cmd_plan, params=True,
+            datasets="many", remote=True),
     Command("run", "compute what the plan says to run", _run_args, cmd_run, params=True, datasets="many",
             compute=True),
     Command("status", "per stage: complete / missing / stale units", _status_args, cmd_status, params=True,
@@ -360,6 +416,10 @@ ENGINE_COMMANDS = (
     # verify reads every store of the cache, whatever the manifests say
     Command("verify", "re-read every store against its checksums; set corrupt ones aside", None, cmd_verify,
             manifests=False),
+    Command("push", "copy the selection's complete stores to a remote", _transfer_args, cmd_push, params=True,
+            datasets="many"),
+    Command("pull", "fetch the selection's stores a remote holds, each checked before it is published",
+            _transfer_args, cmd_pull, params=True, datasets="many"),
     # gc keeps what the plans of every dataset reference, so it takes no --dataset
     Command("gc", "remove stores no current plan references", _gc_args, cmd_gc, params=True),
     # a stage's own report (inspect confidence, inspect train) computes what it shows
@@ -438,7 +498,7 @@ def main(argv: Sequence[str] | None = None, *, pipeline: Pipeline, shipped_manif
             cache = Path(getattr(args, "cache", None) or default_cache_dir())
             if cache.exists() and not cache.is_dir():  # else mkdir fails deep inside, as an internal error
                 raise SetupError(f"{cache}: is a file, not a cache folder (--cache or $NORMALS_CACHE)")
-            ws = Workspace(pipeline, manifests, cache)
+            ws = Workspace(pipeline, manifests, cache, remote=False if getattr(args, "no_remote", False) else None)
         if command.datasets == "one":
             args.dataset = _one_dataset(ws, args.dataset, command.name)
         return command.func(args, ws)

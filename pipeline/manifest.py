@@ -1,6 +1,7 @@
 """Parses and validates data manifests: which datasets exist, of which source kind, with what settings.
 
-A manifest is YAML: ``{default: NAME, datasets: {NAME: {kind: KIND, params: {STAGE: {PARAM: VALUE}}, ...}}}``.
+A manifest is YAML: ``{default: NAME, datasets: {NAME: {kind: KIND, params: {STAGE: {PARAM: VALUE}}, ...}}}``, and
+optionally ``remote: FOLDER_OR_URL``, the remote of stores that plans consult (pipeline.remote).
 Each dataset entry is validated by the pydantic model its pipeline registers for ``kind``; its optional ``params``
 are that dataset's stage-parameter defaults (command-line ``-p`` still wins). Several files merge in order: a later file's dataset entry
 replaces an earlier one of the same name, and its ``default`` wins. Every error is one line ``file:line: problem``.
@@ -68,8 +69,12 @@ class ManifestEntry:
 
 @dataclass(frozen=True)
 class Manifest:
+    """The merged datasets files. remote: (the URL or folder of the remote of stores a plan consults, the folder a
+    relative one is relative to), from the last file that names one."""
+
     default: str | None
     datasets: Mapping[str, ManifestEntry]
+    remote: tuple[str, Path] | None = None
 
     def entry(self, name: str) -> ManifestEntry:
         if name not in self.datasets:
@@ -122,6 +127,7 @@ def _read(path: Path) -> tuple[Any, yaml.Node | None]:
 def load_manifest(paths: Sequence[Path], kinds: Mapping[str, type[BaseModel]]) -> Manifest:
     """Read, validate and merge manifest files in order."""
     default: str | None = None
+    remote: tuple[str, Path] | None = None
     datasets: dict[str, ManifestEntry] = {}
     for path in paths:
         path = Path(path).resolve()
@@ -130,10 +136,14 @@ def load_manifest(paths: Sequence[Path], kinds: Mapping[str, type[BaseModel]]) -
             continue
         if not isinstance(data, dict):
             raise SetupError(f"{path.name}:1: a manifest must be a mapping with 'datasets' (and optionally 'default')")
-        unknown = sorted(set(data) - {"default", "datasets"})
+        unknown = sorted(set(data) - {"default", "datasets", "remote"})
         if unknown:
             raise SetupError(f"{path.name}:{_line(root, [unknown[0]])}: unknown top-level key {unknown[0]!r}"
-                             " (allowed: default, datasets)")
+                             " (allowed: default, datasets, remote)")
+        if "remote" in data:
+            if not isinstance(data["remote"], str) or not data["remote"]:
+                raise SetupError(f"{path.name}:{_line(root, ['remote'])}: 'remote' must be a folder or URL")
+            remote = (data["remote"], path.parent)
         if "default" in data:
             if not isinstance(data["default"], str):
                 raise SetupError(f"{path.name}:{_line(root, ['default'])}: 'default' must be a dataset name")
@@ -164,4 +174,4 @@ def load_manifest(paths: Sequence[Path], kinds: Mapping[str, type[BaseModel]]) -
             datasets[name] = ManifestEntry(name, model, path, line, params)
     if default is not None and default not in datasets:
         raise SetupError(f"manifest default {default!r} is not a dataset (known: {', '.join(sorted(datasets))})")
-    return Manifest(default, datasets)
+    return Manifest(default, datasets, remote)

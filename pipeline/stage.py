@@ -242,12 +242,15 @@ class Pipeline:
     summarise: what ``run`` shows once its units are done, the domain's result rather than the units':
         ``summarise(workspace, plan, params) -> RunSummary`` (called after a run of ``plan``, a list of PlanItems,
         without failures; ``params`` the run's overrides).
+    results: the stages whose stores are the domain's results, costly and small (a trained model, its tables):
+        what ``gc --results`` keeps and a committed remote carries.
     """
 
     stages: tuple[Stage, ...]
     resolve_dataset: Callable[[Any, str], "DatasetView"]
     dataset_kinds: Mapping[str, type[BaseModel]]
     summarise: Callable[[Any, list[Any], Mapping[str, Mapping[str, Any]]], "RunSummary"] | None = None
+    results: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stages", tuple(self._with_kind_deps(stage) for stage in self.stages))

@@ -37,6 +37,7 @@ PIPELINE = Pipeline(
     resolve_dataset=_resolve,
     dataset_kinds=KINDS,
     summarise=summarise_run,
+    results=("train", "tables"),
 )
 
 

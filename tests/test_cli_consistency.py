@@ -33,7 +33,8 @@ def test_every_command_is_declared_once_and_walked():
     assert {name: _declared(name).name for name in SUBPARSERS} == {name: name for name in SUBPARSERS}
 
 
-@pytest.mark.parametrize("flag", ["-p", "--dataset", "--scheduler", "--workers", "--cache", "--manifest"])
+@pytest.mark.parametrize("flag", ["-p", "--dataset", "--scheduler", "--workers", "--cache", "--manifest",
+                                  "--no-remote"])
 def test_a_standard_option_has_one_action_default_and_help_everywhere(flag):
     found = [(name, _options(name)[flag]) for name in SUBPARSERS if flag in _options(name)]
     assert found, flag
@@ -65,6 +66,10 @@ def test_every_command_that_can_compute_takes_scheduler_and_workers_and_no_other
     computing = {name for name in SUBPARSERS if {"--scheduler", "--workers"} <= set(_options(name))}
     assert computing == COMPUTING
     assert not any({"--scheduler", "--workers"} & set(_options(name)) for name in set(SUBPARSERS) - COMPUTING)
+
+
+def test_plan_and_every_command_that_can_compute_take_no_remote_and_no_other_does():
+    assert {name for name in SUBPARSERS if "--no-remote" in _options(name)} == COMPUTING | {"plan"}
 
 
 def test_estimate_takes_no_cache_manifest_or_dataset():

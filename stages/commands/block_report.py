@@ -50,7 +50,7 @@ def evaluate_blocks(ws: Any, tests: list[str], params: dict, scheduler: str = "t
     plan = ws.plan(tests, only=["tables"], params=params)
     run_missing(ws, plan, scheduler, workers)
     return {name: Evaluated([i for i in plan if i.unit.dataset == name],
-                            ws.open_many("tables", name, params=params, plan=plan)[None]) for name in tests}
+                            ws.open_many("tables", name, params=params, plan=plan)[None], params) for name in tests}
 
 
 def block_table(frames: dict[str, tuple[pd.DataFrame, set[str]]], metric: str, table_name: str,

@@ -24,7 +24,7 @@ import argparse
 import hashlib
 import struct
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -101,10 +101,12 @@ DIGEST_KEY = "normals-inputs"
 
 @dataclass
 class Evaluated:
-    """One parameter setting's results: its plan (what the report opens stores from) and its ``tables`` store."""
+    """One parameter setting's results: its plan (what the report opens stores from), its ``tables`` store and the
+    parameters they were planned under."""
 
     plan: list
     tables: Any
+    params: dict = field(default_factory=dict)
 
     @property
     def key(self) -> str:
@@ -130,7 +132,7 @@ def evaluate_tables(ws: Any, name: str, params: dict, scheduler: str = "threads"
     ``tables`` closure's for ``params``) or one new plan."""
     plan = plan if plan is not None else ws.plan([name], only=["tables"], params=params)
     run_missing(ws, plan, scheduler, workers)
-    return Evaluated(plan, ws.open_many("tables", name, params=params, plan=plan)[None])
+    return Evaluated(plan, ws.open_many("tables", name, params=params, plan=plan)[None], params)
 
 
 def per_shape_frame(tables: Any) -> pd.DataFrame:
@@ -330,8 +332,11 @@ def error_maps(ws: Any, name: str, evaluated: Evaluated, folder: Path, maps: int
         if png_text(path, DIGEST_KEY) != digest:
             todo.append((shape, method, path, digest))
     if todo:
-        stores = ws.open_many("evaluate", name, [t[0] for t in todo], plan=evaluated.plan)
-        sources = ws.open_many("source", name, [t[0] for t in todo], plan=evaluated.plan)
+        # the lazy plan of the tables skips a missing intermediate store: these stores are targets now
+        plan = ws.plan([name], only=["evaluate", "source"], params=evaluated.params)
+        run_missing(ws, plan)
+        stores = ws.open_many("evaluate", name, [t[0] for t in todo], plan=plan)
+        sources = ws.open_many("source", name, [t[0] for t in todo], plan=plan)
         for shape, method, path, digest in todo:
             store, source = stores[shape], sources[shape]
             errors = store["unoriented"][store.attrs["methods"].index(method)]

@@ -221,3 +221,22 @@ def test_push_and_pull_commands(source, tmp_path):
     assert proc.returncode == 1
     refused = [line for line in proc.stderr.splitlines() if line]
     assert len(refused) == 1 and refused[0].startswith("refused gen:t/") and "refused:" in refused[0]
+
+
+def test_two_pulls_at_once_fetch_each_store_once(source, tmp_path):
+    import threading
+
+    source.transfer("push", Remote(tmp_path / "remote"))
+    outcomes: list[str] = []
+
+    def pull() -> None:
+        ws = toy_workspace(tmp_path / "b")
+        outcomes.extend(t.outcome for t in ws.transfer("pull", Remote(tmp_path / "remote")))
+
+    threads = [threading.Thread(target=pull) for _ in range(3)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert sorted(outcomes) == ["present"] * 14 + ["pulled"] * 7  # the unit lock: one fetch per store
+    assert cache_bytes(toy_workspace(tmp_path / "b").cache.root) == cache_bytes(source.cache.root)
