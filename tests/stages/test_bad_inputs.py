@@ -294,7 +294,7 @@ def test_a_full_disk_or_file_size_limit_is_one_line_and_exit_3(tmp_path, capsys,
 
 
 def test_an_os_refusal_outside_a_unit_is_one_line_and_exit_3(tmp_path, capsys, monkeypatch):
-    def refuse(path, points, normals):
+    def refuse(path, points, normals, protect=()):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
 
     monkeypatch.setattr(stages.commands.estimate, "write_normals", refuse)
