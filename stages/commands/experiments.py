@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.cli import Command
-from pipeline.graph import build_params, merge_params
+from pipeline.params import build_params, merge_params
 from pipeline.keys import canonical_json
 
 TABLE_TITLES = {"table1": "Table 1 (confidence weighting)",

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from pipeline.graph import merge_params
+from pipeline.params import merge_params
 from stages.commands.experiments import EXPERIMENTS, experiment_settings, trained_experiments
 from stages.commands.report import evaluate_tables, paper_table, per_shape_frame
 from stages.dag.train import TrainParams

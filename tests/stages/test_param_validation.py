@@ -20,7 +20,7 @@ from pydantic import AllowInfNan, Strict
 from pydantic.fields import FieldInfo
 
 from pipeline.errors import SetupError
-from pipeline.graph import build_params
+from pipeline.params import build_params
 from pipeline.validation import Count, NonNegativeFloat, PositiveFloat, check, int_in
 from stages.app import PIPELINE
 from stages.model.config import LossConfig, NetworkConfig
