@@ -1,0 +1,188 @@
+"""Normal-based point cloud denoising after Lu et al. 2020 (low-rank matrix approximation for geometry filtering):
+filter the normals by a low-rank approximation of each neighbourhood's normal matrix, then move every point to
+agree with the filtered normals (docs/method.md §11).
+
+    filter_normals(normals (N,3) f32|f64, idx (N,k) i32)       -> (N,3) f64 unit, sign of the input kept
+    update_positions(points (N,3), normals (N,3), idx (N,k))   -> (N,3) f64, one position step
+    denoise_points(points (N,3), normals (N,3))                -> Denoised(points (N,3) f64, normals (N,3) f64)
+    feature_spread(normals (N,3), idx (N,k) i32)                -> (N,) f64 in [0, 0.5], the middle eigenvalue
+    sharp_features(normals (N,3), idx (N,k) i32)                -> (N,) bool, feature_spread >= threshold
+
+idx[i, j] = m means point m is the j-th nearest neighbour of point i (j = 0: i itself); there is no fill value
+(k <= N). Normals need no consistent orientation: every quantity here is invariant under flipping any normal.
+
+The normal matrix of point j is M_j = normals[idx[j]] (k,3). Its singular values, scaled by 1/sqrt(k), are
+s = sqrt(eig(M_j^T M_j / k)) (s1^2 + s2^2 + s3^2 = 1): a flat patch has s ~ (1, e, e) with e the normal noise, a
+patch across a sharp edge two large values. Weighted nuclear-norm shrinkage with weights inverse to the values,
+s' = max(s - shrink^2 / s, 0), removes the small ones (noise) and keeps the large ones (the edge's two
+directions). Row i of the shrunk matrix is P_j n_i with P_j = V diag(s'/s) V^T, and point i, which lies in the
+matrices of every j it neighbours, takes the normalised sum of its estimates (sum_j P_j) n_i. A matrix across an
+edge keeps rank 2, so noise within the span of the edge's two normals survives it; a normal-similarity weighted
+mean over each neighbourhood (a bilateral step, the neighbours' normals flipped to the point's side) then removes
+it without averaging across the edge (Lu et al. reach the same by stacking many similar patches into one matrix).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from stages.ops._checks import check_float_rows, check_points
+
+# below this a singular value counts as zero (its direction carries no normal of the patch)
+_TINY = 1e-12
+
+
+class Denoised(NamedTuple):
+    """points (N,3) f64, the moved positions; normals (N,3) f64 unit, the filtered normals they agree with."""
+
+    points: np.ndarray
+    normals: np.ndarray
+
+
+def _check_idx(idx: np.ndarray, n: int) -> np.ndarray:
+    idx = np.asarray(idx)
+    if idx.ndim != 2 or idx.shape[0] != n or idx.dtype.kind not in "iu":
+        raise ValueError(f"idx must be an integer array ({n}, k); got {idx.dtype} {idx.shape}")
+    if idx.size and (idx.min() < 0 or idx.max() >= n):
+        raise ValueError(f"idx must hold point ids in [0, {n}); got values in [{idx.min()}, {idx.max()}]")
+    return idx
+
+
+def _gram(normals: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """(N,3,3) M_j^T M_j / k of every point's normal matrix."""
+    rows = normals[idx]
+    return np.einsum("nka,nkb->nab", rows, rows) / idx.shape[1]
+
+
+def _shrink_operators(normals: np.ndarray, idx: np.ndarray, shrink: float) -> np.ndarray:
+    """(N,3,3) P_j = V diag(s'/s) V^T of every point's normal matrix (module docstring)."""
+    eigenvalues, vectors = np.linalg.eigh(_gram(normals, idx))
+    s = np.sqrt(np.clip(eigenvalues, 0.0, None))
+    safe = np.where(s > _TINY, s, 1.0)
+    ratio = np.where(s > _TINY, np.clip(s - shrink ** 2 / safe, 0.0, None) / safe, 0.0)
+    return np.einsum("nam,nm,nbm->nab", vectors, ratio, vectors)
+
+
+def _similarity(normals: np.ndarray, neighbour_normals: np.ndarray, sigma: float) -> np.ndarray:
+    """(N,k) w_ij = exp(-(1 - (n_i . n_j)^2) / sigma^2): 1 for parallel normals (either sign), e^-1/sigma^2 at 90
+    degrees."""
+    cos = np.einsum("na,nka->nk", normals, neighbour_normals)
+    return np.exp(-(1.0 - cos ** 2) / sigma ** 2)
+
+
+def _bilateral_mean(normals: np.ndarray, idx: np.ndarray, sigma: float) -> np.ndarray:
+    """(N,3) unit: each point's neighbours' normals, flipped to its side, averaged with ``_similarity`` weights."""
+    neighbour_normals = normals[idx]
+    side = np.sign(np.einsum("na,nka->nk", normals, neighbour_normals))
+    weights = _similarity(normals, neighbour_normals, sigma) * np.where(side == 0, 1.0, side)
+    mean = np.einsum("nk,nka->na", weights, neighbour_normals)
+    return mean / np.linalg.norm(mean, axis=1, keepdims=True)  # j = 0 is i itself: the sum never cancels
+
+
+def filter_normals(normals: np.ndarray, idx: np.ndarray, *, shrink: float = 0.3, iterations: int = 2,
+                   sigma: float = 0.35) -> np.ndarray:
+    """Low-rank filtered normals, then the bilateral mean (module docstring), ``iterations`` times over the same
+    neighbourhoods.
+
+    normals: array of shape (N,3), float, nonzero rows (need not be unit or oriented).
+    idx: int array of shape (N,k), idx[i, j] = m: point m is i's j-th neighbour.
+    shrink: float >= 0, default=0.3; a normalised singular value below ``shrink`` is removed (s' = 0 for
+        s <= shrink), so 0 keeps every normal and 0.3 removes normal noise up to about 17 degrees.
+    iterations: int >= 0, default=2.
+    sigma: float > 0, default=0.35, the bilateral step's normal similarity (weight 1/e at 36 degrees, 3e-4 at 90).
+    Returns (N,3) float64 unit normals, each on the same side as its input (a dot product >= 0).
+    """
+    normals = check_float_rows(normals, "normals")
+    idx = _check_idx(idx, len(normals))
+    if shrink < 0 or iterations < 0 or sigma <= 0:
+        raise ValueError(f"shrink and iterations must be >= 0 and sigma > 0; got shrink={shrink}, "
+                         f"iterations={iterations}, sigma={sigma}")
+    current = _unit(normals)
+    for _ in range(iterations):
+        operators = _shrink_operators(current, idx, shrink)
+        summed = np.zeros_like(operators)
+        # point i is row of the matrix of every j with i in idx[j]: sum those matrices' operators
+        np.add.at(summed, idx.ravel(), np.repeat(operators, idx.shape[1], axis=0))
+        estimate = np.einsum("nab,nb->na", summed, current)
+        length = np.linalg.norm(estimate, axis=1, keepdims=True)
+        # a row every matrix shrinks to nothing keeps its normal (the shrink removed all its patches' structure)
+        current = np.where(length > _TINY, estimate / np.where(length > _TINY, length, 1.0), current)
+        current = _bilateral_mean(current, idx, sigma)
+    return current
+
+
+def update_positions(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, *, step: float = 0.5,
+                     sigma: float = 0.35) -> np.ndarray:
+    """One normal-based position step: each point moves toward the tangent planes of its neighbours and its own,
+
+        p_i += step / (2 W_i) sum_j w_ij [((p_j - p_i) . n_j) n_j + ((p_j - p_i) . n_i) n_i],
+
+    w_ij = exp(-(1 - (n_i . n_j)^2) / sigma^2), W_i = sum_j w_ij: a neighbour whose normal differs (across a sharp
+    edge) barely pulls, so a point stays on its own side of the edge. The move is along normals only, so points
+    do not drift within the surface.
+
+    points: (N,3) float; normals: (N,3) float unit; idx: (N,k) int as in ``filter_normals``.
+    step: float in (0, 1], default=0.5; sigma: float > 0, default=0.35 (w = 1/e at 36 degrees).
+    Returns (N,3) float64.
+    """
+    offsets = points[idx] - points[:, None, :]
+    neighbour_normals = normals[idx]
+    weights = _similarity(normals, neighbour_normals, sigma)
+    along_theirs = np.einsum("nka,nka->nk", offsets, neighbour_normals)[..., None] * neighbour_normals
+    along_mine = np.einsum("nka,na->nk", offsets, normals)[..., None] * normals[:, None, :]
+    move = np.einsum("nk,nka->na", weights, along_theirs + along_mine) / (2 * weights.sum(axis=1, keepdims=True))
+    return points + step * move
+
+
+def denoise_points(points: np.ndarray, normals: np.ndarray, *, k: int = 16, rounds: int = 2,
+                   normal_iterations: int = 2, shrink: float = 0.3, position_iterations: int = 10,
+                   step: float = 0.5, sigma: float = 0.35) -> Denoised:
+    """``rounds`` times: the k nearest neighbours of the current points, the normals filtered over them
+    (``filter_normals``), then ``position_iterations`` position steps (``update_positions``) with those normals.
+
+    points: (N,3) float32/float64 finite; normals: (N,3) float, one per point, any orientation.
+    k: int in [2, N], default=16, neighbours per point (itself included).
+    rounds, normal_iterations, position_iterations: int >= 0; shrink, step as in the two steps; sigma, the normal
+        similarity of both (the bilateral mean and the position weights).
+    Returns Denoised(points (N,3) f64, normals (N,3) f64 unit).
+    """
+    from stages.ops.knn import KnnIndex
+
+    points = check_points(points).astype(np.float64)
+    normals = check_float_rows(normals, "normals")
+    if len(normals) != len(points):
+        raise ValueError(f"normals must have one row per point ({len(points)}, 3); got {normals.shape}")
+    if not 2 <= k <= len(points):
+        raise ValueError(f"k must be an int in [2, N = {len(points)}]; got {k}")
+    if not 0 < step <= 1 or sigma <= 0:
+        raise ValueError(f"step must be in (0, 1] and sigma > 0; got step={step}, sigma={sigma}")
+    current = _unit(normals)
+    for _ in range(rounds):
+        idx = KnnIndex(points).query(np.arange(len(points)), k).idx
+        current = filter_normals(current, idx, shrink=shrink, iterations=normal_iterations, sigma=sigma)
+        for _ in range(position_iterations):
+            points = update_positions(points, current, idx, step=step, sigma=sigma)
+    return Denoised(points, current)
+
+
+def feature_spread(normals: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """(N,) f64: the middle eigenvalue of each neighbourhood's normal Gram matrix M_i^T M_i / k, in [0, 0.5]:
+    about the squared normal noise (radians) on a smooth patch, min(f, 1 - f) on a 90-degree edge whose other side
+    holds a fraction f of the neighbours."""
+    normals = _unit(check_float_rows(normals, "normals"))
+    idx = _check_idx(idx, len(normals))
+    return np.linalg.eigvalsh(_gram(normals, idx))[:, 1]
+
+
+def sharp_features(normals: np.ndarray, idx: np.ndarray, *, threshold: float = 0.1) -> np.ndarray:
+    """(N,) bool: True where ``feature_spread`` >= ``threshold`` (float in (0, 0.5], default=0.1: a tenth of the
+    neighbours' normals at 90 degrees to the rest, or their normals spread by about 18 degrees)."""
+    return feature_spread(normals, idx) >= threshold
+
+
+def _unit(vectors: np.ndarray) -> np.ndarray:
+    length = np.linalg.norm(vectors, axis=1, keepdims=True)
+    if (length <= _TINY).any():
+        raise ValueError(f"normals must be nonzero; row {int(np.flatnonzero(length.ravel() <= _TINY)[0])} is zero")
+    return vectors / length
