@@ -12,7 +12,7 @@ from pipeline.api import Workspace
 from pipeline.datasets import DatasetView
 from pipeline.manifest import ManifestEntry, manifests_in_effect
 from pipeline.stage import Pipeline
-from stages.commands import estimate, experiments, export, model, reconstruct, report, ship
+from stages.commands import denoise, estimate, experiments, export, model, reconstruct, report, ship
 from stages.commands.inspect_confidence import inspect_confidence
 from stages.commands.inspect_training import inspect_training
 from stages.commands.run_summary import summarise_run
@@ -48,7 +48,8 @@ def workspace(cache: Path | str | None = None, manifests: list[Path | str] = ())
 
 
 # the domain's commands beside the engine's own (pipeline.cli.ENGINE_COMMANDS), in the order --help lists them
-COMMANDS = (*export.COMMANDS, *report.COMMANDS, *experiments.COMMANDS, *estimate.COMMANDS, *model.COMMANDS,
+COMMANDS = (*export.COMMANDS, *report.COMMANDS, *experiments.COMMANDS, *estimate.COMMANDS, *denoise.COMMANDS,
+            *model.COMMANDS,
             *reconstruct.COMMANDS, *ship.COMMANDS)
 
 
