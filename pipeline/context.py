@@ -52,10 +52,12 @@ class Context:
 
     def load_kind(self, kind: str) -> list[StoreReader]:
         """The stores of every stage providing ``kind`` (``Stage.reads``) that this unit reads: providers in pipeline
-        order, each provider's members in plan order; a provider without a unit for this member adds none."""
+        order, each provider's members in plan order; a provider without a unit for this member adds none, nor one
+        this unit does not read (``Stage.reads_from``)."""
         if kind not in self._kinds:
             raise KeyError(f"stage {self._stage!r} does not read kind {kind!r}; it reads: {sorted(self._kinds)}")
-        return [store for alias in self._kinds[kind] for store in self.load_all(alias).values()]
+        return [store for alias in self._kinds[kind] if alias in self._deps
+                for store in self.load_all(alias).values()]
 
     def logdir(self) -> Path:
         """A folder for this unit's by-products that are not results and need not be reproducible (logs with

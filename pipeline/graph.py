@@ -169,11 +169,14 @@ def _reasons_for_run(item_prov: dict, record: dict | None, unit: Unit, upstream_
 
 
 def _dep_members(pipeline: Pipeline, stage: Stage, dep: Dep, view: DatasetView, member: str | None,
-                 units_of: Mapping[str, list[str | None]]) -> list[str | None]:
-    """The members of ``dep.stage`` that ``stage``'s unit for ``member`` reads (``dep`` taken: its ``when`` holds).
-    ``units_of``: the members each stage may have a unit for (an on-demand stage's candidates)."""
+                 units_of: Mapping[str, list[str | None]], params: Any) -> list[str | None]:
+    """The members of ``dep.stage`` that ``stage``'s unit for ``member`` reads (``dep`` taken: its ``when`` holds)
+    under ``stage``'s ``params``. ``units_of``: the members each stage may have a unit for (an on-demand stage's
+    candidates)."""
     if dep.members is not None:
         return list(dep.members(view, member))
+    if dep.select is not None:
+        return list(dep.select(view, member, params))
     if pipeline.stage(dep.stage).scope == "global":
         return [None]
     if stage.scope == "member":
@@ -216,7 +219,8 @@ class _Units:
             return []
         if self.dataset_of(stage, dep) != self.view.name:
             return []
-        members = _dep_members(self.pipeline, stage, dep, self.view, member, self.candidates)
+        members = _dep_members(self.pipeline, stage, dep, self.view, member, self.candidates,
+                               self.params[stage.name])
         if isinstance(dep.members, ProvidedMembers):  # a provider disabled in this dataset provides nothing
             return [m for m in members if m in self.candidates[dep.stage]]
         return members
@@ -228,7 +232,8 @@ class _Units:
         if name == self.view.name:
             return self, self.reads(stage, dep, member)
         other = self.others[name]
-        return other, _dep_members(self.pipeline, stage, dep, other.view, member, other.candidates)
+        return other, _dep_members(self.pipeline, stage, dep, other.view, member, other.candidates,
+                                   self.params[stage.name])
 
     def __getitem__(self, name: str) -> list[str | None]:
         if not self.by_name[name].on_demand:
@@ -251,7 +256,7 @@ def _keyed_params(pipeline: Pipeline, stage: Stage, dep: Dep, params: Mapping[st
     if unknown:
         raise SetupError(f"stage {stage.name!r} keys {dep.stage!r} by {unknown[0]!r}, which is no parameter of it")
     return {**normalise(upstream_stage.retired_values),
-            **normalise(type(upstream)(**{n: getattr(upstream, n) for n in names}))}
+            **normalise(type(upstream)(**{n: getattr(upstream, n) for n in names}).key_json())}
 
 
 def _closure(stages: Sequence[Stage], units_of: _Units, only: frozenset[str]) -> set[tuple[str, str | None]]:
@@ -378,7 +383,7 @@ def _plan_view(pipeline: Pipeline, stages: Sequence[Stage], view: DatasetView, s
     settings: dict[str, str] = {}
     for stage in stages:
         stage_params = params[stage.name]
-        params_json = {**normalise(stage.retired_values), **normalise(stage_params)}
+        params_json = {**normalise(stage.retired_values), **normalise(stage_params.key_json())}
         stage_derived = derived.get(stage.name, {})
         taken = active_deps(stage, params)
         # what decides this stage's items besides the cache: its own setting and its upstream stages' (an

@@ -7,6 +7,7 @@ a frozen pydantic ``Params`` model with defaults, its ``Output`` specs and ``com
 from __future__ import annotations
 
 import dataclasses
+import types
 import typing
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -14,7 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from pipeline.errors import SetupError
 
@@ -36,8 +37,33 @@ class Params(BaseModel):
         if not isinstance(data, dict):
             return data
         return {name: tuple(value) if isinstance(value, list) and name in cls.model_fields
-                and typing.get_origin(cls.model_fields[name].annotation) is tuple else value
+                and _takes_tuple(cls.model_fields[name].annotation) else value
                 for name, value in data.items()}
+
+
+    def key_json(self) -> dict[str, Any]:
+        """The params as they enter a key (JSON types): every field, except an ``added_field`` at its default."""
+        unset = {name for name, info in type(self).model_fields.items()
+                 if (info.json_schema_extra or {}).get(_KEYED_WHEN_SET) and getattr(self, name) == info.default}
+        return self.model_dump(mode="json", exclude=unset)
+
+
+_KEYED_WHEN_SET = "keyed_when_set"
+
+
+def added_field(default: Any, **kwargs: Any) -> Any:
+    """A field added to a stage whose stores exist: ``pydantic.Field(default, **kwargs)`` that enters the key only
+    when its value differs from ``default``, so every store keyed before the field existed keeps its key (and the
+    default must mean what the stage did before). Set to another value it is keyed like any field."""
+    return Field(default, json_schema_extra={_KEYED_WHEN_SET: True}, **kwargs)
+
+
+def _takes_tuple(annotation: Any) -> bool:
+    """Whether a field's type is a tuple or a union holding one (``tuple[str, ...] | None``)."""
+    if typing.get_origin(annotation) is tuple:
+        return True
+    return any(typing.get_origin(arg) is tuple for arg in typing.get_args(annotation)
+               if typing.get_origin(annotation) in (typing.Union, types.UnionType))
 
 
 class NoParams(Params):
@@ -71,6 +97,7 @@ class Result:
 
 
 MemberSelector = Callable[["DatasetView", str | None], Sequence[str]]
+ParamsMemberSelector = Callable[["DatasetView", str | None, Any], Sequence[str]]
 
 
 @dataclass(frozen=True)
@@ -100,6 +127,9 @@ class Dep:
     the same member for a per-member stage, every unit of the upstream stage for a global one. ``alias`` is the name
     ``ctx.load`` knows it by (default: the stage name).
 
+    select: like ``members``, also given this stage's (settled) params: ``select(dataset, member, params)``, for a
+        stage whose params decide which upstream members it reads (e.g. a training subset); the plan, the closure
+        and the key then hold only those. Give ``members`` or ``select``, not both.
     derive: upstream parameters that follow from this stage's (``Derived``), so a user sets the consumer's alone.
     keyed_by: (this stage's params) -> the upstream parameters that decide what it reads of the upstream's stores;
         None: all of them. This unit's key then carries, for that upstream, the key the upstream unit would have
@@ -119,10 +149,15 @@ class Dep:
     stage: str
     alias: str | None = None
     members: MemberSelector | None = None
+    select: ParamsMemberSelector | None = None
     derive: tuple[Derived, ...] = ()
     keyed_by: Callable[[Any], Sequence[str]] | None = None
     when: Callable[[Any], bool] | None = None
     dataset: Callable[[Any], str | None] | None = None
+
+    def __post_init__(self) -> None:
+        if self.members is not None and self.select is not None:
+            raise SetupError(f"dependency on {self.stage!r}: give members or select, not both")
 
     @property
     def name(self) -> str:
@@ -163,6 +198,9 @@ class Stage:
     reads: kinds this stage reads from every stage that provides them (itself excepted). The Pipeline turns each
         into one ordinary Dep per provider, known by the provider's name, that reads the provider's unit of the same
         member, or none where the provider has no unit for it; ``ctx.load_kind(kind)`` returns those stores.
+    reads_from: (this stage's params, a provider's name) -> whether this stage reads that provider's stores of the
+        kinds in ``reads`` (None: every provider's); where false the provider's Dep is absent, as a ``when`` that
+        does not hold (e.g. a consumer of some rows only, which should not make a costly provider compute).
     on_demand: the stage's units are only those some consumer's unit reads (through a Dep whose ``when`` holds):
         of the members ``applies`` admits, a plan holds none that nobody asks for, so nothing computes them (e.g. a
         costly per-member input that only some settings of a consumer use).
@@ -190,6 +228,7 @@ class Stage:
     reads: tuple[str, ...] = ()
     on_demand: bool = False
     retired_params: Mapping[str, Retired] = field(default_factory=dict)
+    reads_from: Callable[[Any, str], bool] | None = None
 
     def __post_init__(self) -> None:
         clash = sorted(set(self.retired_params) & set(self.params.model_fields))
@@ -235,6 +274,17 @@ class ProvidedMembers:
 
 
 @dataclass(frozen=True)
+class _ReadsProvider:
+    """The ``when`` of a kind's Dep on ``provider``: the reader's ``reads_from(params, provider)``."""
+
+    reads_from: Callable[[Any, str], bool]
+    provider: str
+
+    def __call__(self, params: Any) -> bool:
+        return self.reads_from(params, self.provider)
+
+
+@dataclass(frozen=True)
 class Pipeline:
     """The stages of one domain, in any order (the graph sorts them), and how its datasets resolve.
 
@@ -276,7 +326,8 @@ class Pipeline:
                     raise SetupError(f"stage {stage.name!r} reads kind {kind!r} from stage {name!r} and also declares "
                                      f"a dependency named {name!r}")
                 provider = next(s for s in self.stages if s.name == name)
-                added.append(Dep(name, members=ProvidedMembers(provider.scope, provider.applies)))
+                when = None if stage.reads_from is None else _ReadsProvider(stage.reads_from, name)
+                added.append(Dep(name, members=ProvidedMembers(provider.scope, provider.applies), when=when))
         return dataclasses.replace(stage, deps=declared + tuple(added))
 
     def check_params(self, params: Mapping[str, Mapping[str, Any]], where: str) -> None:
