@@ -115,13 +115,19 @@ def write_whole(targets: Mapping[Path, Callable[[BinaryIO], object]], protect: I
 @contextlib.contextmanager
 def _signals_held():
     """Ctrl-C and SIGTERM wait until the block ends (the renames of a group: microseconds), so a group is never
-    renamed in part; elsewhere than the main thread signals are not delivered to us anyway."""
+    renamed in part. Python runs signal handlers in the main thread whichever thread the signal reached, so the
+    handlers are swapped for a recorder and what arrived is raised again after; off the main thread signals are
+    not ours to handle."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    held = {signal.SIGINT, signal.SIGTERM}
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    arrived: list[int] = []
+    previous = {signum: signal.signal(signum, lambda received, frame: arrived.append(received))
+                for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        for signum in arrived:
+            signal.raise_signal(signum)

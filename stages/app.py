@@ -11,7 +11,7 @@ from pathlib import Path
 from pipeline.api import Workspace
 from pipeline.datasets import DatasetView
 from pipeline.manifest import ManifestEntry, manifests_in_effect
-from pipeline.stage import Pipeline
+from pipeline.stage import Derived, Pipeline, Stage
 from stages.commands import denoise, estimate, experiments, export, model, reconstruct, report, ship
 from stages.commands.inspect_confidence import inspect_confidence
 from stages.commands.inspect_training import inspect_training
@@ -21,6 +21,22 @@ from stages.dag import (baseline, confidence, evaluate, global_sampling, importe
 from stages.datasets import KINDS, resolve_dataset
 
 SHIPPED_MANIFEST = Path(__file__).resolve().parents[1] / "data_manifest.yaml"
+
+def _sources_resolved(sources: tuple[str, ...], pca_k: tuple[int, ...], jet_k: int, jet_degree: int) -> None:
+    """orient.sources against the rows the baselines will have under their settled params; asks nothing."""
+    orient.refuse_unmatched_sources(sources, baseline.method_rows(
+        baseline.BaselineParams(pca_k=pca_k, jet_k=jet_k, jet_degree=jet_degree)))
+
+
+def _with_sources_check(stage: Stage) -> Stage:
+    """``orient`` with its selectors resolved when the plan is made: a ``Derived`` rule on its source Dep, because
+    the plan calls those with the settled params of the consumer and of the stages they name (it returns None, so
+    nothing is derived). Attached here, where both stages are seen, as no stage imports another."""
+    rule = Derived("normal_tolerance", ("sources", "baseline.pca_k", "baseline.jet_k", "baseline.jet_degree"),
+                   _sources_resolved)
+    return dataclasses.replace(stage, deps=tuple(dataclasses.replace(d, derive=(*d.derive, rule))
+                                                 if d.stage == "source" else d for d in stage.deps))
+
 
 def _resolve(entry: ManifestEntry, name: str) -> DatasetView:
     """The entry's view, its ``params`` checked first, so that a bad one names the datasets file's entry."""
@@ -33,7 +49,7 @@ PIPELINE = Pipeline(
             dataclasses.replace(confidence.STAGE, inspector=inspect_confidence), baseline.STAGE,
             dataclasses.replace(train.STAGE, inspector=inspect_training), predict.STAGE, pretrained.STAGE,
             neural_field.STAGE,
-            orient.STAGE, imported.STAGE, evaluate.STAGE, tables.STAGE),
+            _with_sources_check(orient.STAGE), imported.STAGE, evaluate.STAGE, tables.STAGE),
     resolve_dataset=_resolve,
     dataset_kinds=KINDS,
     summarise=summarise_run,

@@ -128,12 +128,12 @@ def declare_family(family: str, params: Sequence[str] = ()) -> None:
     FAMILIES[family] = tuple(params)
 
 
-def unmatched(selector: str, rows: Sequence[Row]) -> str | None:
+def unmatched(selector: str, rows: Sequence[Row], *, values: bool = True) -> str | None:
     """Why ``selector`` selects no row that can exist, in words naming what exists; None when it may select one.
 
     rows: the unoriented rows known at plan time, values included (a baseline's); every other family of FAMILIES
-    is checked by its parameter names only. Refused: a family no row has, a parameter its rows lack, a value none
-    of the known rows holds."""
+    is checked by its parameter names only. Refused: a family no row has, a parameter its rows lack, and with
+    ``values`` a value none of the known rows holds."""
     import difflib
 
     family, wanted = parse_selector(selector)
@@ -148,7 +148,7 @@ def unmatched(selector: str, rows: Sequence[Row]) -> str | None:
     if unknown:
         return (f"row selector {selector!r}: {family} rows have no parameter {unknown[0]!r}"
                 + (f" (they have {', '.join(names)})" if names else " (they have none)"))
-    if of_family and not any(matches(r, selector) for r in of_family):
+    if values and of_family and not any(matches(r, selector) for r in of_family):
         held = ", ".join(":".join([family, ",".join(f"{k}={v}" for k, v in r.params.items())]) for r in of_family)
         return f"row selector {selector!r}: no {family} row has {','.join(f'{k}={v}' for k, v in wanted.items())} " \
                f"(the rows: {held})"

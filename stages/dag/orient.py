@@ -27,9 +27,8 @@ from pydantic import Field, field_validator
 
 from pipeline.context import Context
 from pipeline.errors import SetupError
-from pipeline.stage import Dep, Derived, Params, Result, Retired, Stage
-from stages.dag.baseline import BaselineParams, method_rows
-from stages.normal_rows import KIND, OUTPUT, matches, parse_selector, rows_of, rows_result, unmatched
+from pipeline.stage import Dep, Params, Result, Retired, Stage
+from stages.normal_rows import KIND, OUTPUT, Row, matches, parse_selector, rows_of, rows_result, unmatched
 from stages.ops.estimate import estimate_normals
 from stages.ops.orient_mst import graph_neighbours, orient_mst, orient_through_cloud, sign_correct
 from stages.selectors import is_test_shape
@@ -42,11 +41,14 @@ NAME = "orient"
 VERSION = 3
 
 
+DEFAULT_SOURCES = ("pca:k=112", "network")
+
+
 class OrientParams(Params):
     methods: tuple[Literal["mst", "neural_gf"], ...] = Field(
         ("mst",), min_length=1, description="neural_gf reads the neural_field stage (~45 s per 100k cloud on CPU, "
                                             "once per cloud)")
-    sources: tuple[str, ...] = Field(("pca:k=112", "network"), min_length=1,
+    sources: tuple[str, ...] = Field(DEFAULT_SOURCES, min_length=1,
                                      description="the rows to orient: FAMILY or FAMILY:PARAM=VALUE[,...]")
     mst_k: int = Field(10, ge=2)
     mst_graph: Literal["cloud", "evaluation"] = Field("cloud", description="the points the MST spans")
@@ -93,24 +95,19 @@ def _uses_field(params: OrientParams) -> bool:
     return "neural_gf" in params.methods
 
 
-def refuse_unmatched_sources(sources: tuple[str, ...], pca_k: tuple[int, ...], jet_k: int,
-                             jet_degree: int) -> None:
-    """SetupError for a selector of ``sources`` that selects no row that can exist under these baseline settings,
-    which would silently drop its oriented rows from Table 2; asks nothing (None). A ``Derived`` rule, so that the
-    plan calls it with the settled parameters of both stages before anything runs."""
-    rows = method_rows(BaselineParams(pca_k=pca_k, jet_k=jet_k, jet_degree=jet_degree))
+def refuse_unmatched_sources(sources: tuple[str, ...], rows: list[Row]) -> None:
+    """SetupError for a selector of ``sources`` that selects no row that can exist (``rows``: the unoriented rows
+    known at plan time, e.g. the baselines'), which would silently drop its oriented rows from Table 2. The default
+    selectors are held to their family and parameter names only: a ``baseline.pca_k`` without 112 leaves them
+    without a PCA row, as asked. The application calls it at plan time (stages/app.py)."""
     for selector in sources:
-        problem = unmatched(selector, rows)
+        problem = unmatched(selector, rows, values=sources != DEFAULT_SOURCES)
         if problem is not None:
             raise SetupError(f"orient.sources: {problem}")
-    return None
 
 
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=OrientParams,
-              deps=(Dep("source", derive=(Derived("normal_tolerance", ("sources", "baseline.pca_k", "baseline.jet_k",
-                                                                           "baseline.jet_degree"),
-                                                  refuse_unmatched_sources),)),
-                    Dep("neural_field", when=_uses_field)), reads=(KIND,), provides=(KIND,),
+              deps=(Dep("source"), Dep("neural_field", when=_uses_field)), reads=(KIND,), provides=(KIND,),
               applies=is_test_shape, retired_params={"neural_gf_profile": Retired("cpu", "neural_field.profile"),
                               "seed": Retired(2023, "neural_field.seed")},
               description="MST or neural-gradient-field orientation of unoriented rows")

@@ -260,9 +260,12 @@ def test_selectors_of_rows_that_exist_are_accepted(tmp_path, meshes, capsys):
         assert _plan(tmp_path, meshes, "-p", f"orient.sources={sources}") == 0
     # a k the baselines are given
     assert _plan(tmp_path, meshes, "-p", "baseline.pca_k=[24]", "-p", "orient.sources=[pca:k=24]") == 0
+    # the default selectors may select nothing (other baselines, as asked); the same selector given is refused
+    assert _plan(tmp_path, meshes, "-p", "baseline.pca_k=[24]") == 0
     capsys.readouterr()
-    assert _plan(tmp_path, meshes, "-p", "baseline.pca_k=[24]") == 2  # the default pca:k=112 is then no row
-    assert _err(capsys)[0].startswith("normals: error: orient.sources: row selector 'pca:k=112': no pca row has k=112")
+    assert _plan(tmp_path, meshes, "-p", "baseline.pca_k=[24]", "-p", "orient.sources=[pca:k=112]") == 2
+    assert _err(capsys) == ["normals: error: orient.sources: row selector 'pca:k=112': no pca row has k=112 (the "
+                            "rows: pca:k=24)"]
 
 
 @pytest.mark.parametrize("body, message", [
