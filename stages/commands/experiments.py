@@ -1,5 +1,6 @@
 """Named experiments: parameter overrides on top of a base setting (the profile, epochs, ... given by ``-p``), one
-trained network each, and the table of the paper each belongs to (docs/method.md §6 Table 4, §9.6-9.7 Table 5).
+trained network each, and the table of the paper each belongs to (docs/method.md §6 Table 4, §9.6-9.7 Table 5,
+§9.14 Figure 1 (B)).
 
 An experiment's row enters the report when its ``train`` unit is complete for base + overrides ("renders whichever
 were trained"); ``normals experiments --run NAME`` trains and evaluates one. Experiments whose overrides give the
@@ -20,7 +21,8 @@ from pipeline.keys import canonical_json
 
 TABLE_TITLES = {"table1": "Table 1 (confidence weighting)",
                 "table4": "Table 4: ablation, Average unoriented RMSE (degrees)",
-                "table5": "Table 5: confidence sigma sweep, Average unoriented RMSE (degrees)"}
+                "table5": "Table 5: confidence sigma sweep, Average unoriented RMSE (degrees)",
+                "fig1": "Figure 1 (B): four training strategies, unoriented RMSE (degrees)"}
 
 
 @dataclass(frozen=True)
@@ -73,6 +75,13 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     *(Experiment(f"t5_sigma_n_{s:g}", "table5", f"normal confidence, sigma_N = {s:g}",
                  {"train": {"weighting": "c_n"}, "confidence": {"sigma_n": s}}, _QUOTED_SIGMA_N.get(s))
       for s in _SIGMAS),
+    # Figure 1 (B): A is `unweighted`, C is t4_cnd, D is ours_n (they share those models); B trains on the noise-free
+    # training clouds alone. The figure's numbers are an image, so none is quoted.
+    Experiment("fig1_a", "fig1", "A: whole training set, unweighted", _train(weighting="none")),
+    Experiment("fig1_b", "fig1", "B: noise-free training clouds only", _train(weighting="none", columns=["None"])),
+    Experiment("fig1_c", "fig1", "C: targets corrected toward the surface (CND)",
+               _train(weighting="none", target="cnd")),
+    Experiment("fig1_d", "fig1", "D: confidence weighted (Ours(N))", _train(weighting="c_n")),
 )}
 
 
@@ -205,7 +214,7 @@ def _train(args: argparse.Namespace, ws: Any, dataset: str, params: dict[str, di
 
 
 # -p is the base setting every experiment's overrides go on top of; --run trains, so it computes
-COMMANDS = (Command("experiments", "list the named experiments (Tables 1, 4, 5) and whether each is trained, or run "
+COMMANDS = (Command("experiments", "list the named experiments (Tables 1, 4, 5, Figure 1 (B)) and whether each is trained, or run "
                     "them, under one or --seeds N training seeds (-p: the base setting under every experiment's "
                     "overrides)", _experiments_args,
                     cmd_experiments, params=True, datasets="one", compute=True),)

@@ -385,7 +385,8 @@ def write_report(ws: Any, dataset: str | None, out: Path | None, params: dict, m
         table.to_csv(folder / f"{table_name}.csv", float_format="%.4f")
         (folder / f"{table_name}.md").write_text(markdown_table(table, TITLES[table_name], note))
         written += [folder / f"{table_name}.csv", folder / f"{table_name}.md"]
-    for table_key, file_name in (("table4", "table4_ablation"), ("table5", "table5_sigma")):
+    for table_key, file_name in (("table4", "table4_ablation"), ("table5", "table5_sigma"),
+                                 ("fig1", "fig1_strategies")):
         chosen = [(e, label, per_shape_frame(ev.tables)) for e, label, ev in results if e.table == table_key]
         if chosen:
             table = experiment_table(chosen, columns)

@@ -5,8 +5,8 @@ Seed i of N trains under ``train.seed`` = base + i, the base being ``-p train.se
 Each seed's numbers come from that seed's ``tables`` store, as ``normals report`` reads them (``evaluate_tables``,
 ``per_shape_frame``); nothing here trains, it evaluates what is trained and not yet evaluated.
 
-- seeds_table1 (.md and .csv): one row per Table 1 experiment and per trained Table 4 experiment, each column of the
-  paper's table (docs/method.md §1.3) and the Average as the mean ± sample std (ddof=1) over the seeds it is trained
+- seeds_table1 (.md and .csv): one row per Table 1 experiment and per trained Table 4 and Figure 1 (B) experiment,
+  each column of the paper's table (docs/method.md §1.3) and the Average as the mean ± sample std (ddof=1) over the seeds it is trained
   under; the csv has ``<column> mean`` / ``<column> std``, the seed count and the seeds.
 - paired_intervals (.md and .csv): per compared pair (``PAIRS``) trained under at least one common seed, the mean over
   those seeds and every test shape of the per-shape RMSE difference (first minus second; negative: the first has
@@ -32,9 +32,11 @@ from stages.datasets import table_columns
 from stages.ops.intervals import paired_bootstrap, seed_mean_std
 
 # (first, second): the comparisons the paper draws, each a difference first - second. Table 1's weightings against
-# the unweighted model, then Table 4's cumulative chain step by step (each step minus the one before it).
+# the unweighted model, then Table 4's cumulative chain step by step (each step minus the one before it), then
+# Figure 1 (B)'s strategies B, C, D against A.
 PAIRS = (("ours_n", "unweighted"), ("ours_s", "unweighted"), ("t4_qstn", "t4_baseline"), ("t4_z", "t4_qstn"),
-         ("t4_sin", "t4_z"), ("t4_surf", "t4_sin"), ("t4_norm", "t4_sin"))
+         ("t4_sin", "t4_z"), ("t4_surf", "t4_sin"), ("t4_norm", "t4_sin"),
+         ("fig1_b", "fig1_a"), ("fig1_c", "fig1_a"), ("fig1_d", "fig1_a"))
 LEVEL = 0.95
 
 
@@ -77,7 +79,7 @@ def seed_runs(ws: Any, dataset: str, base: dict[str, dict[str, Any]], seeds: lis
         of, settings = experiment_settings(ws, dataset, params)
         frames: dict[str, pd.DataFrame] = {}
         for experiment, label in trained_experiments(ws, dataset, params):
-            if experiment.table not in ("table1", "table4"):
+            if experiment.table not in ("table1", "table4", "fig1"):
                 continue
             same = of[experiment.name]
             if same not in frames:

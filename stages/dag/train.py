@@ -15,6 +15,10 @@ workdir, so a killed run resumes.
 The weights read one confidence (or none), so only its sigma enters the key (``keyed_by``): with ``weighting=c_s`` a
 new ``confidence.sigma_n`` recomputes the cheap confidences and reuses this unit, its predictions and evaluations.
 
+``columns`` picks the training clouds by noise column (``[None]``: the noise-free ones, Figure 1 (B)'s strategy B;
+unset: every training cloud): the Deps read those clouds only (``select``), so no other cloud's stores are made for
+it. It was added after stores existed, so unset it is no part of the key (``added_field``).
+
 The bytes depend on torch's intra-op thread count, so the stage fixes it (``threads``, default 1: one thread per
 training degrades gracefully on a shared machine, reports/benchmarks/threads.md) instead of taking the
 environment's; what cannot be fixed (torch version, device, CPU kernels) is part of the key (``key_extra``), as is
@@ -30,8 +34,11 @@ from pydantic import Field
 
 from pipeline.context import Context
 from pipeline.datasets import DatasetView
-from pipeline.stage import Dep, Derived, Output, Params, Result, Stage
+from pipeline.errors import SetupError
+from pipeline.stage import Dep, Derived, Output, Params, Result, Stage, added_field
 from pipeline.validation import SEED_MAX
+from stages.datasets import NOISE_COLUMNS
+from stages.naming import parse_shape_name
 from stages.ops.patches import ShapeArrays
 from stages.training.stream import TrainingShape
 from stages.training.threads import torch_build
@@ -57,13 +64,26 @@ class TrainParams(Params):
     qstn: bool = True
     lambda_z: float | None = Field(None, ge=0, description="override the z-loss weight (0: Table 4 without z-loss)")
     consistency: Literal["sin", "mse"] = "sin"
+    columns: tuple[Literal["None", "0.12%", "0.6%", "1.2%"], ...] | None = added_field(
+        None, min_length=1, description="the noise columns whose training clouds it trains on (unset: all); "
+                                        "[None]: the noise-free clouds only")
 
 
 OUTPUTS = (Output("weights", ("W",), "float32"), Output("log", ("S", len(REPRODUCIBLE_COLUMNS)), "float64"))
 
 
-def training_shapes(view: DatasetView, shape: str | None) -> list[str]:
-    return list(view.groups.get("train", ()))
+def training_shapes(view: DatasetView, shape: str | None, params: TrainParams) -> list[str]:
+    """The training clouds ``params.columns`` names (all where unset), by the noise level their names give; a
+    SetupError when it names none of the dataset's."""
+    shapes = list(view.groups.get("train", ()))
+    if params.columns is None:
+        return shapes
+    noise = {NOISE_COLUMNS[column] for column in params.columns}
+    chosen = [s for s in shapes if parse_shape_name(s).noise in noise]
+    if shapes and not chosen:
+        raise SetupError(f"train.columns={list(params.columns)}: dataset {view.name!r} has no training cloud of "
+                         f"those noise levels")
+    return chosen
 
 
 def label(params: TrainParams) -> str:
@@ -76,6 +96,8 @@ def label(params: TrainParams) -> str:
         notes.append(f"lambda_z={params.lambda_z:g}")
     if params.consistency != "sin":
         notes.append(f"consistency={params.consistency}")
+    if params.columns is not None:
+        notes.append("trained on " + ", ".join(params.columns))
     return name + (f" [{', '.join(notes)}]" if notes else "")
 
 
@@ -132,12 +154,12 @@ def confidence_read(params: TrainParams) -> tuple[str, ...]:
     return {"c_s": ("sigma_s",), "c_n": ("sigma_n",), "none": ()}[params.weighting]
 
 
-_DEPS = (*(Dep(name, members=training_shapes) for name in ("source", "queries", "knn", "twin_match")),
-         Dep("global_sampling", members=training_shapes,
+_DEPS = (*(Dep(name, select=training_shapes) for name in ("source", "queries", "knn", "twin_match")),
+         Dep("global_sampling", select=training_shapes,
              derive=(Derived("r", ("profile",), global_points, at_least=True),
                      Derived("keep", ("profile",), global_points, at_least=True))),
-         Dep("pca_frames", members=training_shapes, derive=(Derived("k", ("profile",), patch_points),)),
-         Dep("confidence", members=training_shapes, keyed_by=confidence_read))
+         Dep("pca_frames", select=training_shapes, derive=(Derived("k", ("profile",), patch_points),)),
+         Dep("confidence", select=training_shapes, keyed_by=confidence_read))
 
 
 def key_extra(view: DatasetView, shape: str | None, params: TrainParams) -> dict:
