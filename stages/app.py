@@ -14,10 +14,13 @@ from pipeline.manifest import ManifestEntry, manifests_in_effect
 from pipeline.stage import Derived, Pipeline, Stage
 from stages.commands import denoise, estimate, experiments, export, model, reconstruct, report, ship
 from stages.commands.inspect_confidence import inspect_confidence
+from stages.commands.inspect_denoise import inspect_denoise
 from stages.commands.inspect_training import inspect_training
 from stages.commands.run_summary import summarise_run
-from stages.dag import (baseline, confidence, evaluate, global_sampling, imported, knn, neural_field, orient,
-                        pca_frames, predict, pretrained, queries, source, tables, train, twin_match)
+from stages.dag import (baseline, confidence, denoise_tables, evaluate, global_sampling, imported, knn,
+                        neural_field, orient, pca_frames, predict, pretrained, queries, source, tables, train,
+                        twin_match)
+from stages.dag import denoise as denoise_stage
 from stages.datasets import KINDS, resolve_dataset
 
 SHIPPED_MANIFEST = Path(__file__).resolve().parents[1] / "data_manifest.yaml"
@@ -49,7 +52,8 @@ PIPELINE = Pipeline(
             dataclasses.replace(confidence.STAGE, inspector=inspect_confidence), baseline.STAGE,
             dataclasses.replace(train.STAGE, inspector=inspect_training), predict.STAGE, pretrained.STAGE,
             neural_field.STAGE,
-            _with_sources_check(orient.STAGE), imported.STAGE, evaluate.STAGE, tables.STAGE),
+            _with_sources_check(orient.STAGE), imported.STAGE, evaluate.STAGE, tables.STAGE, denoise_stage.STAGE,
+            dataclasses.replace(denoise_tables.STAGE, inspector=inspect_denoise)),
     resolve_dataset=_resolve,
     dataset_kinds=KINDS,
     summarise=summarise_run,

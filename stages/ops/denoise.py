@@ -5,8 +5,8 @@ agree with the filtered normals (docs/method.md §11).
     filter_normals(normals (N,3) f32|f64, idx (N,k) i32)       -> (N,3) f64 unit, sign of the input kept
     update_positions(points (N,3), normals (N,3), idx (N,k))   -> (N,3) f64, one position step
     denoise_points(points (N,3), normals (N,3))                -> Denoised(points (N,3) f64, normals (N,3) f64)
-    feature_spread(normals (N,3), idx (N,k) i32)                -> (N,) f64 in [0, 0.5], the middle eigenvalue
-    sharp_features(normals (N,3), idx (N,k) i32)                -> (N,) bool, feature_spread >= threshold
+    feature_spread(normals (N,3), idx (Q,k) i32)                -> (Q,) f64 in [0, 0.5], the middle eigenvalue
+    sharp_features(normals (N,3), idx (Q,k) i32)                -> (Q,) bool, feature_spread >= threshold
 
 idx[i, j] = m means point m is the j-th nearest neighbour of point i (j = 0: i itself); there is no fill value
 (k <= N). Normals need no consistent orientation: every quantity here is invariant under flipping any normal.
@@ -40,10 +40,12 @@ class Denoised(NamedTuple):
     normals: np.ndarray
 
 
-def _check_idx(idx: np.ndarray, n: int) -> np.ndarray:
+def _check_idx(idx: np.ndarray, n: int, rows: int | None = None) -> np.ndarray:
+    """idx (rows, k) integer ids into n points (rows None: n rows, one per point)."""
     idx = np.asarray(idx)
-    if idx.ndim != 2 or idx.shape[0] != n or idx.dtype.kind not in "iu":
-        raise ValueError(f"idx must be an integer array ({n}, k); got {idx.dtype} {idx.shape}")
+    rows = n if rows is None else rows
+    if idx.ndim != 2 or idx.shape[0] != rows or idx.dtype.kind not in "iu":
+        raise ValueError(f"idx must be an integer array ({'Q' if rows != n else n}, k); got {idx.dtype} {idx.shape}")
     if idx.size and (idx.min() < 0 or idx.max() >= n):
         raise ValueError(f"idx must hold point ids in [0, {n}); got values in [{idx.min()}, {idx.max()}]")
     return idx
@@ -167,16 +169,19 @@ def denoise_points(points: np.ndarray, normals: np.ndarray, *, k: int = 16, roun
 
 
 def feature_spread(normals: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """(N,) f64: the middle eigenvalue of each neighbourhood's normal Gram matrix M_i^T M_i / k, in [0, 0.5]:
+    """(Q,) f64: the middle eigenvalue of each neighbourhood's normal Gram matrix M_q^T M_q / k, in [0, 0.5]:
     about the squared normal noise (radians) on a smooth patch, min(f, 1 - f) on a 90-degree edge whose other side
-    holds a fraction f of the neighbours."""
+    holds a fraction f of the neighbours.
+
+    normals: (N,3) float, any orientation; idx: (Q,k) int, idx[q, j] = m: point m is query q's j-th neighbour (the
+    queries may be any Q points, e.g. the clean points nearest to a noisy cloud's evaluation points)."""
     normals = _unit(check_float_rows(normals, "normals"))
-    idx = _check_idx(idx, len(normals))
+    idx = _check_idx(idx, len(normals), rows=len(np.asarray(idx)))
     return np.linalg.eigvalsh(_gram(normals, idx))[:, 1]
 
 
 def sharp_features(normals: np.ndarray, idx: np.ndarray, *, threshold: float = 0.1) -> np.ndarray:
-    """(N,) bool: True where ``feature_spread`` >= ``threshold`` (float in (0, 0.5], default=0.1: a tenth of the
+    """(Q,) bool: True where ``feature_spread`` >= ``threshold`` (float in (0, 0.5], default=0.1: a tenth of the
     neighbours' normals at 90 degrees to the rest, or their normals spread by about 18 degrees)."""
     return feature_spread(normals, idx) >= threshold
 

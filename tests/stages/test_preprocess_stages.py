@@ -36,6 +36,9 @@ def test_each_stage_writes_exactly_its_declared_arrays_deterministically(tiny, t
     if stage == "pretrained":
         assert units == []
         pytest.skip("pretrained has units only where pretrained.model names a shipped model (test_pretrained.py)")
+    if stage in ("denoise", "denoise_tables"):
+        assert units == []
+        pytest.skip(f"{stage} has units only where denoise_tables.columns names columns (test_denoise_stage.py)")
     assert units
     for item in units:
         store = ws.open(stage, "tiny", item.unit.member, params=PARAMS)

@@ -133,7 +133,8 @@ def test_feature_spread_of_known_neighbourhoods():
 @pytest.mark.parametrize("call, match", [
     (lambda p, n, i: filter_normals(n, i[:, :0].astype(np.float32)), r"idx must be an integer array \(50, k\)"),
     (lambda p, n, i: filter_normals(n, i + 50), r"idx must hold point ids in \[0, 50\); got values in \[50,"),
-    (lambda p, n, i: filter_normals(n, i, shrink=-1.0), r"shrink and iterations must be >= 0 and sigma > 0; got shrink=-1.0"),
+    (lambda p, n, i: filter_normals(n, i, shrink=-1.0),
+     r"shrink and iterations must be >= 0 and sigma > 0; got shrink=-1.0"),
     (lambda p, n, i: filter_normals(n * 0, i), r"normals must be nonzero; row 0 is zero"),
     (lambda p, n, i: denoise_points(p, n[:10]), r"normals must have one row per point \(50, 3\); got \(10, 3\)"),
     (lambda p, n, i: denoise_points(p, n, k=51), r"k must be an int in \[2, N = 50\]; got 51"),
