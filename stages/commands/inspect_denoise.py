@@ -67,15 +67,15 @@ def plot_denoised(noisy: np.ndarray, pidx: np.ndarray, store: Any, path: Path, t
     panels = [("noisy", noisy[pidx], before)] + [
         (method, store["points"][m][pidx], store["after"][m]) for m, method in enumerate(store.attrs["methods"])]
     top = float(np.percentile(before, 95)) or 1.0
-    fig = plt.figure(figsize=(3.6 * len(panels), 3.9))
+    fig = plt.figure(figsize=(4.4 * len(panels), 4.6))
     for i, (name, points, distance) in enumerate(panels):
         axis = fig.add_subplot(1, len(panels), i + 1, projection="3d")
-        art = axis.scatter(*points.T, c=np.clip(distance, 0, top), cmap="viridis", vmin=0, vmax=top, s=1.5)
+        art = axis.scatter(*points.T, c=np.clip(distance, 0, top), cmap="viridis", vmin=0, vmax=top, s=3)
         axis.view_init(elev=25, azim=35)
         axis.set_axis_off()
         axis.set_box_aspect(np.ptp(points, axis=0) + 1e-9)
         axis.set_title(f"{name}\nmean d {distance.mean():.2e}", fontsize=8)
-    fig.colorbar(art, ax=fig.axes, shrink=0.6, label="distance to the clean twin")
+    fig.colorbar(art, ax=fig.axes, shrink=0.6, label="distance to the clean surface")
     fig.suptitle(title)
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -104,8 +104,8 @@ def inspect_denoise(ws: Any, *, dataset: str | None, member: str | None, params:
     frame.to_csv(folder / "denoise_per_cloud.csv", index=False, float_format="%.6g")
     table.to_csv(folder / "denoise_table.csv", float_format="%.6g")
     note = (f"Dataset `{name}`, the evaluation points of {frame['shape'].nunique()} test clouds denoised by each "
-            f"normal row (docs/method.md §11); d: distance to the nearest clean-twin point (the cloud's units), "
-            f"means over each column's clouds.")
+            f"normal row (docs/method.md §11); d: distance to the clean surface (the tangent plane of the nearest "
+            f"clean-twin point, the cloud's units), means over each column's clouds.")
     (folder / "denoise_table.md").write_text(_markdown(table, "Denoising by normal row", note))
     shapes = [s for c in columns for s in [s for s in tables.attrs["shapes"] if c in tables.attrs["columns"][s]]
               [:FIGURE_SHAPES]]

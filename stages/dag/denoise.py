@@ -50,7 +50,7 @@ class DenoiseParams(Params):
     sigma: float = Field(0.35, gt=0)
     position_iterations: int = Field(10, ge=0)
     step: float = Field(0.5, gt=0, le=1)
-    feature_threshold: float = Field(0.1, gt=0, le=0.5, description="normal spread of a sharp feature")
+    feature_threshold: float = Field(0.05, gt=0, le=0.5, description="normal spread of a sharp feature")
 
     @field_validator("sources")
     @classmethod

@@ -8,7 +8,7 @@ lists hold it).
 
 ``columns`` is empty by default: the dataset then has no unit of this stage and, since ``denoise`` is on demand,
 none of that either, so a plain ``normals run`` denoises nothing. Naming columns (``-p
-'denoise_tables.columns=[0.6%,1.2%]'``) asks for their clouds' ``denoise`` units and no others (``Dep.select``).
+'denoise_tables.columns=[0.6%,1.2%]'``) asks for their clouds' ``denoise`` units and no others (``Dep.select``); ``shapes`` narrows them to some shapes.
 """
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ from pipeline.context import Context
 from pipeline.datasets import DatasetView
 from pipeline.errors import SetupError
 from pipeline.stage import Dep, Output, Params, Result, Stage
+from stages.naming import parse_shape_name
 
 NAME = "denoise_tables"
 VERSION = 1
@@ -30,17 +31,25 @@ OUTPUTS = (Output("method", ("R",), "int32", fill=-1), Output("shape", ("R",), "
 
 class DenoiseTablesParams(Params):
     columns: tuple[str, ...] = Field((), description="the test columns whose clouds are denoised (none: no unit)")
+    shapes: tuple[str, ...] = Field((), description="of those, the clouds of these shapes only (base names, e.g. "
+                                                    "ball100k; none: every shape)")
 
 
 def column_clouds(view: DatasetView, member: str | None, params: DenoiseTablesParams) -> list[str]:
-    """The test clouds of ``params.columns``, in the dataset's order; a SetupError for a column it lacks."""
+    """The test clouds of ``params.columns`` (of ``params.shapes`` where given), in the dataset's order; a
+    SetupError for a column the dataset lacks or a shape none of those columns holds."""
     missing = [c for c in params.columns if f"test/{c}" not in view.groups]
     if missing:
         known = [g.split("/", 1)[1] for g in view.groups if g.startswith("test/")]
         raise SetupError(f"denoise_tables.columns: dataset {view.name!r} has no column {missing[0]!r} "
                          f"(its columns: {', '.join(known)})")
-    chosen = {m for c in params.columns for m in view.groups[f"test/{c}"]}
-    return [m for m in view.members if m in chosen]
+    chosen = [m for m in view.members if any(m in view.groups[f"test/{c}"] for c in params.columns)]
+    bases = {m: parse_shape_name(m).base for m in chosen}
+    absent = [s for s in params.shapes if s not in bases.values()]
+    if absent:
+        raise SetupError(f"denoise_tables.shapes: no cloud of shape {absent[0]!r} in columns "
+                         f"{', '.join(params.columns)} (shapes: {', '.join(sorted(set(bases.values())))})")
+    return [m for m in chosen if not params.shapes or bases[m] in params.shapes]
 
 
 def compute(ctx: Context, params: DenoiseTablesParams) -> Result:

@@ -26,6 +26,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
+import scipy.sparse
 
 from stages.ops._checks import check_float_rows, check_points
 
@@ -101,11 +102,13 @@ def filter_normals(normals: np.ndarray, idx: np.ndarray, *, shrink: float = 0.3,
         raise ValueError(f"shrink and iterations must be >= 0 and sigma > 0; got shrink={shrink}, "
                          f"iterations={iterations}, sigma={sigma}")
     current = _unit(normals)
+    n, k = idx.shape
+    # membership[i, j] = number of times point i is in idx[j] (once, unless idx repeats it)
+    membership = scipy.sparse.csr_matrix((np.ones(n * k), (idx.ravel(), np.repeat(np.arange(n), k))), shape=(n, n))
     for _ in range(iterations):
-        operators = _shrink_operators(current, idx, shrink)
-        summed = np.zeros_like(operators)
-        # point i is row of the matrix of every j with i in idx[j]: sum those matrices' operators
-        np.add.at(summed, idx.ravel(), np.repeat(operators, idx.shape[1], axis=0))
+        operators = _shrink_operators(current, idx, shrink).reshape(len(current), 9)
+        # point i is a row of the matrix of every j with i in idx[j]: sum those matrices' operators
+        summed = (membership @ operators).reshape(-1, 3, 3)
         estimate = np.einsum("nab,nb->na", summed, current)
         length = np.linalg.norm(estimate, axis=1, keepdims=True)
         # a row every matrix shrinks to nothing keeps its normal (the shrink removed all its patches' structure)
@@ -131,10 +134,11 @@ def update_positions(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, *
     offsets = points[idx] - points[:, None, :]
     neighbour_normals = normals[idx]
     weights = _similarity(normals, neighbour_normals, sigma)
-    along_theirs = np.einsum("nka,nka->nk", offsets, neighbour_normals)[..., None] * neighbour_normals
-    along_mine = np.einsum("nka,na->nk", offsets, normals)[..., None] * normals[:, None, :]
-    move = np.einsum("nk,nka->na", weights, along_theirs + along_mine) / (2 * weights.sum(axis=1, keepdims=True))
-    return points + step * move
+    # sum_j w_ij (o_ij . n_j) n_j, and n_i (sum_j w_ij o_ij) . n_i: no (N,k,3) product is formed twice
+    along_theirs = np.einsum("nk,nka->na", weights * np.einsum("nka,nka->nk", offsets, neighbour_normals),
+                             neighbour_normals)
+    along_mine = np.einsum("na,na->n", np.einsum("nk,nka->na", weights, offsets), normals)[:, None] * normals
+    return points + step * (along_theirs + along_mine) / (2 * weights.sum(axis=1, keepdims=True))
 
 
 def denoise_points(points: np.ndarray, normals: np.ndarray, *, k: int = 16, rounds: int = 2,
@@ -180,9 +184,10 @@ def feature_spread(normals: np.ndarray, idx: np.ndarray) -> np.ndarray:
     return np.linalg.eigvalsh(_gram(normals, idx))[:, 1]
 
 
-def sharp_features(normals: np.ndarray, idx: np.ndarray, *, threshold: float = 0.1) -> np.ndarray:
-    """(Q,) bool: True where ``feature_spread`` >= ``threshold`` (float in (0, 0.5], default=0.1: a tenth of the
-    neighbours' normals at 90 degrees to the rest, or their normals spread by about 18 degrees)."""
+def sharp_features(normals: np.ndarray, idx: np.ndarray, *, threshold: float = 0.05) -> np.ndarray:
+    """(Q,) bool: True where ``feature_spread`` >= ``threshold`` (float in (0, 0.5], default=0.05: a twentieth of
+    the neighbours' normals at 90 degrees to the rest, or half of them across a 27-degree edge, or normals spread by
+    about 13 degrees)."""
     return feature_spread(normals, idx) >= threshold
 
 

@@ -37,6 +37,12 @@ def test_the_named_columns_clouds_and_providers_only(ws):
     assert set(denoise.deps) == {"source", "clean", "baseline"}
     with pytest.raises(SetupError, match="denoise_tables.columns: dataset 'tiny' has no column '3%'"):
         ws.plan(["tiny"], only=["denoise_tables"], params={**ASKED, "denoise_tables": {"columns": ["3%"]}})
+    two = {**ASKED, "denoise_tables": {"columns": ["0.6%", "1.2%"], "shapes": ["ball2k"]}}
+    assert len([i for i in ws.plan(["tiny"], only=["denoise_tables"], params=two) if i.unit.stage == "denoise"]) == 2
+    with pytest.raises(SetupError, match=r"denoise_tables.shapes: no cloud of shape 'ball' in columns 0.6%, 1.2% "
+                                         r"\(shapes: ball2k\)"):
+        ws.plan(["tiny"], only=["denoise_tables"], params={**two, "denoise_tables": {**two["denoise_tables"],
+                                                                                     "shapes": ["ball"]}})
 
 
 def test_ground_truth_normals_bring_the_points_to_the_clean_twin(ws, tmp_path, capsys):
