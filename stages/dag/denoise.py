@@ -27,8 +27,7 @@ from pydantic import Field, field_validator
 from pipeline.context import Context
 from pipeline.stage import Dep, Output, Params, Result, Stage
 from stages.normal_rows import KIND, Row, matches, parse_selector, rows_of
-from stages.ops.confidence import surface_distance
-from stages.ops.denoise import denoise_points, sharp_features
+from stages.ops.denoise import denoise_points, plane_distance, sharp_features
 from stages.ops.knn import KnnIndex
 from stages.ops.metrics import rmse, unoriented_angles
 from stages.selectors import clean_twin, is_test_shape
@@ -72,15 +71,6 @@ def _clean_edges(clean: dict, nearest: np.ndarray, params: DenoiseParams) -> np.
     return sharp_features(clean["normals"], idx, threshold=params.feature_threshold)
 
 
-def plane_distance(points: np.ndarray, clean: dict) -> tuple[np.ndarray, np.ndarray]:
-    """(distance (P,) f64, nearest (P,) i32): each point's distance to the tangent plane of its nearest clean-twin
-    point, |(p - c) . n_c|, and that point's id. The plain distance to the nearest clean point would measure the
-    clean cloud's spacing as much as the noise (on a 20k-point twin the spacing is of the size of the noise)."""
-    match = surface_distance(points, clean["points"])
-    offsets = points - clean["points"][match.nearest]
-    return np.abs(np.einsum("pa,pa->p", offsets, clean["normals"][match.nearest])), match.nearest
-
-
 def _ratio(hits: int, count: int) -> float | None:
     return hits / count if count else None
 
@@ -94,7 +84,7 @@ def compute(ctx: Context, params: DenoiseParams) -> Result:
                                                                                           store["normals"])]
     rows = [(row, normals) for row, normals in [*candidates, (TRUTH, truth)]
             if any(matches(row, selector) for selector in params.sources)]
-    before, nearest = plane_distance(points, clean)
+    before, nearest = plane_distance(points, clean["points"], clean["normals"])
     edges = _clean_edges(clean, nearest, params)
     spread = KnnIndex(points).query(cloud, 1).idx[:, 0]  # each point's nearest evaluation point
     spread[pidx] = np.arange(len(pidx))
@@ -105,7 +95,7 @@ def compute(ctx: Context, params: DenoiseParams) -> Result:
                                 normal_iterations=params.normal_iterations, shrink=params.shrink,
                                 position_iterations=params.position_iterations, step=params.step, sigma=params.sigma)
         moved, filtered = result.points[pidx], result.normals[pidx]
-        after = plane_distance(moved, clean)[0]
+        after = plane_distance(moved, clean["points"], clean["normals"])[0]
         idx = KnnIndex(result.points).query(pidx, params.k).idx
         features = sharp_features(result.normals, idx, threshold=params.feature_threshold)
         hits = int((features & edges).sum())

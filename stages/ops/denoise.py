@@ -7,6 +7,7 @@ agree with the filtered normals (docs/method.md §11).
     denoise_points(points (N,3), normals (N,3))                -> Denoised(points (N,3) f64, normals (N,3) f64)
     feature_spread(normals (N,3), idx (Q,k) i32)                -> (Q,) f64 in [0, 0.5], the middle eigenvalue
     sharp_features(normals (N,3), idx (Q,k) i32)                -> (Q,) bool, feature_spread >= threshold
+    plane_distance(points (Q,3), clean (N,3), clean normals (N,3)) -> (Q,) f64 distance to the clean surface
 
 idx[i, j] = m means point m is the j-th nearest neighbour of point i (j = 0: i itself); there is no fill value
 (k <= N). Normals need no consistent orientation: every quantity here is invariant under flipping any normal.
@@ -29,6 +30,7 @@ import numpy as np
 import scipy.sparse
 
 from stages.ops._checks import check_float_rows, check_points
+from stages.ops.confidence import surface_distance
 
 # below this a singular value counts as zero (its direction carries no normal of the patch)
 _TINY = 1e-12
@@ -189,6 +191,17 @@ def sharp_features(normals: np.ndarray, idx: np.ndarray, *, threshold: float = 0
     the neighbours' normals at 90 degrees to the rest, or half of them across a 27-degree edge, or normals spread by
     about 13 degrees)."""
     return feature_spread(normals, idx) >= threshold
+
+
+def plane_distance(points: np.ndarray, clean_points: np.ndarray, clean_normals: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The distance of each of points (Q,3) to the clean surface, as |(p - c) . n_c| to the tangent plane of its
+    nearest clean point c (clean_points (N,3), clean_normals (N,3) unit) -> (distance (Q,) f64, nearest (Q,) i32,
+    nearest[q] = m: clean point m is the nearest to point q). The plain distance to the nearest clean point would
+    add the clean cloud's spacing (on a 20k-point twin of the size of the noise)."""
+    match = surface_distance(points, clean_points)
+    offsets = np.asarray(points, np.float64) - clean_points[match.nearest]
+    return np.abs(np.einsum("qa,qa->q", offsets, clean_normals[match.nearest])), match.nearest
 
 
 def _unit(vectors: np.ndarray) -> np.ndarray:

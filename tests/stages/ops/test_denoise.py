@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from stages.ops.denoise import denoise_points, feature_spread, filter_normals, sharp_features, update_positions
+from stages.ops.denoise import (denoise_points, feature_spread, filter_normals, plane_distance, sharp_features,
+                                update_positions)
 
 SIGMA = 0.01  # positional noise, 1% of the patches' half width
 
@@ -145,3 +146,13 @@ def test_refusals(call, match):
     points, normals = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
     with pytest.raises(ValueError, match=match):
         call(points, normals, _knn(points, 5))
+
+
+def test_plane_distance_is_the_distance_to_the_nearest_points_tangent_plane():
+    rng = np.random.default_rng(7)
+    clean = np.c_[rng.uniform(-1, 1, (400, 2)), np.zeros(400)]  # the plane z = 0, sampled at spacing ~0.1
+    normals = np.tile([0.0, 0, 1], (400, 1))
+    points = np.c_[rng.uniform(-0.9, 0.9, (50, 2)), rng.normal(0, 0.01, 50)]
+    distance, nearest = plane_distance(points, clean, normals)
+    np.testing.assert_allclose(distance, np.abs(points[:, 2]), atol=1e-12)  # not the spacing-sized point distance
+    np.testing.assert_array_equal(nearest, cKDTree(clean).query(points)[1])
