@@ -91,7 +91,7 @@ def test_a_one_dataset_command_refuses_several_in_one_line(tmp_path, capsys):
 
 @pytest.mark.parametrize("argv,message", [
     (["inspect", "source", "--out", "x"], "inspect source: --out applies to a stage's own report (confidence, "
-                                          "train), not to a store listing"),
+                                          "train, denoise_tables), not to a store listing"),
     (["inspect", "train", "--store", "--workers", "2"], "inspect train: --workers applies to a stage's own report"),
     (["inspect", "confidence", "--json"], "inspect confidence: --json applies to the store listing only"),
 ])
