@@ -4,6 +4,7 @@ import re
 
 import numpy as np
 import pytest
+import trimesh
 
 from stages.app import main
 
@@ -46,3 +47,18 @@ def test_an_unreadable_cloud_fails_with_one_line(tmp_path, capsys):
     assert main(["denoise", str(tmp_path / "junk.xyz")]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "junk.xyz" in err[0]
+
+
+def test_the_shipped_network_gives_the_normals_with_model(tmp_path, capsys):
+    # wiring only: on 600 points a 128-point patch spans a fifth of the sphere, far from what the network learned
+    rng = np.random.default_rng(1)
+    directions = rng.normal(size=(600, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    points = directions * (1 + rng.normal(0, 0.01, (600, 1)))
+    np.savetxt(tmp_path / "sphere.xyz", points)
+    assert main(["denoise", str(tmp_path / "sphere.xyz"), "--method", "model", "--out", str(tmp_path / "o.ply")]) == 0
+    assert "600 points denoised (Ours(N) [cpu] normals" in capsys.readouterr().out
+
+    out = trimesh.load(tmp_path / "o.ply")
+    assert out.vertices.shape == points.shape and np.isfinite(out.vertices).all()
+    assert np.abs(np.linalg.norm(out.vertices, axis=1) - 1).max() < 0.1  # moved along normals by little
