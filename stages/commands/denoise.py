@@ -30,11 +30,11 @@ def _args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", type=Path, default=None,
                         help="a model file from `normals export-model` for --method model (default: the shipped one)")
     parser.add_argument("--k", type=int, default=112, help="PCA neighbours per point, itself included (default 112)")
-    parser.add_argument("--neighbours", type=int, default=16,
-                        help="neighbours of the filtering and the position update (default 16)")
+    parser.add_argument("--neighbours", type=int, default=32,
+                        help="neighbours of the filtering and the position update (default 32)")
     parser.add_argument("--rounds", type=int, default=2, help="filter-then-move rounds (default 2)")
     parser.add_argument("--normal-iterations", type=int, default=2, help="normal filtering passes a round (default 2)")
-    parser.add_argument("--position-iterations", type=int, default=10, help="position steps a round (default 10)")
+    parser.add_argument("--position-iterations", type=int, default=20, help="position steps a round (default 20)")
     parser.add_argument("--shrink", type=float, default=0.3,
                         help="singular values (normalised) below this are removed from each normal matrix (0.3)")
     parser.add_argument("--sigma", type=float, default=0.35,

@@ -42,12 +42,12 @@ class DenoiseParams(Params):
                                      description="the rows to denoise by: FAMILY[:PARAM=VALUE,...], or truth")
     providers: tuple[str, ...] = Field(("baseline", "predict", "pretrained", "imported"),
                                        description="the stages whose normal rows it reads")
-    k: int = Field(16, ge=2, description="neighbours of the filtering and the position update")
+    k: int = Field(32, ge=2, description="neighbours of the filtering and the position update")
     rounds: int = Field(2, ge=0)
     normal_iterations: int = Field(2, ge=0)
     shrink: float = Field(0.3, ge=0)
     sigma: float = Field(0.35, gt=0)
-    position_iterations: int = Field(10, ge=0)
+    position_iterations: int = Field(20, ge=0)
     step: float = Field(0.5, gt=0, le=1)
     feature_threshold: float = Field(0.05, gt=0, le=0.5, description="normal spread of a sharp feature")
 

@@ -143,14 +143,16 @@ def update_positions(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, *
     return points + step * (along_theirs + along_mine) / (2 * weights.sum(axis=1, keepdims=True))
 
 
-def denoise_points(points: np.ndarray, normals: np.ndarray, *, k: int = 16, rounds: int = 2,
-                   normal_iterations: int = 2, shrink: float = 0.3, position_iterations: int = 10,
+def denoise_points(points: np.ndarray, normals: np.ndarray, *, k: int = 32, rounds: int = 2,
+                   normal_iterations: int = 2, shrink: float = 0.3, position_iterations: int = 20,
                    step: float = 0.5, sigma: float = 0.35) -> Denoised:
     """``rounds`` times: the k nearest neighbours of the current points, the normals filtered over them
     (``filter_normals``), then ``position_iterations`` position steps (``update_positions``) with those normals.
 
     points: (N,3) float32/float64 finite; normals: (N,3) float, one per point, any orientation.
-    k: int in [2, N], default=16, neighbours per point (itself included).
+    k: int in [2, N], default=32, neighbours per point (itself included). On synth's 100k clouds at 1.2% noise the
+        noise spans a 16-neighbourhood: k = 16 (10 steps) left 64% of the mean distance to the surface with
+        ground-truth normals, k = 32 (20 steps) 24%, at about 2.5 times the time (block_steps100k).
     rounds, normal_iterations, position_iterations: int >= 0; shrink, step as in the two steps; sigma, the normal
         similarity of both (the bilateral mean and the position weights).
     Returns Denoised(points (N,3) f64, normals (N,3) f64 unit).

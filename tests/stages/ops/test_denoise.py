@@ -55,7 +55,7 @@ def _roof_distance(points: np.ndarray) -> np.ndarray:
 def test_plane_with_exact_normals_moves_every_point_toward_it():
     points = _noisy_plane()
     normals = np.tile([0.0, 0, 1], (len(points), 1))
-    result = denoise_points(points, normals, k=16)
+    result = denoise_points(points, normals, k=16, position_iterations=10)
     before, after = np.abs(points[:, 2]), np.abs(result.points[:, 2])
     # measured: mean 7.9e-3 -> 8.6e-4 (9.2x), max 3.9e-2 -> 2.8e-3 (14x)
     assert after.mean() < before.mean() / 5
@@ -104,7 +104,7 @@ def test_sharp_edge_is_kept():
     clean, exact, noisy = _roof()
     rng = np.random.default_rng(5)
     normals = _jitter(exact, 10.0, rng)
-    result = denoise_points(noisy, normals, k=16)
+    result = denoise_points(noisy, normals, k=16, position_iterations=10)
     near = (clean[:, 0] < 0.05) & (clean[:, 2] < 0.05)  # within 5 noise sigmas of the edge
     # the edge's points keep their own plane's normal rather than one averaged across the edge (45 degrees), and
     # lose most of their 10-degree noise (measured: median 2.9, 95th percentile 7.8 degrees; input 12.3 and 21.2)
