@@ -31,6 +31,7 @@ import scipy.sparse
 
 from stages.ops._checks import check_float_rows, check_points
 from stages.ops.confidence import surface_distance
+from stages.ops.knn import KnnIndex
 
 # below this a singular value counts as zero (its direction carries no normal of the patch)
 _TINY = 1e-12
@@ -157,8 +158,6 @@ def denoise_points(points: np.ndarray, normals: np.ndarray, *, k: int = 32, roun
         similarity of both (the bilateral mean and the position weights).
     Returns Denoised(points (N,3) f64, normals (N,3) f64 unit).
     """
-    from stages.ops.knn import KnnIndex
-
     points = check_points(points).astype(np.float64)
     normals = check_float_rows(normals, "normals")
     if len(normals) != len(points):
