@@ -15,10 +15,19 @@ the report), so edits to the working tree during the campaign change no key:
    ``.*.json.tmp-*``) are counted. Rounds continue until ``--kills`` kills in all.
 3. SIGINT (``--signals INT``): from a partly computed cache, SIGINT at a random moment; time from the signal to the
    exit and the exit code (a run still alive after ``--int-grace`` seconds is SIGKILLed and counted as hung).
+4. damage (``--signals CORRUPT``): ``--corrupt-rounds`` copies of the reference cache, in each ``--damaged`` random
+   stores damaged at random chunk files (3 bytes flipped, or the file deleted); then, without ``verify``, two runs
+   that recompute the targets (``--force`` of each ``--only`` stage, so every damaged store is an input of some
+   unit; the first with ``--keep-going``). Counted: target stores the first run made from damaged data (they differ
+   from the reference) and mismatches with the reference after the second run, each of which must be 0; and the
+   damaged stores no unit read (upstream of stores the targets read, which the lazy plan does not need), which
+   ``normals verify`` finds after the second run.
 
-Writes reports/benchmarks/kill_campaign.md and .json, with the exact command at the top.
+Writes reports/benchmarks/kill_campaign.md and .json (``--report NAME``: NAME.md and .json), with the exact command
+at the top.
 
     python benchmarks/kill_campaign.py [--kills 100] [--seed 0] [--signals KILL INT]
+    python benchmarks/kill_campaign.py --signals CORRUPT --corrupt-rounds 10 --report kill_campaign_corrupt
 """
 from __future__ import annotations
 
@@ -201,6 +210,53 @@ def kill_rounds(runner: Runner, rng: random.Random, ref: dict[str, dict], t_ref:
             "verify_corrupt": sum(r["verify"]["rc"] != 0 for r in rounds), "reference_s": round(t_ref, 2)}
 
 
+def damage_store(store: Path, rng: random.Random) -> str:
+    """Flip 3 bytes of one of the store's chunk files, or delete it; which, as ``flip`` or ``delete``."""
+    chunks = sorted(p for p in store.rglob("*") if p.is_file() and p.name not in ("zarr.json", RECORD))
+    chunk = rng.choice(chunks)
+    if rng.random() < 0.5:
+        chunk.unlink()
+        return "delete"
+    data = bytearray(chunk.read_bytes())
+    for at in rng.sample(range(len(data)), min(3, len(data))):
+        data[at] ^= 1 << rng.randrange(8)
+    chunk.write_bytes(bytes(data))
+    return "flip"
+
+
+def corrupt_rounds(runner: Runner, rng: random.Random, ref: dict[str, dict], ref_cache: Path) -> dict:
+    args = runner.args
+    rounds = []
+    for index in range(args.corrupt_rounds):
+        cache = runner.work / f"corrupt-{index:02d}"
+        log = runner.work / f"corrupt-{index:02d}.log"
+        shutil.rmtree(cache, ignore_errors=True)
+        shutil.copytree(ref_cache, cache)
+        damaged = {name: damage_store(cache / "stores" / f"{name}.zarr", rng)
+                   for name in rng.sample(sorted(ref), min(args.damaged, len(ref)))}
+        forced = runner.run_args(cache) + [flag for stage in args.only for flag in ("--force", stage)]
+        first_rc, _ = runner.run_to_end(forced + ["--keep-going"], log)
+        after_first = complete_stores(cache)
+        from_damaged = [k for k in ref if k.split("/")[0] in args.only and k in after_first
+                        and after_first[k] != ref[k]]
+        second_rc, _ = runner.run_to_end(forced, log)
+        result = {"round": index, "damaged": len(damaged),
+                  "flipped": sum(m == "flip" for m in damaged.values()),
+                  "deleted": sum(m == "delete" for m in damaged.values()),
+                  "first_rc": first_rc, "second_rc": second_rc, "results_from_damaged": len(from_damaged),
+                  **compare(ref, complete_stores(cache)), "verify": verify(runner, cache, log)}
+        rounds.append(result)
+        print(json.dumps(result), flush=True)
+        if not args.keep_caches:
+            shutil.rmtree(cache, ignore_errors=True)
+    return {"rounds": rounds, "damaged": sum(r["damaged"] for r in rounds),
+            "flipped": sum(r["flipped"] for r in rounds), "deleted": sum(r["deleted"] for r in rounds),
+            "results_from_damaged": sum(r["results_from_damaged"] for r in rounds),
+            "left_unread": sum(int(r["verify"]["summary"].split(" ok, ")[1].split()[0]) for r in rounds),
+            "mismatches": sum(r["mismatches"] for r in rounds),
+            "second_run_failed": sum(r["second_rc"] != 0 for r in rounds)}
+
+
 def sigint_trials(runner: Runner, rng: random.Random) -> dict:
     args = runner.args
     trials = []
@@ -238,10 +294,10 @@ def sigint_trials(runner: Runner, rng: random.Random) -> dict:
                           "max": lat[-1]} if lat else None}
 
 
-def write_report(command: str, result: dict) -> None:
+def write_report(command: str, result: dict, name: str) -> None:
     out = REPO / "reports" / "benchmarks"
     out.mkdir(parents=True, exist_ok=True)
-    (out / "kill_campaign.json").write_text(json.dumps({"command": command, **result}, indent=1) + "\n")
+    (out / f"{name}.json").write_text(json.dumps({"command": command, **result}, indent=1) + "\n")
     lines = ["# Kill campaign", "", "```bash", command, "```", "",
              f"`normals run --dataset {result['dataset']} {' '.join('--only ' + o for o in result['only'])}`, "
              f"`OMP_NUM_THREADS=1`, seed {result['seed']}, random delays "
@@ -272,7 +328,22 @@ def write_report(command: str, result: dict) -> None:
                   f"{sigint['exit_codes']}; hung past {result['int_grace_s']} s: {sigint['hung']}.", "",
                   f"Time from SIGINT to exit: median {lat.get('median')} s, p90 {lat.get('p90')} s, "
                   f"max {lat.get('max')} s.", ""]
-    (out / "kill_campaign.md").write_text("\n".join(lines))
+    damage = result.get("corrupt")
+    if damage:
+        lines += ["## Damage without verify", "",
+                  f"{len(damage['rounds'])} rounds, {damage['damaged']} damaged stores ({damage['flipped']} with 3 "
+                  f"bytes flipped in a chunk, {damage['deleted']} with a chunk deleted).", "",
+                  "| target stores made from damaged data | mismatches with the reference | second runs failed "
+                  "| damaged stores no unit read (found by verify afterwards) |", "|---|---|---|---|",
+                  f"| {damage['results_from_damaged']} | {damage['mismatches']} | {damage['second_run_failed']} "
+                  f"| {damage['left_unread']} |", "",
+                  "A round: a copy of the reference cache, damaged stores, then `normals run` with `--force` of "
+                  "the targets (first run's exit codes: " + ", ".join(str(r["first_rc"]) for r in damage["rounds"])
+                  + "; 1 where a unit read a store with a flipped byte, set it aside and failed) and a second one, "
+                  "which recomputes what was set aside. A damaged store that no unit reads (an input of inputs "
+                  "whose stores are complete) is left alone by the lazy plan: it is used by nothing, a deleted "
+                  "chunk shows in `normals plan` as `corrupt`, and a flipped byte fails the first read.", ""]
+    (out / f"{name}.md").write_text("\n".join(lines))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -286,7 +357,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--min-delay", type=float, default=0.3)
     parser.add_argument("--max-delay", type=float, default=10.0)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--signals", nargs="+", default=["KILL", "INT"], choices=["KILL", "INT"])
+    parser.add_argument("--signals", nargs="+", default=["KILL", "INT"], choices=["KILL", "INT", "CORRUPT"])
+    parser.add_argument("--corrupt-rounds", type=int, default=10)
+    parser.add_argument("--damaged", type=int, default=8, help="stores damaged per corrupt round")
+    parser.add_argument("--report", default="kill_campaign", help="reports/benchmarks/REPORT.md and .json")
     parser.add_argument("--work", type=Path, default=None, help="folder for the caches and logs (default: a temp)")
     parser.add_argument("--keep-caches", action="store_true")
     args = parser.parse_args(argv)
@@ -314,11 +388,14 @@ def main(argv: list[str] | None = None) -> int:
         result["kill"] = kill_rounds(runner, rng, ref, t_ref)
     if "INT" in args.signals:
         result["sigint"] = sigint_trials(runner, rng)
+    if "CORRUPT" in args.signals:
+        result["corrupt"] = corrupt_rounds(runner, rng, ref, ref_cache)
     result["wall_s"] = round(time.perf_counter() - start, 1)
-    write_report(command, result)
+    write_report(command, result, args.report)
     print(json.dumps({k: v for k, v in result.items() if k not in ("kill", "sigint")}, indent=1))
-    kill = result.get("kill", {})
-    return 1 if kill.get("mismatches") or kill.get("leftovers") or kill.get("absent_polls") else 0
+    kill, damage = result.get("kill", {}), result.get("corrupt", {})
+    return 1 if (kill.get("mismatches") or kill.get("leftovers") or kill.get("absent_polls")
+                 or damage.get("results_from_damaged") or damage.get("mismatches")) else 0
 
 
 if __name__ == "__main__":

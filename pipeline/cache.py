@@ -34,7 +34,7 @@ from typing import Any
 from filelock import FileLock, Timeout
 
 from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault, refused_because
-from pipeline.store import read_record, seal_of, set_aside, write_json_atomic
+from pipeline.store import missing_file, read_record, seal_of, set_aside, write_json_atomic
 
 GLOBAL_MEMBER = "_global"
 # A JSON temporary whose pid is alive here is kept unless it is this old: then its pid was reused, or it was written
@@ -136,7 +136,17 @@ class Cache:
         return UnitLock(self.root / "locks" / f"{key}.lock")
 
     def is_complete(self, stage: str, key: str) -> bool:
-        return read_record(self.store_path(stage, key), key) is not None
+        """A store with a completion record for ``key`` whose files are all there at their recorded sizes."""
+        path = self.store_path(stage, key)
+        record = read_record(path, key)
+        return record is not None and missing_file(path, record) is None
+
+    def damage(self, stage: str, key: str) -> str | None:
+        """What is wrong with a sealed store whose files are not as recorded (a chunk deleted or truncated), as a
+        phrase; None for a sound, absent or unsealed one."""
+        path = self.store_path(stage, key)
+        record = read_record(path, key)
+        return missing_file(path, record) if record is not None else None
 
     def is_incomplete(self, stage: str, key: str) -> bool:
         """True if something is at the store's path without a completion record for ``key`` (a record deleted or
@@ -227,13 +237,14 @@ class Cache:
 class StoreListing:
     """What a cache's store folders hold, for planning: one directory listing per stage folder (taken when that
     stage is first asked about) instead of a lookup or glob per key, and each present store's completion record
-    read at most once. It answers as ``Cache.is_complete`` / ``is_incomplete`` / ``has_corrupt`` did when it was
-    taken: a snapshot, like the plan made from it (the runner checks a store again before computing its unit)."""
+    read (and its files stat'ed) at most once. It answers as ``Cache.is_complete`` / ``is_incomplete`` / ``damage``
+    / ``has_corrupt`` did when it was taken: a snapshot, like the plan made from it (the runner checks a store again
+    before computing its unit)."""
 
     def __init__(self, cache: Cache):
         self.cache = cache
         self._names: dict[str, tuple[frozenset[str], frozenset[str]]] = {}
-        self._records: dict[tuple[str, str], bool] = {}
+        self._records: dict[tuple[str, str], tuple[bool, str | None]] = {}
 
     def _listing(self, stage: str) -> tuple[frozenset[str], frozenset[str]]:
         """(the names in the stage's folder, the keys with a store set aside as corrupt)."""
@@ -246,16 +257,23 @@ class StoreListing:
             self._names[stage] = (names, corrupt)
         return self._names[stage]
 
-    def _sealed(self, stage: str, key: str) -> bool:
+    def _sealed(self, stage: str, key: str) -> tuple[bool, str | None]:
+        """(whether the store has a completion record for ``key``, what is wrong with its files or None)."""
         if (stage, key) not in self._records:
-            self._records[stage, key] = read_record(self.cache.store_path(stage, key), key) is not None
+            path = self.cache.store_path(stage, key)
+            record = read_record(path, key)
+            self._records[stage, key] = (record is not None, missing_file(path, record) if record else None)
         return self._records[stage, key]
 
     def is_complete(self, stage: str, key: str) -> bool:
-        return f"{key}.zarr" in self._listing(stage)[0] and self._sealed(stage, key)
+        return f"{key}.zarr" in self._listing(stage)[0] and self._sealed(stage, key) == (True, None)
 
     def is_incomplete(self, stage: str, key: str) -> bool:
-        return f"{key}.zarr" in self._listing(stage)[0] and not self._sealed(stage, key)
+        return f"{key}.zarr" in self._listing(stage)[0] and not self._sealed(stage, key)[0]
+
+    def damage(self, stage: str, key: str) -> str | None:
+        """``Cache.damage`` as of the listing."""
+        return self._sealed(stage, key)[1] if f"{key}.zarr" in self._listing(stage)[0] else None
 
     def has_corrupt(self, stage: str, key: str) -> bool:
         return key in self._listing(stage)[1]

@@ -459,6 +459,8 @@ def _plan_item(pipeline: Pipeline, stage: Stage, view: DatasetView, unit: Unit, 
         action, reasons = "reuse", [Reason("cached", "complete store for this key")]
     elif listing.is_incomplete(stage.name, key):
         action, reasons = "run", [Reason("corrupt", "incomplete store (no completion record)")]
+    elif (damage := listing.damage(stage.name, key)) is not None:
+        action, reasons = "run", [Reason("corrupt", f"damaged store: {damage}")]
     elif listing.has_corrupt(stage.name, key):
         action, reasons = "run", [Reason("corrupt", "damaged store set aside (by verify or a reader)")]
     else:

@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault, SetupError, StoreError
-from pipeline.store import publish_tree, read_record, verify_arrays
+from pipeline.store import missing_file, publish_tree, read_record, verify_arrays
 
 FORMAT = 1
 REMOTE_ENV = "NORMALS_REMOTE"
@@ -207,7 +207,8 @@ class Remote:
     def pull(self, stage: str, final: Path, key: str) -> bool:
         """Fetch the remote's store of ``stage`` for ``key`` into the cache path ``final`` (``<key>.zarr``), checked
         before it is published; False if a complete store was there already. The caller holds the unit's lock."""
-        if read_record(final, key) is not None:
+        existing = read_record(final, key)
+        if existing is not None and missing_file(final, existing) is None:
             return False
         entry = self.entry(stage, key)
         archive = entry["archive"]
@@ -239,7 +240,7 @@ class Remote:
                 verify_arrays(tmp, entry["record"])
             except StoreError as exc:
                 raise StoreError(f"{refused}: {str(exc).replace(str(tmp), 'the pulled store')}") from None
-            return publish_tree(tmp, final, key)
+            return publish_tree(tmp, final, key, replace=existing is not None)  # a damaged one is swapped out
         finally:
             if os.path.lexists(tmp):
                 shutil.rmtree(tmp, ignore_errors=True)

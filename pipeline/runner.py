@@ -131,6 +131,8 @@ def execute_unit(task: UnitTask, dep_results: list[UnitResult]) -> UnitResult:
     status = "failed"
     try:
         with RUNNING, cache.lock(item.key):
+            if cache.damage(stage.name, item.key) is not None:
+                cache.quarantine(stage.name, item.key)  # a chunk deleted or truncated: recompute, keep it aside
             if not item.forced and cache.is_complete(stage.name, item.key):
                 status = "reused"
             elif item.action == "pull":

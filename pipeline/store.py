@@ -1,9 +1,12 @@
 """One zarr store: written to a temporary sibling, verified, sealed with a completion record, renamed into place.
 
 Layout of a complete store ``<key>.zarr/``: a zarr v3 group whose arrays are the stage's declared outputs, and
-``_complete.json`` = {key, stage, arrays: {name: {sha256, dtype, shape}}, attrs}. The completion record is written
-last inside the temporary directory and the directory is then renamed, so a crash at any moment leaves either no
-``<key>.zarr`` or a whole one. Readers open only a directory whose record names the key they ask for.
+``_complete.json`` = {key, stage, arrays: {name: {sha256, dtype, shape}}, attrs, files: {relative path: bytes}}.
+Every chunk carries a crc32c after its compression, so a read of a damaged chunk fails instead of returning other
+numbers, and ``files`` lets a plan find a deleted or truncated chunk with one stat per file, without reading
+(``missing_file``). Stores written before either was added have neither and stay readable. The completion record
+is written last inside the temporary directory and the directory is then renamed, so a crash at any moment leaves
+either no ``<key>.zarr`` or a whole one. Readers open only a directory whose record names the key they ask for.
 
 A ``<key>.zarr`` without a valid record (its record deleted or damaged by hand) is incomplete: publish swaps it out
 like a forced replace. Replacing swaps the directories with one ``renameat2(RENAME_EXCHANGE)`` on Linux, so
@@ -60,6 +63,25 @@ def write_json_atomic(path: Path, value: Any) -> None:
         raise
 
 
+def file_sizes(store: Path) -> dict[str, int]:
+    """relative path -> size in bytes of every file of a store directory but its completion record."""
+    return {p.relative_to(store).as_posix(): p.stat().st_size for p in sorted(store.rglob("*"))
+            if p.is_file() and p.name != RECORD}
+
+
+def missing_file(path: Path, record: Mapping[str, Any]) -> str | None:
+    """The first file the completion record lists that is gone or of another size, as a phrase; None when all are
+    as recorded (or the record, written before ``files`` was, lists none)."""
+    for name, size in (record.get("files") or {}).items():
+        try:
+            found = (path / name).stat().st_size
+        except OSError:
+            return f"{name} is missing"
+        if found != size:
+            return f"{name} is {found} bytes, recorded {size}"
+    return None
+
+
 def check_arrays(outputs: tuple[Output, ...], arrays: Mapping[str, np.ndarray], stage: str) -> None:
     """Refuse arrays that are not exactly the declared ones: names, ndim, fixed sizes, shared letters, dtypes."""
     declared = {o.name for o in outputs}
@@ -94,6 +116,13 @@ def _chunks(out: Output, shape: tuple[int, ...]) -> tuple[int, ...]:
     if not shape:
         return ()
     return (max(1, min(rows, shape[0])),) + tuple(max(1, s) for s in shape[1:])
+
+
+def chunk_codecs() -> list:
+    """The bytes-to-bytes codecs of every chunk: compression, then the crc32c that every read of the chunk checks."""
+    from zarr.codecs import BloscCodec, Crc32cCodec
+
+    return [BloscCodec(**COMPRESSOR), Crc32cCodec()]
 
 
 def _fsync_tree(root: Path) -> None:
@@ -168,7 +197,8 @@ def publish(final: Path, key: str, stage: str, outputs: tuple[Output, ...], arra
         digests = _write_verified(tmp, outputs, arrays, attrs_json)
         record = {"key": key, "stage": stage, "attrs": attrs_json,
                   "arrays": {name: {"sha256": digests[name], "dtype": np.dtype(arrays[name].dtype).str,
-                                    "shape": list(arrays[name].shape)} for name in sorted(arrays)}}
+                                    "shape": list(arrays[name].shape)} for name in sorted(arrays)},
+                  "files": file_sizes(tmp)}
         write_json_atomic(tmp / RECORD, record)
         if not _move_into_place(tmp, final, key, replace):
             return False
@@ -212,7 +242,6 @@ def _write_verified(tmp: Path, outputs: tuple[Output, ...], arrays: Mapping[str,
     blosc and fsync release the GIL, so the steps overlap on a second core instead of adding up.
     """
     import zarr
-    from zarr.codecs import BloscCodec
 
     with ThreadPoolExecutor(2) as pool:
         digests = {name: pool.submit(array_digest, np.ascontiguousarray(arrays[name])) for name in sorted(arrays)}
@@ -221,7 +250,7 @@ def _write_verified(tmp: Path, outputs: tuple[Output, ...], arrays: Mapping[str,
         for out in outputs:
             data = np.ascontiguousarray(arrays[out.name])
             zarr_array = group.create_array(out.name, shape=data.shape, dtype=data.dtype, chunks=_chunks(out, data.shape),
-                                            compressors=[BloscCodec(**COMPRESSOR)], fill_value=out.fill)
+                                            compressors=chunk_codecs(), fill_value=out.fill)
             if data.size:
                 zarr_array[...] = data
         synced = pool.submit(_fsync_tree, tmp)
@@ -297,6 +326,9 @@ def verify_arrays(path: Path, record: dict) -> None:
     """Re-read every array ``record`` names against its dtype, shape and checksum; StoreError if any differs."""
     import zarr
 
+    gone = missing_file(path, record)
+    if gone is not None:
+        raise StoreError(f"{path}: {gone}")
     try:
         group = zarr.open_group(store=str(path), mode="r")
         for name in sorted(record["arrays"]):

@@ -91,7 +91,9 @@ def test_on_a_read_only_cache_plan_status_reads_verify_and_a_run_with_nothing_to
     good = next(p for p in complete_store_dirs(ws.cache.root, "gen") if p != damaged)
     shape = "a" if ws.open("gen", "t", "a").path == good else "b"
     assert ws.open("gen", "t", shape)["values"].shape[1] == 3
-    with pytest.raises(StoreError, match=r"recorded checksum; not set aside \(the cache is not writable\)"):
+    # the chunk's crc32c (or, for a store written without it, the array's sha256) refuses the flipped byte
+    with pytest.raises(StoreError, match=r"(checksum do not match\..*\)|recorded checksum); not set aside \(the "
+                                         r"cache is not writable\)"):
         ws.open("gen", "t", "b" if shape == "a" else "a")["values"]
     report = ws.verify()
     checked, corrupt = report.checked, report.corrupt
