@@ -178,7 +178,7 @@ def cmd_experiments(args: argparse.Namespace, ws: Any) -> int:
             lacking = [s for s in seeds if s not in have]
             state = "; ".join(part for part in (have and f"trained {' '.join(map(str, have))}",
                                                 lacking and f"not trained {' '.join(map(str, lacking))}") if part)
-            print(f"{experiment.name:22} {experiment.table}  {state}  {experiment.title}")
+            print(f"{experiment.name:22} {experiment.table:6}  {state}  {experiment.title}")
     if report:
         files = write_seed_report(ws, dataset, args.out or Path("reports") / dataset, base, len(seeds),
                                   getattr(args, "scheduler", "threads"), getattr(args, "workers", None))
@@ -196,7 +196,7 @@ def _single_seed(args: argparse.Namespace, ws: Any, dataset: str, base: dict[str
         trained = {e.name for e, _ in trained_experiments(ws, dataset, base)}
         for experiment in EXPERIMENTS.values():
             state = "trained" if experiment.name in trained else "not trained"
-            print(f"{experiment.name:22} {experiment.table}  {state:11}  {experiment.title}")
+            print(f"{experiment.name:22} {experiment.table:6}  {state:11}  {experiment.title}")
     return 0
 
 

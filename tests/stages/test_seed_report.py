@@ -58,8 +58,10 @@ def _store_values(ws, experiment):
 def test_seed_table_is_the_mean_and_std_of_each_seeds_table1_row(seeded):
     ws, _, out = seeded
     table = pd.read_csv(out / "seeds_table1.csv", index_col="experiment")
-    # unweighted is Table 4's "+ neighbour-sin": the same model, a row of each table
-    assert list(table.index) == ["ours_n", "unweighted", "t4_sin"]
+    # unweighted is Table 4's "+ neighbour-sin" and Figure 1 (B)'s A, ours_n its D: the same models, a row of each
+    assert list(table.index) == ["ours_n", "unweighted", "t4_sin", "fig1_a", "fig1_d"]
+    assert table.loc["fig1_a", "Average mean"] == table.loc["unweighted", "Average mean"]
+    assert table.loc["fig1_d", "Average mean"] == table.loc["ours_n", "Average mean"]
     for name in WEIGHTING:
         values = _store_values(ws, name)
         assert table.loc[name, "seeds"] == 2 and table.loc[name, "seed_values"] == "2022 2023"
@@ -79,7 +81,8 @@ def test_seed_table_is_the_mean_and_std_of_each_seeds_table1_row(seeded):
 def test_paired_intervals_are_paired_bootstrap_over_the_stores_shapes_and_seeds(seeded):
     ws, _, out = seeded
     pairs = pd.read_csv(out / "paired_intervals.csv")
-    assert [tuple(p) for p in pairs[["first", "second"]].to_numpy()] == [("ours_n", "unweighted")]
+    assert [tuple(p) for p in pairs[["first", "second"]].to_numpy()] == [("ours_n", "unweighted"),
+                                                                         ("fig1_d", "fig1_a")]
     first, second = _store_values(ws, "ours_n"), _store_values(ws, "unweighted")
     shapes = list(first[SEEDS[0]][1])
     assert len(shapes) == 6
