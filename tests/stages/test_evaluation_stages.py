@@ -287,6 +287,12 @@ def test_trained_experiments_join_table1_and_the_ablation_table(tiny, capsys):
     assert ablation.loc["two branch: baseline", "Average"] == pytest.approx(expected.mean(), abs=1e-3)
     assert ablation.loc["two branch: baseline", "Average (PCPNet, quoted)"] == 9.97
     assert "Not trained:" in (out / "table4_ablation.md").read_text()
+    # Figure 1 (B): D is the Ours(N) model the plain run trained; A, B, C are not trained here
+    strategies = pd.read_csv(out / "fig1_strategies.csv", index_col=0)
+    assert list(strategies.index) == ["D: confidence weighted (Ours(N))"]
+    assert strategies.loc["D: confidence weighted (Ours(N))", "Average"] == pytest.approx(
+        table1.loc["Ours(N) [quick]", "Average"], abs=1e-3)
+    assert "Not trained: fig1_a, fig1_b, fig1_c." in (out / "fig1_strategies.md").read_text()
 
 
 def test_poisson_from_radial_normals_recovers_the_sphere():
