@@ -21,6 +21,7 @@ them all, and its Python-heavy threads would fight theirs for the GIL.
 """
 from __future__ import annotations
 
+import multiprocessing
 import os
 import signal
 import sys
@@ -157,15 +158,23 @@ def use_threads(threads: int) -> int | None:
     return previous
 
 
-def init_worker_process(parent: int, threads: int | None, share: int | None = None) -> None:
+def init_worker_process(parent: int, threads: int | None, share: int | None = None,
+                        start_method: str | None = None) -> None:
     """Initializer of a processes-scheduler worker: die with the parent, leave Ctrl-C to it, take its threads
-    (``threads`` for torch and BLAS, ``share`` for ``unit_threads``).
+    (``threads`` for torch and BLAS, ``share`` for ``unit_threads``) and its multiprocessing start method.
 
     A terminal's Ctrl-C reaches the whole process group; the parent terminates the workers itself, so they ignore
     SIGINT instead of each printing a traceback. PR_SET_PDEATHSIG makes the kernel kill the worker when the
     parent dies, even by SIGKILL; where prctl is missing a thread watches the parent id instead.
+
+    A spawned worker's default start method is spawn, under which every lock a library makes (numcodecs' Blosc
+    mutex, on a worker's first chunk) is a named semaphore that only the worker's exit unlinks: the parent kills
+    its workers on an interrupt, and the resource tracker then warns of each one as leaked. Under the parent's
+    method (fork on Linux) such a lock is unlinked as soon as it is made, so a killed worker leaves none.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if start_method is not None:
+        multiprocessing.set_start_method(start_method, force=True)
     if not _kill_with_parent():
         threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
     if os.getppid() != parent:  # the parent died before the kernel was told to watch it

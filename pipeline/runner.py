@@ -13,6 +13,7 @@ user set OMP_NUM_THREADS / MKL_NUM_THREADS.
 """
 from __future__ import annotations
 
+import multiprocessing
 import os
 import shutil
 import threading
@@ -279,7 +280,7 @@ def _run_processes(graph: dict, names: list[str], workers: int, cache: Cache) ->
         os.environ["PYTHONHASHSEED"] = "6640"
     initializer = partial(dask.multiprocessing.initialize_worker_process,
                           user_initializer=partial(init_worker_process, os.getpid(), worker_threads(workers),
-                                                   worker_share(workers)))
+                                                   worker_share(workers), multiprocessing.get_start_method()))
     pool = ProcessPoolExecutor(workers, mp_context=dask.multiprocessing.get_context(), initializer=initializer)
     try:
         dask.multiprocessing.get(graph, names, pool=pool)

@@ -74,6 +74,7 @@ def test_a_signal_stops_the_run_with_130_and_no_complete_store(tmp_path, schedul
     assert seconds < STOP_BOUND_S
     assert complete_store_dirs(cache, "gen") == []
     assert "Traceback" not in err
+    assert "leaked" not in err  # the resource tracker's word for a killed worker's semaphore
 
 
 def test_a_second_ctrl_c_exits_130_at_once_instead_of_aborting(tmp_path):

@@ -5,6 +5,7 @@ unit was really computed, across processes. ``python -m tests.pipeline.toy ARGS`
 """
 from __future__ import annotations
 
+import multiprocessing
 import os
 import sys
 import time
@@ -45,7 +46,12 @@ def gen(ctx, params: GenParams) -> Result:
     _log("gen", ctx.member)
     if ctx.member in ctx.dataset.entry.model.fail:
         raise InputError(f"{ctx.member}.txt:3: toy failure")
-    time.sleep(params.sleep)
+    if params.sleep:
+        # a lock made by the unit, as numcodecs makes one on a worker's first chunk: a processes worker killed
+        # while it holds it must leave no semaphore for the resource tracker to call leaked
+        lock = multiprocessing.Lock()
+        with lock:
+            time.sleep(params.sleep)
     n = ctx.dataset.meta[ctx.member]["n"]
     values = (np.arange(n * params.rows * 3, dtype=np.float32).reshape(n * params.rows, 3) * params.scale)
     return Result({"values": values, "ids": np.arange(n * params.rows, dtype=np.int32)}, {"n": n})
