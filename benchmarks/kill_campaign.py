@@ -16,12 +16,12 @@ the report), so edits to the working tree during the campaign change no key:
 3. SIGINT (``--signals INT``): from a partly computed cache, SIGINT at a random moment; time from the signal to the
    exit and the exit code (a run still alive after ``--int-grace`` seconds is SIGKILLed and counted as hung).
 4. damage (``--signals CORRUPT``): ``--corrupt-rounds`` copies of the reference cache, in each ``--damaged`` random
-   stores damaged at random chunk files (3 bytes flipped, or the file deleted); then, without ``verify``, two runs
-   that recompute the targets (``--force`` of each ``--only`` stage, so every damaged store is an input of some
-   unit; the first with ``--keep-going``). Counted: target stores the first run made from damaged data (they differ
-   from the reference) and mismatches with the reference after the second run, each of which must be 0; and the
+   stores damaged at random chunk files (3 bytes flipped, or the file deleted); then, without ``verify``, one run
+   that recomputes the targets (``--force`` of each ``--only`` stage, so every damaged store is an input of some
+   unit). Counted: runs that failed, target stores made from damaged data (they differ from the reference) and
+   mismatches with the reference, each of which must be 0; the run's ``recomputed after damage`` lines; and the
    damaged stores no unit read (upstream of stores the targets read, which the lazy plan does not need), which
-   ``normals verify`` finds after the second run.
+   ``normals verify`` finds afterwards.
 
 Writes reports/benchmarks/kill_campaign.md and .json (``--report NAME``: NAME.md and .json), with the exact command
 at the top.
@@ -235,16 +235,15 @@ def corrupt_rounds(runner: Runner, rng: random.Random, ref: dict[str, dict], ref
         damaged = {name: damage_store(cache / "stores" / f"{name}.zarr", rng)
                    for name in rng.sample(sorted(ref), min(args.damaged, len(ref)))}
         forced = runner.run_args(cache) + [flag for stage in args.only for flag in ("--force", stage)]
-        first_rc, _ = runner.run_to_end(forced + ["--keep-going"], log)
-        after_first = complete_stores(cache)
-        from_damaged = [k for k in ref if k.split("/")[0] in args.only and k in after_first
-                        and after_first[k] != ref[k]]
-        second_rc, _ = runner.run_to_end(forced, log)
+        rc, _ = runner.run_to_end(forced, log)
+        after = complete_stores(cache)
+        from_damaged = [k for k in ref if k.split("/")[0] in args.only and k in after and after[k] != ref[k]]
         result = {"round": index, "damaged": len(damaged),
                   "flipped": sum(m == "flip" for m in damaged.values()),
                   "deleted": sum(m == "delete" for m in damaged.values()),
-                  "first_rc": first_rc, "second_rc": second_rc, "results_from_damaged": len(from_damaged),
-                  **compare(ref, complete_stores(cache)), "verify": verify(runner, cache, log)}
+                  "rc": rc, "recomputed_after_damage": log.read_text().count("recomputed after damage"),
+                  "results_from_damaged": len(from_damaged),
+                  **compare(ref, after), "verify": verify(runner, cache, log)}
         rounds.append(result)
         print(json.dumps(result), flush=True)
         if not args.keep_caches:
@@ -254,7 +253,8 @@ def corrupt_rounds(runner: Runner, rng: random.Random, ref: dict[str, dict], ref
             "results_from_damaged": sum(r["results_from_damaged"] for r in rounds),
             "left_unread": sum(int(r["verify"]["summary"].split(" ok, ")[1].split()[0]) for r in rounds),
             "mismatches": sum(r["mismatches"] for r in rounds),
-            "second_run_failed": sum(r["second_rc"] != 0 for r in rounds)}
+            "recomputed_after_damage": sum(r["recomputed_after_damage"] for r in rounds),
+            "runs_failed": sum(r["rc"] != 0 for r in rounds)}
 
 
 def sigint_trials(runner: Runner, rng: random.Random) -> dict:
@@ -333,16 +333,17 @@ def write_report(command: str, result: dict, name: str) -> None:
         lines += ["## Damage without verify", "",
                   f"{len(damage['rounds'])} rounds, {damage['damaged']} damaged stores ({damage['flipped']} with 3 "
                   f"bytes flipped in a chunk, {damage['deleted']} with a chunk deleted).", "",
-                  "| target stores made from damaged data | mismatches with the reference | second runs failed "
-                  "| damaged stores no unit read (found by verify afterwards) |", "|---|---|---|---|",
-                  f"| {damage['results_from_damaged']} | {damage['mismatches']} | {damage['second_run_failed']} "
-                  f"| {damage['left_unread']} |", "",
-                  "A round: a copy of the reference cache, damaged stores, then `normals run` with `--force` of "
-                  "the targets (first run's exit codes: " + ", ".join(str(r["first_rc"]) for r in damage["rounds"])
-                  + "; 1 where a unit read a store with a flipped byte, set it aside and failed) and a second one, "
-                  "which recomputes what was set aside. A damaged store that no unit reads (an input of inputs "
-                  "whose stores are complete) is left alone by the lazy plan: it is used by nothing, a deleted "
-                  "chunk shows in `normals plan` as `corrupt`, and a flipped byte fails the first read.", ""]
+                  "| runs that failed | target stores made from damaged data | mismatches with the reference "
+                  "| `recomputed after damage` lines | damaged stores no unit read (found by verify afterwards) |",
+                  "|---|---|---|---|---|",
+                  f"| {damage['runs_failed']} | {damage['results_from_damaged']} | {damage['mismatches']} "
+                  f"| {damage['recomputed_after_damage']} | {damage['left_unread']} |", "",
+                  "A round: a copy of the reference cache, damaged stores, then one `normals run` with `--force` of "
+                  "the targets, as a user would run it (no `--keep-going`): a deleted chunk is planned as "
+                  "`corrupt` and recomputed; a unit that reads a flipped byte sets its store aside, and a further "
+                  "pass of the same run recomputes it and its readers. A damaged store that no unit reads (an "
+                  "input of inputs whose stores are complete) is left alone by the lazy plan: it is used by "
+                  "nothing, and the first read of it would find it.", ""]
     (out / f"{name}.md").write_text("\n".join(lines))
 
 

@@ -26,9 +26,9 @@ from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault, SetupError, St
 from pipeline.graph import PlanItem, Selection, Unit, build_plan, build_plans, stage_units
 from pipeline.keys import canonical_json
 from pipeline.manifest import Manifest, load_manifest
-from pipeline.needs import lazy_plan, store_reason
+from pipeline.needs import lazy_plan, recovery_plan, store_reason
 from pipeline.remote import REMOTE_ENV, Remote, configured_remote
-from pipeline.runner import RunReport, run_plan
+from pipeline.runner import RunReport, UnitResult, run_plan
 from pipeline.stage import Pipeline
 from pipeline.store import StoreReader, read_record, seal_of, verify_arrays
 
@@ -190,8 +190,26 @@ class Workspace:
             except Timeout:  # another run is computing it: the runner waits for that one
                 pass
         remote = self.remote if any(item.action == "pull" for item in plan) else None
-        return run_plan(plan, views, self.pipeline, self.cache, scheduler, workers, keep_going, on_done,
-                        remote=remote.location if remote is not None else None)
+        location = remote.location if remote is not None else None
+        report = run_plan(plan, views, self.pipeline, self.cache, scheduler, workers, keep_going, on_done, location)
+        recovered: list[UnitResult] = []
+        # a pass can find one more damaged store upstream of the last: at most one pass per stage of a chain
+        for _ in self.pipeline.stages:
+            damaged = [r for r in report.results if r.set_aside]
+            if not damaged:
+                break
+            recovered += damaged
+            before = {r.unit: r for r in report.results}
+            done = {u for u, r in before.items() if r.status in ("computed", "pulled")}
+            broken = {u for u, r in before.items() if r.status == "failed" and not r.set_aside}
+            plan = recovery_plan(plan, done, broken, lambda i: self.cache.is_complete(i.unit.stage, i.key))
+            again = {r.unit: r for r in run_plan(plan, views, self.pipeline, self.cache, scheduler, workers,
+                                                  keep_going, on_done, location).results}
+            report = RunReport([before[item.unit] if item.unit in done or (
+                item.action == "skip" and before[item.unit].status in ("failed", "skipped", "not run"))
+                else again[item.unit] for item in plan])
+        report.recovered = recovered
+        return report
 
     def transfer(self, direction: Literal["push", "pull"], remote: Remote, datasets: Iterable[str] | None = None,
                  only: Iterable[str] = (), params: Mapping[str, Mapping[str, Any]] | None = None,

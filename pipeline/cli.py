@@ -227,6 +227,9 @@ def cmd_run(args: argparse.Namespace, ws: Workspace) -> int:
         print(json.dumps(_run_json(report, seconds, summary), indent=1))
     elif not args.quiet:
         _print_run(report, seconds, summary, units=args.units)
+    for r in report.recovered:
+        # a damaged input the run found, set aside and recomputed: the run's result stands, but the user hears of it
+        print(f"recomputed after damage (found by {r.unit}): {r.error}", file=sys.stderr)
     log = _log_tracebacks(ws.cache.root, [(f"{r.unit} (key {r.key})", r.traceback) for r in failures if r.traceback])
     for r in failures:
         # plain prints: each failure stays one unwrapped line that a user can grep
@@ -271,6 +274,7 @@ def _run_json(report: RunReport, seconds: float, summary: RunSummary | None) -> 
     return {"counts": _counts(report), "seconds": round(seconds, 3),
             "by_stage": {stage: dict(c) for stage, c in report.counts_by_stage().items()},
             "failed": [{"unit": str(r.unit), "kind": r.kind, "error": r.error} for r in report.failures],
+            "recovered": [{"unit": str(r.unit), "error": r.error} for r in report.recovered],
             "result": None if summary is None else dict(summary.data),
             "files": [] if summary is None else [str(p) for p in summary.files]}
 

@@ -32,6 +32,10 @@ class StoreError(Exception):
     """A store is missing, incomplete, mismatched or corrupt, so it must not be read."""
 
 
+class SetAside(StoreError):
+    """A store was found damaged as it was read and has been set aside: recomputing its unit replaces it."""
+
+
 class EnvironmentFault(Exception):
     """The machine refused an operation that would succeed elsewhere (disk full, permissions, read-only folder,
     file size limit). Its text is one line naming the path and the problem."""

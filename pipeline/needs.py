@@ -57,3 +57,43 @@ def lazy_plan(plan: Sequence[PlanItem], only: frozenset[str],
             computes.add(item.unit)
             out[item.unit] = item
     return [out[item.unit] for item in plan]
+
+
+
+def recovery_plan(plan: Sequence[PlanItem], done: set[Unit], broken: set[Unit],
+                  complete: Callable[[PlanItem], bool]) -> list[PlanItem]:
+    """The plan of a run's next pass, after some of its units found an input damaged and set it aside.
+
+    ``done``: the units the last pass computed or pulled (now reused); ``broken``: the units that failed for
+    another reason, which the pass leaves as they ended, with every unit downstream of them; ``complete(item)``:
+    whether the item's store is complete now. The pass redoes every other unit the last one ran or pulled, and
+    computes a store that is missing now (one set aside, or one the lazy plan skipped) where a unit it runs reads
+    it. Everything else is ``skip``."""
+    blocked: set[Unit] = set()
+    for item in plan:
+        if item.unit in broken or any(u in blocked for by_member in item.deps.values() for u, _ in by_member.values()):
+            blocked.add(item.unit)
+    redo = {item.unit for item in plan if item.action in ("run", "pull") and item.unit not in done | blocked}
+    readers: dict[Unit, list[Unit]] = {}
+    for item in plan:
+        for by_member in item.deps.values():
+            for dep_unit, _ in by_member.values():
+                readers.setdefault(dep_unit, []).append(item.unit)
+    computes: set[Unit] = set()
+    out: dict[Unit, PlanItem] = {}
+    for item in reversed(plan):
+        needed = item.unit in redo or (item.unit not in blocked and not complete(item)
+                                       and any(u in computes for u in readers.get(item.unit, ())))
+        if item.unit in done or (item.action == "reuse" and complete(item)):
+            out[item.unit] = item if item.action == "reuse" else dataclasses.replace(item, action="reuse")
+        elif needed:
+            computes.add(item.unit)
+            if item.action in ("run", "pull"):
+                out[item.unit] = item
+            else:
+                why = Reason("corrupt", "damaged store, set aside") if item.action == "reuse" else item.reasons[0]
+                out[item.unit] = dataclasses.replace(item, action="run", reasons=(why,))
+        else:
+            out[item.unit] = dataclasses.replace(item, action="skip", reasons=(
+                Reason(UNNEEDED, "not needed: no unit that runs reads it"), *item.reasons))
+    return [out[item.unit] for item in plan]

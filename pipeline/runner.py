@@ -27,7 +27,7 @@ from typing import Any
 from pipeline.cache import Cache
 from pipeline.context import Context
 from pipeline.datasets import DatasetView
-from pipeline.errors import SetupError, classify, describe
+from pipeline.errors import SetAside, SetupError, classify, describe
 from pipeline.graph import PlanItem
 from pipeline.interrupts import (cancel, cores, handling_signals, init_worker_process, sharing_cores, use_threads,
                                  worker_share, worker_threads)
@@ -70,7 +70,8 @@ class UnitResult:
     missing and no result needs it), failed, skipped (upstream failed) or not run.
 
     kind: for a failed unit, its class in ``pipeline.errors.EXIT_CODES`` (input, environment, internal); error: one
-    line for the user; traceback: kept for an internal error only (the CLI shows it under ``--debug``)."""
+    line for the user; traceback: kept for an internal error only (the CLI shows it under ``--debug``); set_aside:
+    it failed on an input found damaged and set aside, so recomputing that input and then this unit may succeed."""
 
     unit: Any
     key: str
@@ -79,6 +80,7 @@ class UnitResult:
     error: str | None = None
     traceback: str | None = None
     kind: str | None = None
+    set_aside: bool = False
 
 
 class UnitFailed(Exception):
@@ -103,7 +105,10 @@ class UnitTask:
 
 @dataclass
 class RunReport:
+    """Every unit's result; ``recovered``: the failures on a damaged input that a later pass of the run redid."""
+
     results: list[UnitResult] = field(default_factory=list)
+    recovered: list[UnitResult] = field(default_factory=list)
 
     @property
     def failures(self) -> list[UnitResult]:
@@ -129,7 +134,7 @@ def execute_unit(task: UnitTask, dep_results: list[UnitResult]) -> UnitResult:
     stage = task.pipeline.stage(item.unit.stage)
     cache = Cache(task.cache_root)
     error = tb = kind = None
-    status = "failed"
+    status, set_aside = "failed", False
     try:
         with RUNNING, cache.lock(item.key):
             if cache.damage(stage.name, item.key) is not None:
@@ -156,8 +161,9 @@ def execute_unit(task: UnitTask, dep_results: list[UnitResult]) -> UnitResult:
         if item.action == "pull":
             error += " (--no-remote computes it here instead)"
         tb = traceback.format_exc() if kind == "internal" else None
+        set_aside = isinstance(exc, SetAside)
     outcome = UnitResult(item.unit, item.key, status if error is None else "failed",
-                         time.perf_counter() - start, error, tb, kind)
+                         time.perf_counter() - start, error, tb, kind, set_aside)
     if error is not None and not task.keep_going:
         raise UnitFailed(outcome)
     return outcome

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 from filelock import Timeout
 
-from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault, StoreError, refused_because
+from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault, SetAside, StoreError, refused_because
 from pipeline.keys import array_digest, canonical_json
 from pipeline.stage import Output
 
@@ -356,7 +356,7 @@ def verify_store(path: Path, key: str) -> None:
 class StoreReader:
     """Read-only view of one complete store. ``reader[name]`` loads an array whole and checks its checksum, so a
     damaged store is never silently used: a store of a cache found damaged is set aside as ``verify`` would, and
-    the StoreError says the next run recomputes it."""
+    the SetAside error raised tells the run to recompute it (Workspace.run does, in a further pass)."""
 
     def __init__(self, path: Path, key: str):
         seal = seal_of(path, key)
@@ -432,10 +432,10 @@ class StoreReader:
                               f"cache does")
         finally:
             lock.release()
-        if target is None:
-            return StoreError(f"{problem}; it has been replaced since: run again")
-        return StoreError(f"{problem}; set aside as {target.name}, the next run recomputes it "
-                          f"(`normals verify` checks the other stores)")
+        if target is None:  # another reader set it aside, or a rewrite replaced it: read anew, it is not this store
+            return SetAside(f"{problem}; it has been replaced since")
+        return SetAside(f"{problem}; set aside as {target.name} to be recomputed "
+                        f"(`normals verify` checks the other stores)")
 
     def zarr_array(self, name: str):
         """The zarr array itself, read-only, for row-block reads of data that outgrows memory (not checksummed)."""

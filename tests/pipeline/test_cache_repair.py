@@ -1,5 +1,5 @@
 """The cache repairs itself: a store without its completion record is planned as incomplete and recomputed; a damaged
-upstream found during a run is set aside and recomputed next run; temporaries of writers that are gone are removed
+upstream found during a run is set aside and recomputed by the same run; temporaries of writers that are gone are removed
 at the start of a run while a live writer's are kept; a forced replace swaps the store atomically; verify and forced
 rewrites running together neither fail nor set a good store aside."""
 import json
@@ -61,22 +61,24 @@ def test_verify_sets_an_incomplete_store_aside(tmp_path):
     assert corrupt[0].path.name.startswith(store.name + ".corrupt-") and not store.exists()
 
 
-def test_a_damaged_upstream_found_in_a_run_is_set_aside_and_the_next_run_recomputes_it(tmp_path):
+def test_a_damaged_upstream_found_in_a_run_is_set_aside_and_recomputed_by_the_same_run(tmp_path):
     ws = toy_workspace(tmp_path, shapes={"a": 10, "b": 20})
     ws.run(scheduler="sync")
     store = next(p for p in complete_store_dirs(ws.cache.root, "gen"))
     expected = file_bytes(store)
     _damage(store)
     report = ws.run(scheduler="sync", force=["double"], keep_going=True)
-    (failed,) = report.failures
-    assert failed.kind == "input" and "\n" not in failed.error
-    assert "set aside as" in failed.error and "the next run recomputes it" in failed.error
-    assert "normals verify" in failed.error
-    assert not store.exists() and [p for p in store_dirs(ws.cache.root, "gen") if ".corrupt-" in p.name]
-    reasons = {i.key: i.reasons[0] for i in ws.plan(only=["gen"])}
-    assert reasons[store.name[:-5]].kind == "corrupt"
-    assert ws.run(scheduler="sync", only=["gen"]).ok
-    assert file_bytes(store) == expected
+    assert report.ok and report.failures == []
+    (found,) = report.recovered
+    assert found.unit.stage == "double" and found.set_aside and "\n" not in found.error
+    assert "set aside as" in found.error and "normals verify" in found.error
+    assert [p for p in store_dirs(ws.cache.root, "gen") if ".corrupt-" in p.name]
+    assert file_bytes(store) == expected  # recomputed in the same run, byte for byte
+    damaged = next(i.unit.member for i in ws.plan() if i.key == store.name[:-5])
+    statuses = {(r.unit.stage, r.unit.member): r.status for r in report.results}
+    assert statuses == {("gen", "a"): "reused", ("gen", "b"): "reused", ("gen", damaged): "computed",
+                        ("double", "a"): "computed", ("double", "b"): "computed", ("total", None): "reused"}
+    assert {i.action for i in ws.plan()} == {"reuse"}
     after = ws.verify()
     assert (after.checked, after.corrupt) == (5, [])
 

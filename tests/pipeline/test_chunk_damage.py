@@ -1,15 +1,13 @@
 """Damage found without verify: a store records its files' sizes and checksums every chunk (crc32c), so a deleted
 or truncated chunk is seen by the plan (one stat per file) and a flipped byte by the first read of its chunk; either
-way the store is set aside and recomputed where a result needs it, never used."""
+way the store is set aside and recomputed where a result needs it, by the run that found it, never used."""
 import json
-import shutil
 
-import numpy as np
 import pytest
 
 from pipeline.errors import StoreError
 from pipeline.store import RECORD, StoreReader
-from tests.pipeline.helpers import complete_store_dirs, file_bytes, plan_actions, toy_workspace
+from tests.pipeline.helpers import complete_store_dirs, file_bytes, plan_actions, run_toy_cli, toy_workspace
 
 
 @pytest.fixture
@@ -90,5 +88,57 @@ def test_verify_names_the_missing_chunk(ws):
     (bad,) = ws.verify().corrupt
     assert f"{chunk.relative_to(store).as_posix()} is missing" in bad.error
     assert complete_store_dirs(ws.cache.root, "gen") and not store.exists()
-    shutil.rmtree(bad.path)
-    assert np.isfinite(1.0)
+
+
+def _flip(store):
+    chunk = _chunks(store)[0]
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0x04
+    chunk.write_bytes(bytes(data))
+
+
+def _log_counts(tmp_path):
+    lines = (tmp_path / "log").read_text().splitlines() if (tmp_path / "log").exists() else []
+    return {line: lines.count(line) for line in lines}
+
+
+def test_a_chain_of_damaged_stores_is_recomputed_in_one_run(ws, tmp_path):
+    """total reads double, double reads gen: damage in both of a's is found one pass after the other."""
+    gen, _ = _gen_store(ws)
+    double = ws.cache.store_path("double", next(i.key for i in ws.plan() if str(i.unit) == "double:t/a"))
+    expected = {p: file_bytes(p) for p in (gen, double)}
+    _flip(gen)
+    _flip(double)
+    (tmp_path / "log").unlink()
+    report = ws.run(scheduler="sync", force=["total"])  # not --keep-going: the first failure stops a pass
+    assert report.ok, [r.error for r in report.failures]
+    assert [(r.unit.stage, r.unit.member) for r in report.recovered] == [("total", None), ("double", "a")]
+    assert {p: file_bytes(p) for p in expected} == expected
+    assert _log_counts(tmp_path) == {"total None": 2, "double a": 2, "gen a": 1}
+    assert ws.verify().corrupt == []
+
+
+def test_units_that_failed_for_another_reason_are_not_run_again(tmp_path, monkeypatch):
+    monkeypatch.setenv("TOY_LOG", str(tmp_path / "log"))
+    ws = toy_workspace(tmp_path, shapes={"a": 200, "b": 20}, fail=["b"])
+    assert not ws.run(scheduler="sync", keep_going=True).ok
+    _flip(_gen_store(ws)[0])
+    (tmp_path / "log").unlink()
+    report = ws.run(scheduler="sync", force=["double"], keep_going=True)
+    statuses = {str(r.unit): r.status for r in report.results}
+    assert statuses == {"gen:t/a": "computed", "gen:t/b": "failed", "double:t/a": "computed",
+                        "double:t/b": "skipped", "total:t": "skipped"}
+    assert "toy failure" in next(r.error for r in report.failures)
+    assert _log_counts(tmp_path) == {"double a": 2, "gen b": 1, "gen a": 1}
+
+
+def test_the_cli_run_recomputes_a_damaged_input_and_says_so(ws, tmp_path):
+    store, key = _gen_store(ws)
+    expected = file_bytes(store)
+    _flip(store)
+    proc = run_toy_cli(["run", "--cache", str(ws.cache.root), "--manifest", str(tmp_path / "toy.yaml"),
+                        "--force", "double", "--no-progress", "--scheduler", "threads"])
+    assert proc.returncode == 0, proc.stderr
+    (line,) = [x for x in proc.stderr.splitlines() if x.startswith("recomputed after damage")]
+    assert "(found by double:t/a)" in line and f"{key}.zarr" in line and "checksum" in line
+    assert file_bytes(store) == expected

@@ -108,16 +108,17 @@ def test_byte_flipped_chunk_is_reported_by_verify_and_recomputed(tmp_path):
     assert expected == {}  # the reference cache was empty before its run
 
 
-def test_a_damaged_upstream_fails_its_reader_instead_of_being_used(tmp_path):
+def test_a_damaged_upstream_is_found_by_its_reader_instead_of_being_used(tmp_path):
     ws = toy_workspace(tmp_path, shapes={"a": 10})
     ws.run(scheduler="sync")
+    doubled = {p.name: file_bytes(p) for p in complete_store_dirs(ws.cache.root, "double")}
     store = complete_store_dirs(ws.cache.root, "gen")[0]
     chunk = next(p for p in sorted((store / "values").rglob("*")) if p.is_file() and p.name != "zarr.json")
     chunk.write_bytes(chunk.read_bytes()[:-3] + b"xyz")
     report = ws.run(scheduler="sync", force=["double"], keep_going=True)
-    failed = report.failures
-    assert len(failed) == 1 and str(failed[0].unit) == "double:t/a"
-    assert "checksum" in failed[0].error or "unreadable" in failed[0].error
+    (found,) = report.recovered
+    assert str(found.unit) == "double:t/a" and ("checksum" in found.error or "unreadable" in found.error)
+    assert report.ok and {p.name: file_bytes(p) for p in complete_store_dirs(ws.cache.root, "double")} == doubled
 
 
 def test_distributed_local_cluster_gives_the_same_keys_and_bytes_as_sync(tmp_path):
