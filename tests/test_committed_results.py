@@ -2,37 +2,52 @@
 committed beside it: its trained model and tables stores are pulled into an empty cache, the report's stated
 command then computes nothing and writes the committed files byte for byte.
 
-A remote made by earlier code holds no store for the current keys (a stage's code version or a dependency changed
-what decides them); the test then skips, naming the report to retrain and push again (its README says how)."""
+The network's key holds the CPU kernels torch ran (``cpu_capability``), so each report names the ones it was made
+with and the commands run under ``ATEN_CPU_CAPABILITY`` set to them (a CPU with more, e.g. AVX512, runs the AVX2
+kernels alike). A remote made by earlier code holds no store for the current keys (a stage's code version or a
+dependency changed what decides them); the test then skips, naming the report to retrain and push again (its README
+says how)."""
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
-from pipeline.api import Workspace
-from pipeline.cli import parse_overrides
-from pipeline.remote import Remote
-from stages.app import PIPELINE, SHIPPED_MANIFEST, main
 from tests.pipeline.helpers import complete_store_dirs
 
 REPO = Path(__file__).resolve().parents[1]
-# folder under reports/, dataset, the -p of its command, the report's other flags
-COMMITTED = [("synth-cpu12", "synth", ["-p", "train.profile=cpu", "-p", "train.epochs=12"], ["--maps", "0"])]
+# folder under reports/, dataset, the -p of its command, the report's other flags, the CPU kernels of its network
+COMMITTED = [("synth-cpu12", "synth", ["-p", "train.profile=cpu", "-p", "train.epochs=12"], ["--maps", "0"], "avx2")]
 
 
-@pytest.mark.parametrize("folder, dataset, params, flags", COMMITTED, ids=[c[0] for c in COMMITTED])
-def test_a_committed_report_regenerates_from_its_remote(folder, dataset, params, flags, tmp_path, monkeypatch):
-    monkeypatch.delenv("NORMALS_REMOTE", raising=False)
+def _cpu_has(capability: str) -> bool:
+    flags = next((line.split(":", 1)[1].split() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                  if line.startswith("flags")), []) if Path("/proc/cpuinfo").is_file() else []
+    return {"avx2": "avx2", "avx512": "avx512f"}.get(capability) in flags or capability == "default"
+
+
+def _normals(args: list[str], capability: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "ATEN_CPU_CAPABILITY": capability}
+    env.pop("NORMALS_REMOTE", None)
+    return subprocess.run([sys.executable, "-m", "stages.command", *args], cwd=REPO, env=env, capture_output=True,
+                          text=True)
+
+
+@pytest.mark.parametrize("folder, dataset, params, flags, capability", COMMITTED, ids=[c[0] for c in COMMITTED])
+def test_a_committed_report_regenerates_from_its_remote(folder, dataset, params, flags, capability, tmp_path):
+    if not _cpu_has(capability):
+        pytest.skip(f"reports/{folder} was made with torch's {capability} kernels, which this CPU lacks")
     committed, remote = REPO / "reports" / folder, REPO / "reports" / folder / "remote"
     cache, out = tmp_path / "cache", tmp_path / "out"
-    ws = Workspace(PIPELINE, [SHIPPED_MANIFEST], cache, remote=False)
-    plan = ws.plan([dataset], only=["tables"], params=parse_overrides(params[1::2]), lazy=False)
-    tables = next(i for i in plan if i.unit.stage == "tables")
-    if not Remote(remote).has("tables", tables.key):
-        pytest.skip(f"reports/{folder}/remote holds no tables store for this code's keys (tables {tables.key[:12]}): "
-                    f"retrain and push it as reports/{folder}/README.md says")
     common = ["--dataset", dataset, *params, "--cache", str(cache)]
-    assert main(["pull", str(remote), *common, "--stage", "train", "--stage", "tables", "--quiet"]) == 0
-    assert main(["report", *common, *flags, "--out", str(out), "--no-remote"]) == 0
+    pulled = _normals(["pull", str(remote), *common, "--stage", "train", "--stage", "tables", "--quiet"], capability)
+    assert pulled.returncode == 0, pulled.stderr
+    if not complete_store_dirs(cache, "tables"):
+        pytest.skip(f"reports/{folder}/remote holds no tables store for this code's keys: retrain and push it as "
+                    f"reports/{folder}/README.md says")
+    report = _normals(["report", *common, *flags, "--out", str(out), "--no-remote"], capability)
+    assert report.returncode == 0, report.stderr
     written = sorted(p.name for p in out.iterdir())
     assert written and all((committed / name).is_file() for name in written)
     assert {name: (out / name).read_bytes() for name in written} == \
