@@ -17,8 +17,8 @@ from pykdtree.kdtree import KDTree
 from scipy.spatial import cKDTree
 
 from benchmarks._report import write_result
+from benchmarks.fixtures import sphere_cloud
 from stages.ops.knn import PYKDTREE_MAX_K, KnnIndex, knn_backend
-from tests.stages.ops.test_knn import sphere_cloud
 
 N = 100_000
 KS = (16, 32, 64, 112, 700)
@@ -71,7 +71,8 @@ def main() -> None:
     print(f"build: scipy {build['scipy_s']:.4f}s  pykdtree {build['pykdtree_s']:.4f}s")
     report = {
         "command": "python -m benchmarks.knn_backends",
-        "cloud": f"{N} float64 points uniform on the unit sphere (tests' sphere_cloud, seed 0); queries are point ids",
+        "cloud": f"{N} float64 points uniform on the unit sphere (benchmarks.fixtures.sphere_cloud, seed 0); "
+                 "queries are point ids",
         "timing": f"best of REPEATS[k] = {REPEATS} runs in one process, the three ways taking turns",
         "pykdtree_max_k": PYKDTREE_MAX_K,
         "machine": {

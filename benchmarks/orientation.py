@@ -5,7 +5,7 @@
 Per shape (generated 100k clouds, seed 0: ``torus``, and ``torus_knot`` whose thin tube is the harder case), PCA
 normals at k = 112 are computed first (not timed). Then, timed in this process:
   - ``orient_mst`` (k = 10), best of MST_REPEATS runs; on the torus also the tests' per-point BFS oracle
-    (tests/stages/ops/test_orient_mst.py ``_hoppe_loop``) once, as the reference way, with the ratio and the fraction of
+    (benchmarks/fixtures.py ``hoppe_loop``) once, as the reference way, with the ratio and the fraction of
     rows on which both agree;
   - ``NeuralGFConfig.cpu()``: fit and evaluation once each, then sign correction of the PCA normals.
 Accuracy is the fraction of points whose oriented normal agrees with the GT normal (angle < 90 degrees) after the
@@ -24,13 +24,13 @@ import scipy
 import torch
 
 from benchmarks._report import write_result
+from benchmarks.fixtures import hoppe_loop
 from stages.ops.baselines import pca_normals
 from stages.ops.knn import KnnIndex
 from stages.ops.metrics import oriented_angles, rmse
 from stages.training.neural_field import NeuralGFConfig, fit_neural_gf, outward_normals
 from stages.ops.orient_mst import orient_mst, sign_correct
 from stages.synth.generate import generate_cloud
-from tests.stages.ops.test_orient_mst import _hoppe_loop
 
 N = 100_000
 PCA_K = 112
@@ -67,7 +67,7 @@ def _shape(name: str, config: NeuralGFConfig) -> dict:
     row = {"shape": f"{name}100k", "mst": {"k": MST_K, "best_s": round(min(mst_times), 3),
                                            "times_s": [round(t, 3) for t in mst_times], **_accuracy(mst, gt)}}
     if name == REFERENCE_SHAPE:
-        reference, reference_s = _timed(lambda: _hoppe_loop(points, pca, MST_K))
+        reference, reference_s = _timed(lambda: hoppe_loop(points, pca, MST_K))
         row["mst"]["reference_loop_s"] = round(reference_s, 3)
         row["mst"]["reference_over_ours"] = round(reference_s / min(mst_times), 2)
         row["mst"]["rows_equal_to_reference"] = round(float(np.mean((reference == mst).all(axis=1))), 5)

@@ -100,7 +100,7 @@ def report_planning(dataset: str, cache: Path) -> dict:
     plan_many: the base ``tables`` closure and each distinct setting's ``train`` closure), timed by part."""
     start = time.perf_counter()
     from stages.app import workspace
-    from stages.commands.experiments import experiment_settings
+    from stages.commands.named_experiments import experiment_settings
 
     imported = time.perf_counter()
     ws = workspace(cache=cache)
@@ -127,7 +127,7 @@ OLD_STYLE_PLANNING = """
 import json, sys, time
 start = time.perf_counter()
 from stages.app import workspace
-from stages.commands.experiments import trained_experiments
+from stages.commands.named_experiments import trained_experiments
 ws = workspace(cache=sys.argv[2])
 imported = time.perf_counter()
 ws.plan([sys.argv[1]], only=["tables"])
@@ -148,7 +148,7 @@ def mark_complete(dataset: str, cache: Path) -> int:
     """Give every unit a report of ``dataset`` plans a fake complete store in ``cache``; returns how many."""
     from pipeline.store import RECORD, write_json_atomic
     from stages.app import workspace
-    from stages.commands.experiments import experiment_settings
+    from stages.commands.named_experiments import experiment_settings
 
     ws = workspace(cache=cache)
     _, settings = experiment_settings(ws, dataset, {})

@@ -37,9 +37,9 @@ def _worker(threads: int, workdir: str) -> None:
     """Train STEPS steps with ``threads`` intra-op threads; print {"s_per_step": ...} as JSON."""
     import numpy as np
 
+    from benchmarks.fixtures import noisy_sphere_training_shape
     from stages.training.stream import TrainingShape
     from stages.training.trainer import LOG_COLUMNS, PROFILES, train
-    from tests.tiny import noisy_sphere_training_shape
 
     shapes = [TrainingShape(shape.arrays, np.ones(200, np.float32))
               for shape in (noisy_sphere_training_shape(2000, 64, 64, q=200, seed=s) for s in range(4))]

@@ -33,49 +33,14 @@ from typing import Any
 
 from filelock import FileLock, Timeout
 
-from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault, refused_because
+from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault
+from pipeline.layout import UnitLock, cache_root, store_path, unit_lock
 from pipeline.store import missing_file, read_record, seal_of, set_aside, write_json_atomic
 
 GLOBAL_MEMBER = "_global"
 # A JSON temporary whose pid is alive here is kept unless it is this old: then its pid was reused, or it was written
 # from another machine sharing the cache (an atomic JSON write takes milliseconds, and losing one is harmless).
 STALE_JSON_SECONDS = 3600.0
-
-
-def refusal(folder: Path, exc: OSError) -> EnvironmentFault:
-    """The one line for the machine refusing a write under ``folder``."""
-    return EnvironmentFault(f"{folder}: {refused_because(exc)} ({exc.strerror or exc}); computing needs a writable "
-                            f"cache with free space (--cache DIR), while plan, status and inspect only read")
-
-
-class UnitLock:
-    """One unit key's lock (a ``FileLock``) whose refusal by the machine is an EnvironmentFault, not an OSError."""
-
-    def __init__(self, path: Path):
-        self.path = path
-        self._lock = FileLock(str(path))
-
-    def acquire(self, timeout: float = -1) -> None:
-        """Block (or wait ``timeout`` seconds: filelock.Timeout) until held; EnvironmentFault if it cannot be made."""
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._lock.acquire(timeout=timeout)
-        except Timeout:
-            raise
-        except OSError as exc:
-            if exc.errno in ENVIRONMENT_ERRNOS:
-                raise refusal(self.path.parent, exc) from None
-            raise
-
-    def release(self) -> None:
-        self._lock.release()
-
-    def __enter__(self) -> "UnitLock":
-        self.acquire()
-        return self
-
-    def __exit__(self, *exc_info) -> None:
-        self.release()
 
 
 def _harmless_loss(exc: OSError) -> bool:
@@ -112,7 +77,7 @@ class Cache:
         self.root = Path(root).resolve()
 
     def store_path(self, stage: str, key: str) -> Path:
-        return self.root / "stores" / stage / f"{key}.zarr"
+        return store_path(self.root, stage, key)
 
     def workdir(self, stage: str, key: str) -> Path:
         return self.root / "work" / stage / key
@@ -126,14 +91,12 @@ class Cache:
     @classmethod
     def of_store(cls, path: Path) -> "Cache | None":
         """The cache holding the store at ``path`` (``<root>/stores/<stage>/<key>.zarr``); None for one elsewhere."""
-        path = Path(path)
-        if len(path.parents) >= 3 and path.parent.parent.name == "stores":
-            return cls(path.parents[2])
-        return None
+        root = cache_root(path)
+        return None if root is None else cls(root)
 
     def lock(self, key: str) -> UnitLock:
         """The lock of unit ``key``: a writer holds it while any temporary of that unit's store exists."""
-        return UnitLock(self.root / "locks" / f"{key}.lock")
+        return unit_lock(self.root, key)
 
     def is_complete(self, stage: str, key: str) -> bool:
         """A store with a completion record for ``key`` whose files are all there at their recorded sizes."""

@@ -142,7 +142,7 @@ def _targets(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="append", help="recompute these stages' units")
 
 
-def _one_dataset(ws: Workspace, given: Sequence[str] | None, command: str) -> str:
+def one_dataset(ws: Workspace, given: Sequence[str] | None, command: str) -> str:
     """The single dataset a one-dataset command works on: the one given, or the manifests' default."""
     names = ws.dataset_names(given)
     if len(names) != 1:
@@ -504,7 +504,7 @@ def main(argv: Sequence[str] | None = None, *, pipeline: Pipeline, shipped_manif
                 raise SetupError(f"{cache}: is a file, not a cache folder (--cache or $NORMALS_CACHE)")
             ws = Workspace(pipeline, manifests, cache, remote=False if getattr(args, "no_remote", False) else None)
         if command.datasets == "one":
-            args.dataset = _one_dataset(ws, args.dataset, command.name)
+            args.dataset = one_dataset(ws, args.dataset, command.name)
         return command.func(args, ws)
     except BrokenPipeError:  # output piped into `head` and closed early
         _quiet_stdout()

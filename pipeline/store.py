@@ -33,6 +33,7 @@ from filelock import Timeout
 
 from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault, SetAside, StoreError, refused_because
 from pipeline.keys import array_digest, canonical_json
+from pipeline.layout import cache_root, store_path, unit_lock
 from pipeline.stage import Output
 
 RECORD = "_complete.json"
@@ -412,12 +413,10 @@ class StoreReader:
 
     def _damaged(self, problem: str) -> StoreError:
         """Set this store aside (under its unit's lock, only if it is still the store that was read) and say so."""
-        from pipeline.cache import Cache  # imported here: the cache module builds on this one
-
-        cache = Cache.of_store(self.path)
-        if cache is None:
+        root = cache_root(self.path)
+        if root is None:
             return StoreError(problem)
-        lock = cache.lock(self.key)
+        lock = unit_lock(root, self.key)
         try:
             lock.acquire(timeout=0)
         except Timeout:
@@ -426,7 +425,7 @@ class StoreReader:
             return StoreError(f"{problem}; not set aside (the cache is not writable): `normals verify` on a "
                               f"writable cache sets it aside")
         try:
-            target = cache.quarantine(self.path.parent.name, self.key, self._seal)
+            target = set_aside(store_path(root, self.path.parent.name, self.key), self.key, self._seal)
         except OSError as exc:
             return StoreError(f"{problem}; not set aside ({exc.strerror or exc}): `normals verify` on a writable "
                               f"cache does")

@@ -23,19 +23,15 @@ from typing import Any
 import pandas as pd
 
 from pipeline.errors import SetupError
-from stages.commands.report import (
-    DIGEST_KEY,
+from stages.commands.report_figures import DIGEST_KEY, error_maps, figure_digest, plot_pgp, png_text
+from stages.commands.report_tables import (
     TABLES,
     TITLES,
     Evaluated,
-    markdown_table,
     combined_per_shape,
-    error_maps,
-    figure_digest,
+    markdown_table,
     paper_block,
     paper_table,
-    plot_pgp,
-    png_text,
     quoted_rows,
     run_missing,
     table_rows,

@@ -11,7 +11,8 @@ from typing import Any
 import pandas as pd
 
 from pipeline.stage import RunSummary
-from stages.commands.report import oriented_methods, paper_table, per_shape_frame, write_report
+from stages.commands.report import write_report
+from stages.commands.report_tables import oriented_methods, paper_table, per_shape_frame
 from stages.datasets import table_columns
 
 

@@ -25,8 +25,8 @@ import numpy as np
 import pandas as pd
 
 from pipeline.params import merge_params
-from stages.commands.experiments import EXPERIMENTS, experiment_settings, trained_experiments
-from stages.commands.report import evaluate_tables, paper_table, per_shape_frame
+from stages.commands.named_experiments import EXPERIMENTS, experiment_settings, trained_experiments
+from stages.commands.report_tables import evaluate_tables, paper_table, per_shape_frame
 from stages.dag.train import TrainParams
 from stages.datasets import table_columns
 from stages.ops.intervals import paired_bootstrap, seed_mean_std

@@ -21,7 +21,7 @@ from typing import Any
 from pipeline.cli import Command, parse_overrides
 from stages import pretrained
 from stages.commands.model import export_model
-from stages.commands.report import paper_table, per_shape_frame
+from stages.commands.report_tables import paper_table, per_shape_frame
 from stages.datasets import table_columns
 
 PCA = "PCA (k=112)"

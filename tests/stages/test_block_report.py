@@ -8,7 +8,7 @@ import pytest
 from pipeline.api import Workspace
 from stages.app import PIPELINE, SHIPPED_MANIFEST, main
 from stages.commands import block_report
-from stages.commands.report import PAPER_COLUMNS, QUOTED
+from stages.commands.report_tables import PAPER_COLUMNS, QUOTED
 
 PARAMS = {"knn": {"k": 128}, "global_sampling": {"r": 128}, "queries": {"pool": 100},
           "baseline": {"pca_k": [18, 112]}, "pca_frames": {"k": 128}, "train": {"epochs": 1}}
@@ -133,7 +133,7 @@ def test_a_second_block_report_computes_and_draws_nothing(blocks, monkeypatch, t
 
     monkeypatch.setattr(ws, "run", refuse)
     monkeypatch.setattr(block_report, "plot_pgp", refuse)
-    monkeypatch.setattr("stages.commands.report.plot_error_map", refuse)
+    monkeypatch.setattr("stages.commands.report_figures.plot_error_map", refuse)
     written = block_report.write_block_report(ws, ["tiny", "scenes"], None, out["blocks"], PARAMS, maps=1)
     assert sorted(written) == files and {f: f.read_bytes() for f in files} == before
 

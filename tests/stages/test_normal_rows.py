@@ -12,7 +12,7 @@ from pipeline.errors import SetupError
 from pipeline.stage import Dep, NoParams, Result, Stage
 from stages import normal_rows
 from stages.app import PIPELINE, SHIPPED_MANIFEST
-from stages.commands import report
+from stages.commands import report, report_figures
 from stages.dag.baseline import BaselineParams, method_rows
 from stages.dag.orient import OrientParams
 from stages.normal_rows import KIND, OUTPUT, Row, declare_family, matches, rows_result
@@ -115,7 +115,7 @@ def test_a_registered_provider_reaches_evaluate_orient_and_the_tables(toy_ws, mo
 
     monkeypatch.setattr(ws, "run", refuse)
     monkeypatch.setattr(report, "plot_pgp", refuse)
-    monkeypatch.setattr(report, "plot_error_map", refuse)
+    monkeypatch.setattr(report_figures, "plot_error_map", refuse)
     again = report.write_report(ws, "tiny", out, params, maps=1, scheduler="sync")
     assert again == files and {f: f.read_bytes() for f in again} == before
 
@@ -126,7 +126,7 @@ def test_figures_are_drawn_again_when_what_they_show_changes(toy_ws, monkeypatch
     report.write_report(ws, "tiny", out, params, maps=1, scheduler="sync")
     drawn = []
     monkeypatch.setattr(report, "plot_pgp", lambda *a, **k: drawn.append("pgp"))
-    monkeypatch.setattr(report, "plot_error_map", lambda *a, **k: drawn.append("map"))
+    monkeypatch.setattr(report_figures, "plot_error_map", lambda *a, **k: drawn.append("map"))
     report.write_report(ws, "tiny", out, params, maps=1, scheduler="sync")
     assert drawn == []
     (out / "pgp.png").write_bytes((out / "pgp.png").read_bytes().replace(b"normals-inputs", b"normals-inputz"))

@@ -4,14 +4,9 @@ import itertools
 import numpy as np
 import pytest
 
+from benchmarks.fixtures import sphere_cloud
 from stages.ops import knn as knn_module
 from stages.ops.knn import KnnIndex, knn, knn_backend
-
-
-def sphere_cloud(n: int, seed: int = 0) -> np.ndarray:
-    """(n, 3) float32 points uniform on the unit sphere; the benchmark's cloud too."""
-    v = np.random.default_rng(seed).normal(size=(n, 3))
-    return (v / np.linalg.norm(v, axis=1, keepdims=True)).astype(np.float32)
 
 
 def _brute_knn(points: np.ndarray, positions: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:

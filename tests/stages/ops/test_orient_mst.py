@@ -1,16 +1,12 @@
 """Hoppe MST orientation and sign correction against analytic normals and a slow per-point BFS oracle."""
-from collections import deque
-
 import numpy as np
 import pytest
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
-from scipy.spatial import cKDTree
 
+from benchmarks.fixtures import hoppe_loop
 from stages.ops.baselines import pca_normals
 from stages.ops.knn import KnnIndex
 from stages.ops.metrics import oriented_angles, rmse
-from stages.ops.orient_mst import EDGE_EPSILON, graph_neighbours, orient_mst, orient_through_cloud, sign_correct
+from stages.ops.orient_mst import graph_neighbours, orient_mst, orient_through_cloud, sign_correct
 
 _MIRROR = np.array([-1.0, 1.0, 1.0])
 
@@ -45,39 +41,6 @@ def pca_of(points: np.ndarray, k: int = 20) -> np.ndarray:
     return pca_normals(points, KnnIndex(points).query(np.arange(len(points)), k).idx, k)
 
 
-def _hoppe_loop(points: np.ndarray, normals: np.ndarray, k: int) -> np.ndarray:
-    """Slow oracle: the same graph and MST, then per component a queue-driven BFS from its top point."""
-    n = len(points)
-    unit = normals / np.linalg.norm(normals, axis=1, keepdims=True)
-    graph = {}
-    for i, row in enumerate(cKDTree(points).query(points, k=k + 1)[1]):
-        for j in row[1:]:
-            graph[(min(i, j), max(i, j))] = 1.0 - abs(float(unit[i] @ unit[j])) + EDGE_EPSILON
-    (rows, cols), costs = zip(*graph.keys()), list(graph.values())
-    tree = minimum_spanning_tree(coo_matrix((costs, (rows, cols)), shape=(n, n))).tocoo()
-    adjacency = [[] for _ in range(n)]
-    for i, j in zip(tree.row, tree.col):
-        adjacency[i].append(j)
-        adjacency[j].append(i)
-    labels = connected_components(tree, directed=False)[1]
-    out = normals.astype(np.float64).copy()
-    for label in np.unique(labels):
-        members = np.flatnonzero(labels == label)
-        top = max(members, key=lambda i: (points[i, 2], i))
-        if out[top, 2] < 0:
-            out[top] = -out[top]
-        seen, queue = {top}, deque([top])
-        while queue:
-            parent = queue.popleft()
-            for child in adjacency[parent]:
-                if child not in seen:
-                    seen.add(child)
-                    if out[child] @ out[parent] < 0:
-                        out[child] = -out[child]
-                    queue.append(child)
-    return out.astype(np.float32)
-
-
 def _assert_consistent(oriented: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """Every oriented normal on the same side of its analytic normal; returns the (N,) dots."""
     dots = np.einsum("ij,ij->i", oriented.astype(np.float64), truth)
@@ -108,7 +71,7 @@ def test_matches_slow_bfs_oracle_with_random_signs():
     normals = np.concatenate([n1, n2]) + rng.normal(scale=0.3, size=(270, 3))
     normals *= rng.choice([-1.0, 1.0], size=(270, 1))
     for k in (3, 8, 20):
-        np.testing.assert_array_equal(orient_mst(points, normals, k=k), _hoppe_loop(points, normals, k))
+        np.testing.assert_array_equal(orient_mst(points, normals, k=k), hoppe_loop(points, normals, k))
 
 
 def test_orienting_through_the_cloud_reaches_a_sparse_subset():

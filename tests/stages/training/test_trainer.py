@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from benchmarks.fixtures import noisy_sphere_training_shape as _training_shape
 from stages.training.stream import TrainingShape
 from stages.training.trainer import LOG_COLUMNS, PROFILES, build_model, flatten_state, load_state, train
-from tests.tiny import noisy_sphere_training_shape as _training_shape
 
 
 def test_one_paper_profile_step_on_cpu(tmp_path):
