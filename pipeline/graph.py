@@ -329,8 +329,9 @@ def build_plans(pipeline: Pipeline, views: Sequence[DatasetView], cache: Cache,
 @dataclass
 class _PlanState:
     """One selection's planning: its items so far, each planned dataset's units, the (dataset, stage) closures planned
-    for other datasets' readers, and what all selections share. shared: (dataset, stage, the setting of it and its
-    upstream stages) -> member -> the item already built for it under that setting (in another selection)."""
+    for other datasets' readers, the params given in other datasets whose fields a derivation read (dataset ->
+    stage -> Params, before derivation), and what all selections share. shared: (dataset, stage, the setting of it
+    and its upstream stages) -> member -> the item already built for it under that setting (in another selection)."""
 
     selection: Selection
     digests: FileDigests
@@ -340,6 +341,7 @@ class _PlanState:
     view_of: Callable[[str], DatasetView]
     units: dict[str, "_Units"] = field(default_factory=dict)
     planned: set[tuple[str, str]] = field(default_factory=set)
+    given: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 def _plan_other(pipeline: Pipeline, stages: Sequence[Stage], name: str, stage: str, state: _PlanState) -> None:
@@ -354,16 +356,24 @@ def _plan_other(pipeline: Pipeline, stages: Sequence[Stage], name: str, stage: s
     state.planned.add((name, stage))
 
 
-def _plan_view(pipeline: Pipeline, stages: Sequence[Stage], view: DatasetView, selection: Selection,
-               state: _PlanState) -> None:
-    """Add the items of ``view``'s selected units to ``state.items``, after those of the other datasets' units they
-    read."""
-    digests, listing, items, shared = state.digests, state.listing, state.items, state.shared
+def _given_params(pipeline: Pipeline, stages: Sequence[Stage], view: DatasetView,
+                  selection: Selection) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
+    """(the values given for ``view``: its manifest entry's params under the selection's overrides, stage -> the
+    Params they make there, before derivation)."""
     given = merge_params(getattr(view.entry, "params", None) or {}, selection.overrides)
     params = build_params(pipeline, given)
     for stage in stages:
         if stage.in_dataset is not None:
             params[stage.name] = stage.in_dataset(view, params[stage.name])
+    return given, params
+
+
+def _plan_view(pipeline: Pipeline, stages: Sequence[Stage], view: DatasetView, selection: Selection,
+               state: _PlanState) -> None:
+    """Add the items of ``view``'s selected units to ``state.items``, after those of the other datasets' units they
+    read."""
+    digests, listing, items, shared = state.digests, state.listing, state.items, state.shared
+    given, params = _given_params(pipeline, stages, view, selection)
     units_of = _Units(pipeline, stages, view, params, state.units)  # reads params as derivation settles them
     state.units.setdefault(view.name, units_of)
 
@@ -377,8 +387,17 @@ def _plan_view(pipeline: Pipeline, stages: Sequence[Stage], view: DatasetView, s
     def reads(stage: Stage, dep: Dep) -> bool:
         return any(units_of.reads(stage, dep, m) for m in units_of[stage.name])
 
+    def read_from(stage: Stage, owner: str) -> tuple[str, Any] | None:
+        dep = next((d for d in active_deps(stage, params) if d.stage == owner), None)
+        other = units_of.dataset_of(stage, dep) if dep is not None else view.name
+        if other == view.name:
+            return None
+        if other not in state.given:
+            state.given[other] = _given_params(pipeline, stages, state.view_of(other), selection)[1]
+        return other, state.given[other][owner]
+
     # every stage, in the closure or not: a derived value holds plan-wide
-    derived = derive_params(stages, params, given, given_as, reads)
+    derived = derive_params(stages, params, given, given_as, reads, read_from)
     wanted = _closure(stages, units_of, selection.only) if selection.only else None
     settings: dict[str, str] = {}
     for stage in stages:

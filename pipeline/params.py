@@ -77,14 +77,18 @@ class _Ask:
 
 def derive_params(stages: Sequence[Stage], params: dict[str, Any], given: Mapping[str, Mapping[str, Any]],
                   given_as: Callable[[str, str], str],
-                  reads: Callable[[Stage, Dep], bool]) -> dict[str, dict[str, str]]:
+                  reads: Callable[[Stage, Dep], bool],
+                  read_from: Callable[[Stage, str], tuple[str, Any] | None] | None = None
+                  ) -> dict[str, dict[str, str]]:
     """Apply every Dep's ``derive`` to ``params`` (stage -> Params, replaced in place) and return stage -> param ->
     the consumer settings each derived value follows from.
 
     stages: in dependency order; they are settled consumers first, so a derived value can decide a further
     upstream's. given: the values set by ``-p`` or a manifest (stage -> field -> value), which a derived value must
     equal; ``given_as(stage, field)`` names one in an error. reads(consumer, dep): whether the consumer's units read
-    any unit of ``dep.stage`` in this dataset (a derivation binds only then).
+    any unit of ``dep.stage`` in this dataset (a derivation binds only then). read_from(consumer, stage): (the
+    other dataset whose units of ``stage`` the consumer reads, ``stage``'s params there), or None where it reads
+    this dataset's or none: a rule's ``STAGE.FIELD`` is that field where the consumer reads STAGE.
     """
     by_name = {s.name: s for s in stages}
     asks: dict[str, dict[str, list[_Ask]]] = {}
@@ -113,13 +117,17 @@ def derive_params(stages: Sequence[Stage], params: dict[str, Any], given: Mappin
                     raise SetupError(f"stage {stage.name!r} derives {dep.stage}.{rule.param}, which is no parameter "
                                      f"of stage {dep.stage!r}")
                 fields = [field_of(stage.name, f) for f in rule.of]
-                values = [getattr(params[owner], f) for owner, f in fields]
+                there = [read_from(stage, owner) if read_from is not None and owner != stage.name else None
+                         for owner, _ in fields]
+                values = [getattr(params[owner] if other is None else other[1], f)
+                          for (owner, f), other in zip(fields, there)]
                 value = rule.value(*values)
                 if value is None:
                     continue
                 ours = derived.get(stage.name, {})
-                by = ", ".join(f"{owner}.{f}={v}" + (f" (from {ours[f]})" if owner == stage.name and f in ours else "")
-                               for (owner, f), v in zip(fields, values))
+                by = ", ".join(("" if other is None else f"dataset {other[0]!r} ") + f"{owner}.{f}={v}"
+                               + (f" (from {ours[f]})" if owner == stage.name and f in ours else "")
+                               for (owner, f), v, other in zip(fields, values, there))
                 asks.setdefault(dep.stage, {}).setdefault(rule.param, []).append(_Ask(value, rule.at_least, by))
     return derived
 

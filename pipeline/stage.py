@@ -111,8 +111,10 @@ class Derived:
     upstream parameter that is None by default and not given takes the largest bound asked of it: as small as its
     readers allow (e.g. how many of each global draw's ids to store).
 
-    A name in ``of`` may be ``STAGE.FIELD``: that field of another stage of the same dataset, which nothing may derive
-    (e.g. a predictor whose network comes from another dataset sizes its inputs by the trainer's profile).
+    A name in ``of`` may be ``STAGE.FIELD``: that field of another stage, which nothing may derive, as it is set in the
+    dataset whose units of STAGE the consumer reads (its Dep on STAGE's ``dataset``; this dataset where it reads this
+    dataset's or has no Dep on STAGE). E.g. a predictor sizes its inputs by the profile of the trainer whose network
+    it reads, another dataset's included, so a network it cannot read is refused by the plan.
     """
 
     param: str

@@ -3,15 +3,16 @@
 ``network`` with the train unit's label.
 
 Each query's patch is its first K cached neighbours with the ``pca_frames`` frame, and its global sample the first
-R points of draw 0 (test shapes have one draw).
+R points of draw 0 (test shapes have one draw; stages/training/shape_inputs.py). K and R are the network's, which
+its profile decides: the Deps derive ``pca_frames.k`` and bound ``global_sampling.r`` by the ``train.profile`` of the
+dataset whose network it reads (``model``), so a network this dataset's stores cannot serve (its own training at
+another K) is refused when the plan is made.
 
 The forward pass runs on one torch thread (``THREADS``), whatever the environment says: the normals then cannot
 depend on the thread count, and test shapes predicted side by side by several workers do not oversubscribe the
 cores. The torch build (version, CPU kernels) is part of the key.
 """
 from __future__ import annotations
-
-import numpy as np
 
 from pipeline.context import Context
 from pipeline.datasets import DatasetView
@@ -20,9 +21,9 @@ from pydantic import Field
 from pipeline.errors import InputError
 from pipeline.stage import Dep, Derived, Params, Result, Stage
 from stages.normal_rows import KIND, OUTPUT, Row, declare_family, rows_result
-from stages.ops.patches import ShapeArrays
 from stages.selectors import is_test_shape
 from stages.training.inference import load_network, predict_normals
+from stages.training.shape_inputs import shape_arrays
 from stages.training.threads import torch_build
 from stages.training.trainer import global_points, patch_points
 
@@ -41,14 +42,12 @@ def compute(ctx: Context, params: PredictParams) -> Result:
     trained = ctx.load("train")
     network = trained.attrs["config"]["network"]
     k, r = network["patch_points"], network["global_points"]
-    source, frames, sample = ctx.load("source"), ctx.load("pca_frames"), ctx.load("global_sampling")
-    if frames.attrs["k"] != k:  # the plan sizes the frames by this dataset's train.profile; the network's may differ
+    frames = ctx.load("pca_frames")
+    if frames.attrs["k"] != k:  # the plan sizes the frames by the model's train.profile: stores of another plan
         raise InputError(f"{ctx.member}: the network ({trained.attrs['label']}) reads {k}-point patches, but this "
                          f"dataset's frames are for {frames.attrs['k']} points: give -p train.profile as the model "
                          f"was trained")
-    arrays = ShapeArrays(source["points"], source["normals"], ctx.load("queries")["ids"],
-                         ctx.load("knn")["idx"][:, :k], frames["radius"], frames["frames"],
-                         np.ascontiguousarray(sample["idx"][:1, :, :r]), sample["dmax"])
+    arrays = shape_arrays(ctx.load, k, r, draws=1)
     normals = predict_normals(load_network(trained), arrays, network["global_branch"])
     return rows_result([Row("network", train=trained.attrs["label"])], normals[None], len(normals))
 

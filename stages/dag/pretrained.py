@@ -11,7 +11,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 from pydantic import Field
 
 from pipeline.context import Context
@@ -20,10 +19,9 @@ from pipeline.stage import Dep, Derived, Params, Result, Stage
 from stages import pretrained
 from stages.formats.model_file import load_model_file
 from stages.normal_rows import KIND, OUTPUT, Row, declare_family, rows_result
-from stages.ops.patches import ShapeArrays
-from stages.ops.pca import patch_radius, pca_frames
 from stages.selectors import is_test_shape
 from stages.training.inference import network_from_parts, predict_normals
+from stages.training.shape_inputs import shape_arrays
 from stages.training.threads import torch_build
 
 NAME = "pretrained"
@@ -44,14 +42,7 @@ def row_label(card: pretrained.Card) -> str:
 def compute(ctx: Context, params: PretrainedParams) -> Result:
     card = pretrained.card(params.model)
     model_file = load_model_file(card.verified_file())
-    k, r = card.patch_points, card.global_points
-    source, sample = ctx.load("source"), ctx.load("global_sampling")
-    points = source["points"]
-    idx = np.ascontiguousarray(ctx.load("knn")["idx"][:, :k])
-    radius = patch_radius(points, idx)
-    arrays = ShapeArrays(points, source["normals"], ctx.load("queries")["ids"], idx, radius,
-                         pca_frames(points, idx, radius), np.ascontiguousarray(sample["idx"][:1, :, :r]),
-                         sample["dmax"])
+    arrays = shape_arrays(ctx.load, card.patch_points, card.global_points, draws=1, frames="computed")
     network = network_from_parts(model_file.network, model_file.weights, model_file.layout)
     normals = predict_normals(network, arrays, model_file.network["global_branch"])
     return rows_result([Row("network", train=row_label(card))], normals[None], len(normals))

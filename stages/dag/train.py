@@ -39,7 +39,7 @@ from pipeline.stage import Dep, Derived, Output, Params, Result, Stage, added_fi
 from pipeline.validation import SEED_MAX
 from stages.datasets import NOISE_COLUMNS
 from stages.naming import parse_shape_name
-from stages.ops.patches import ShapeArrays
+from stages.training.shape_inputs import shape_arrays
 from stages.training.stream import TrainingShape
 from stages.training.threads import torch_build
 from stages.training.trainer import (PROFILES, REPRODUCIBLE_COLUMNS, TrainConfig, config_json, flatten_state,
@@ -124,17 +124,12 @@ def scaled_milestones(milestones: tuple[int, ...], base_epochs: int, epochs: int
 def load_training_shape(ctx: Context, shape: str, config: TrainConfig, params: TrainParams) -> TrainingShape:
     """One shape's arrays for the stream: patches of the first K neighbours, global samples of the first R draws (the
     plan made pca_frames.k = K and global_sampling.r, keep >= R, so the stores fit)."""
-    k, r = config.network.patch_points, config.network.global_points
-    frames, sample = ctx.load("pca_frames", shape), ctx.load("global_sampling", shape)
-    source = ctx.load("source", shape)
-    ids = ctx.load("queries", shape)["ids"]
-    normals = ctx.load("twin_match", shape)["cnd_normals"] if params.target == "cnd" else source["normals"]
-    arrays = ShapeArrays(source["points"], normals, ids, ctx.load("knn", shape)["idx"][:, :k], frames["radius"],
-                         frames["frames"], np.ascontiguousarray(sample["idx"][:, :, :r]), sample["dmax"])
+    arrays = shape_arrays(lambda stage: ctx.load(stage, shape), config.network.patch_points,
+                          config.network.global_points, targets=params.target)
     if params.weighting == "none":
-        weight = np.ones(len(ids), np.float32)
+        weight = np.ones(len(arrays.ids), np.float32)
     else:
-        weight = ctx.load("confidence", shape)[params.weighting][ids]
+        weight = ctx.load("confidence", shape)[params.weighting][arrays.ids]
     return TrainingShape(arrays, weight)
 
 

@@ -122,10 +122,43 @@ def test_the_readers_upstream_follows_the_models_setting(tmp_path):
     big = {**ON_B, "fit": {"profile": "big"}}
     plan = ws.plan(["b"], params=big)
     gens = {str(i.unit): i for i in plan if i.unit.stage == "gen"}
-    assert gens["gen:b/u1"].params.k == 4 and gens["gen:b/u1"].derived == {"k": "fit.profile=big"}
+    assert gens["gen:b/u1"].params.k == 4 and gens["gen:b/u1"].derived == {"k": "dataset 'a' fit.profile=big"}
     assert gens["gen:a/f1"].params.k == 4 and gens["gen:a/f1"].derived == {"k": "fit.profile=big"}
-    with pytest.raises(SetupError, match=r"-p gen.k=3 conflicts with fit.profile=big, which needs gen.k=4"):
+    with pytest.raises(SetupError, match=r"-p gen.k=3 conflicts with dataset 'a' fit.profile=big, which needs "
+                                         r"gen.k=4"):
         ws.plan(["b"], params={**big, "gen": {"k": 3}})
+
+
+def _profiles_workspace(tmp_path) -> Workspace:
+    """a fitted under profile big by its manifest entry; b test-only and e with f-shapes of its own, both at the
+    default profile (small)."""
+    manifest = tmp_path / "toy.yaml"
+    manifest.write_text(json.dumps({"default": "a", "datasets": {
+        "a": {"kind": "toy", "shapes": {"f1": 1, "t1": 3}, "params": {"fit": {"profile": "big"}}},
+        "b": {"kind": "toy", "shapes": {"u1": 5}},
+        "e": {"kind": "toy", "shapes": {"f1": 2, "w1": 4}},
+    }}))
+    return Workspace(make_pipeline(), [manifest], tmp_path / "cache")
+
+
+def test_the_readers_upstream_follows_the_profile_the_model_is_fitted_under(tmp_path):
+    """b's own fit.profile is small, but the model it reads is a's, fitted under a's big: b's inputs are sized by
+    that, at plan time."""
+    ws = _profiles_workspace(tmp_path)
+    gens = {str(i.unit): i for i in ws.plan(["b"], params=ON_B) if i.unit.stage == "gen"}
+    assert gens["gen:b/u1"].params.k == 4 and gens["gen:b/u1"].derived == {"k": "dataset 'a' fit.profile=big"}
+    assert gens["gen:a/f1"].params.k == 4
+    assert ws.run(["b"], params=ON_B, scheduler="sync").ok
+
+
+def test_a_model_fitted_under_another_profile_than_the_readers_own_is_refused_at_plan_time(tmp_path):
+    """e fits its own model on its f-shapes under small, which fixes e's gen.k at 2; a's model needs 4."""
+    ws = _profiles_workspace(tmp_path)
+    with pytest.raises(SetupError) as err:
+        ws.plan(["e"], params=ON_B)
+    assert str(err.value) == ("dataset 'a' fit.profile=big, which needs gen.k=4, conflicts with fit.profile=small, "
+                              "which needs gen.k=2")
+    assert ws.plan(["e"], params={**ON_B, "fit": {"profile": "big"}})  # one profile for both: no conflict
 
 
 def test_a_dataset_without_a_model_has_no_readers_and_a_manifest_can_name_one(tmp_path):

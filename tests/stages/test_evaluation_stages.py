@@ -422,7 +422,7 @@ def test_a_test_only_dataset_is_predicted_by_the_other_datasets_network_without_
                                                                     "global_sampling")}
     # the test side's frames follow the model's profile, though 'other' trains nothing
     frames_item = next(i for i in plan if i.unit.stage == "pca_frames" and i.unit.dataset == "other")
-    assert frames_item.derived == {"k": "train.profile=quick"} and load["pca_frames"].attrs["k"] == k
+    assert frames_item.derived == {"k": "dataset 'tiny' train.profile=quick"} and load["pca_frames"].attrs["k"] == k
     from stages.ops.patches import ShapeArrays
     from stages.training.inference import load_network, predict_normals
     arrays = ShapeArrays(load["source"]["points"], load["source"]["normals"], load["queries"]["ids"],

@@ -1,6 +1,8 @@
 """What decides the keys of train and what reads it, on the tiny generated dataset (plans only, except one cheap run
 of the confidences): the profile alone sets the patch size, only the sigma the weighting reads enters the model's key,
 and the keys of every stage are the ones the formula without these declarations gives at default sigmas."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -134,3 +136,49 @@ def test_an_edited_profile_reruns_its_models_and_their_readers_but_nothing_upstr
     after = _keys(Workspace(PIPELINE, ws.manifest_paths, ws.cache.root), BASE)
     changed = {u.split(":")[0] for u in before if before[u] != after[u]}
     assert {"train", "predict", "evaluate"} <= changed and not changed & {"source", "knn", "pca_frames", "confidence"}
+
+
+def _two_datasets(tmp_path) -> Path:
+    """tiny (training and test shapes, the default quick profile), paper (the same clouds, its manifest entry
+    training under the paper profile: K = 700, R = 1200) and probe (test shapes only)."""
+    fields = "".join(f"    {line}\n" for line in FIELDS.splitlines())
+    probe = fields.replace("train: [torus]", "train: []")
+    manifest = tmp_path / "two.yaml"
+    manifest.write_text("datasets:\n  tiny:\n    kind: generated\n" + fields
+                        + "  paper:\n    kind: generated\n" + fields + "    params: {train: {profile: paper}}\n"
+                        + "  probe:\n    kind: generated\n" + probe)
+    return manifest
+
+
+def test_a_model_trained_under_another_profile_is_refused_by_plan_in_one_line(tmp_path, capsys):
+    """tiny's own training fixes its pca_frames at quick's K = 128, while the network trained on ``paper`` (paper
+    profile) reads 700-point patches: refused before anything runs, not when predict opens the frames."""
+    from stages.app import main
+
+    manifest, cache = _two_datasets(tmp_path), tmp_path / "cache"
+    code = main(["plan", "--manifest", str(manifest), "--cache", str(cache), "--dataset", "tiny",
+                 "-p", "predict.model=paper"])
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert code == 2
+    assert err == ["normals: error: dataset 'paper' train.profile=paper, which needs pca_frames.k=700, conflicts "
+                   "with train.profile=quick, which needs pca_frames.k=128"]
+    assert not (cache / "stores").exists()
+
+
+def test_a_test_only_dataset_sizes_its_inputs_by_the_model_it_reads(tmp_path, capsys):
+    """probe has no training of its own: its frames and draws follow the paper network it reads, at plan time."""
+    import json
+
+    from stages.app import main
+    from stages.training.trainer import global_points, patch_points
+
+    manifest = _two_datasets(tmp_path)
+    assert main(["plan", "--manifest", str(manifest), "--cache", str(tmp_path / "cache"), "--dataset", "probe",
+                 "-p", "predict.model=paper", "--json"]) == 0
+    items = [i for i in json.loads(capsys.readouterr().out) if i["dataset"] == "probe"]
+    frames = [i for i in items if i["stage"] == "pca_frames"]
+    draws = [i for i in items if i["stage"] == "global_sampling"]
+    assert frames and {i["params"]["k"] for i in frames} == {patch_points("paper")}
+    assert all(i["derived"]["k"] == "dataset 'paper' train.profile=paper" for i in frames)
+    assert draws and {i["params"]["keep"] for i in draws} == {global_points("paper")}
+    assert all(i["params"]["r"] >= global_points("paper") for i in draws)
