@@ -33,8 +33,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from benchmarks._report import write_result  # noqa: E402
 from benchmarks._clouds import cached_arrays  # noqa: E402
+from benchmarks._report import write_result  # noqa: E402
 from stages.model.config import NetworkConfig  # noqa: E402
 from stages.ops.global_sampling import FALLOFF, FLOOR, random_set_size  # noqa: E402
 from stages.ops.patches import PatchSource, ShapeArrays  # noqa: E402

@@ -42,7 +42,8 @@ def timed(command: list[str], env: dict[str, str], cwd: Path) -> dict:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--suite", action="store_true", help="also time the test suite (pytest -q)")
-    parser.add_argument("--cache", type=Path, default=None, help="an empty cache folder (default: a fresh temporary one)")
+    parser.add_argument("--cache", type=Path, default=None,
+                        help="an empty cache folder (default: a fresh temporary one)")
     args = parser.parse_args()
     bin_dir = Path(sys.executable).parent
     with tempfile.TemporaryDirectory() as tmp:

@@ -28,9 +28,9 @@ from benchmarks.fixtures import hoppe_loop
 from stages.ops.baselines import pca_normals
 from stages.ops.knn import KnnIndex
 from stages.ops.metrics import oriented_angles, rmse
-from stages.training.neural_field import NeuralGFConfig, fit_neural_gf, outward_normals
 from stages.ops.orient_mst import orient_mst, sign_correct
 from stages.synth.generate import generate_cloud
+from stages.training.neural_field import NeuralGFConfig, fit_neural_gf, outward_normals
 
 N = 100_000
 PCA_K = 112
@@ -96,7 +96,8 @@ def main() -> None:
         "command": "python -m benchmarks.orientation",
         "clouds": f"generate_cloud(shape, shape + '100k', n={N}, seed=0); GT = the generator's clean normals",
         "input_normals": f"pca_normals at k = {PCA_K} (untimed), unoriented",
-        "accuracy": "fraction of the N points with oriented angle < 90 deg after the SHS global flip (docs/method.md §1.2)",
+        "accuracy": "fraction of the N points with oriented angle < 90 deg after the SHS global flip "
+                    "(docs/method.md §1.2)",
         "neural_gf_config": {f: getattr(config, f) for f in config.__dataclass_fields__},
         "rows": rows,
         "machine": {

@@ -24,8 +24,8 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from benchmarks._report import write_result  # noqa: E402
 from benchmarks._clouds import cached_arrays  # noqa: E402
+from benchmarks._report import write_result  # noqa: E402
 from benchmarks.stream import previous_batch  # noqa: E402
 from stages import pretrained  # noqa: E402
 from stages.formats.model_file import load_model_file  # noqa: E402

@@ -2,10 +2,11 @@
 
 For each group of stages (default: the results, ``train`` and ``tables``, then ``knn`` for large stores), in one
 process: the complete stores of that group in ``--cache`` for ``--dataset`` under ``-p`` (one plan, timed apart:
-``plan_s``, what a push or pull command adds) are pushed to a fresh folder remote, pulled into a fresh cache (each store checked: archive sha256, completion record, every array's
-checksum, then an atomic publish with fsync), and copied with ``shutil.copytree`` into a fresh folder (no checks, no
-fsync). It prints and writes the bytes, seconds and MB/s of each, and pull's throughput over the plain copy's (a
-ratio, one run). Remotes and copies live under ``--scratch`` (default: a temporary folder beside the cache).
+``plan_s``, what a push or pull command adds) are pushed to a fresh folder remote, pulled into a fresh cache (each
+store checked: archive sha256, completion record, every array's checksum, then an atomic publish with fsync), and
+copied with ``shutil.copytree`` into a fresh folder (no checks, no fsync). It prints and writes the bytes, seconds
+and MB/s of each, and pull's throughput over the plain copy's (a ratio, one run). Remotes and copies live under
+``--scratch`` (default: a temporary folder beside the cache).
 
     python benchmarks/remote_transfer.py --cache /tmp/synthcache --dataset synth -p train.profile=cpu \
         -p train.epochs=12 [--group train,tables --group knn]

@@ -25,8 +25,8 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from benchmarks._report import write_result  # noqa: E402
 from benchmarks._clouds import cached_arrays  # noqa: E402
+from benchmarks._report import write_result  # noqa: E402
 from stages.training.stream import EpochSampler, TrainingBatches, TrainingShape  # noqa: E402
 
 K, R, BATCH, QUERIES, M = 700, 1200, 145, 1000, 43

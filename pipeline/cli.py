@@ -34,8 +34,8 @@ from pipeline.errors import EXIT_CODES, EXIT_MEANINGS, SetupError, classify, des
 from pipeline.graph import PlanItem
 from pipeline.manifest import DATASETS_ENV, DATASETS_FILE, manifests_in_effect
 from pipeline.remote import RemoteUnavailable
-from pipeline.transfer import transfer_command
 from pipeline.stage import Pipeline, RunSummary
+from pipeline.transfer import transfer_command
 
 if TYPE_CHECKING:
     from pipeline.runner import RunReport

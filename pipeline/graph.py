@@ -32,7 +32,7 @@ from pipeline.cache import GLOBAL_MEMBER, Cache, FileDigests, StoreListing
 from pipeline.datasets import DatasetView
 from pipeline.errors import SetupError
 from pipeline.keys import key_of, normalise
-from pipeline.params import did_you_mean, build_params, derive_params, merge_params
+from pipeline.params import build_params, derive_params, did_you_mean, merge_params
 from pipeline.stage import Dep, Pipeline, ProvidedMembers, Stage
 
 REASON_KINDS = ("missing", "params", "version", "upstream", "input", "forced", "corrupt", "cached")
@@ -110,7 +110,8 @@ def topological_stages(pipeline: Pipeline) -> list[Stage]:
         state[name] = "active"
         for dep in by_name[name].deps:
             if dep.stage not in by_name:
-                raise SetupError(f"stage {name!r} depends on unknown stage {dep.stage!r}{did_you_mean(dep.stage, by_name)}")
+                raise SetupError(f"stage {name!r} depends on unknown stage {dep.stage!r}"
+                                 f"{did_you_mean(dep.stage, by_name)}")
             visit(dep.stage, path + [name])
         state[name] = "done"
         order.append(by_name[name])
@@ -161,7 +162,8 @@ def _reasons_for_run(item_prov: dict, record: dict | None, unit: Unit, upstream_
                 if (old.get("deps", {}).get(alias) or {}).get(member) == item_prov["deps"][alias][member]:
                     continue
                 dep_item = upstream_items.get(dep_unit)
-                root = "; ".join(r.detail for r in dep_item.reasons) if dep_item and dep_item.action == "run" else "key changed"
+                root = ("; ".join(r.detail for r in dep_item.reasons) if dep_item and dep_item.action == "run"
+                        else "key changed")
                 details.append(f"{dep_unit} ({root})")
         reasons.append(Reason("upstream", "upstream changed: " + ", ".join(details[:3])
                               + (f" and {len(details) - 3} more" if len(details) > 3 else "")))

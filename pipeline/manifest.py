@@ -3,8 +3,9 @@
 A manifest is YAML: ``{default: NAME, datasets: {NAME: {kind: KIND, params: {STAGE: {PARAM: VALUE}}, ...}}}``, and
 optionally ``remote: FOLDER_OR_URL``, the remote of stores that plans consult (pipeline.remote).
 Each dataset entry is validated by the pydantic model its pipeline registers for ``kind``; its optional ``params``
-are that dataset's stage-parameter defaults (command-line ``-p`` still wins). Several files merge in order: a later file's dataset entry
-replaces an earlier one of the same name, and its ``default`` wins. Every error is one line ``file:line: problem``.
+are that dataset's stage-parameter defaults (command-line ``-p`` still wins). Several files merge in order: a later
+file's dataset entry replaces an earlier one of the same name, and its ``default`` wins. Every error is one line
+``file:line: problem``.
 
 The files in effect for a command (``manifests_in_effect``): the application's shipped manifest, then the project's
 datasets file when it exists, then each ``--manifest`` file. The datasets file is ``./normals_datasets.yaml`` (or

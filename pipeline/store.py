@@ -102,10 +102,12 @@ def check_arrays(outputs: tuple[Output, ...], arrays: Mapping[str, np.ndarray], 
         for dim, size in zip(out.shape, arr.shape):
             if isinstance(dim, int):
                 if size != dim:
-                    raise StoreError(f"stage {stage!r} output {out.name!r} must have shape {out.shape}; got {arr.shape}")
+                    raise StoreError(f"stage {stage!r} output {out.name!r} must have shape {out.shape}; "
+                                     f"got {arr.shape}")
             elif dim in sizes and sizes[dim][0] != size:
                 other_size, other = sizes[dim]
-                raise StoreError(f"stage {stage!r}: dimension {dim} is {size} in {out.name!r} but {other_size} in {other!r}")
+                raise StoreError(f"stage {stage!r}: dimension {dim} is {size} in {out.name!r} but {other_size} "
+                                 f"in {other!r}")
             else:
                 sizes.setdefault(dim, (size, out.name))
 
@@ -250,8 +252,9 @@ def _write_verified(tmp: Path, outputs: tuple[Output, ...], arrays: Mapping[str,
         group.attrs.update(attrs)
         for out in outputs:
             data = np.ascontiguousarray(arrays[out.name])
-            zarr_array = group.create_array(out.name, shape=data.shape, dtype=data.dtype, chunks=_chunks(out, data.shape),
-                                            compressors=chunk_codecs(), fill_value=out.fill)
+            zarr_array = group.create_array(out.name, shape=data.shape, dtype=data.dtype,
+                                            chunks=_chunks(out, data.shape), compressors=chunk_codecs(),
+                                            fill_value=out.fill)
             if data.size:
                 zarr_array[...] = data
         synced = pool.submit(_fsync_tree, tmp)

@@ -24,8 +24,8 @@ from annotated_types import Ge, Gt, Interval
 from pydantic import AllowInfNan, BeforeValidator, ConfigDict, Strict, TypeAdapter, ValidationError
 from pydantic.dataclasses import dataclass as pydantic_dataclass
 
-__all__ = ["Count", "Float", "Int", "Invalid", "NonNegativeFloat", "NonNegativeInt", "PositiveFloat", "SEED_MAX", "check",
-           "config_dataclass", "describe", "describe_error", "int_in"]
+__all__ = ["Count", "Float", "Int", "Invalid", "NonNegativeFloat", "NonNegativeInt", "PositiveFloat", "SEED_MAX",
+           "check", "config_dataclass", "describe", "describe_error", "int_in"]
 
 # The largest seed every consumer holds: torch.manual_seed takes 64-bit values, numpy any, and a seed plus a small
 # offset (experiments' base + i) must still fit a signed 64-bit int.

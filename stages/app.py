@@ -17,9 +17,25 @@ from stages.commands.inspect_confidence import inspect_confidence
 from stages.commands.inspect_denoise import inspect_denoise
 from stages.commands.inspect_training import inspect_training
 from stages.commands.run_summary import summarise_run
-from stages.dag import (baseline, confidence, denoise_tables, evaluate, global_sampling, imported, knn,
-                        neural_field, orient, pca_frames, predict, pretrained, queries, source, tables, train,
-                        twin_match)
+from stages.dag import (
+    baseline,
+    confidence,
+    denoise_tables,
+    evaluate,
+    global_sampling,
+    imported,
+    knn,
+    neural_field,
+    orient,
+    pca_frames,
+    predict,
+    pretrained,
+    queries,
+    source,
+    tables,
+    train,
+    twin_match,
+)
 from stages.dag import denoise as denoise_stage
 from stages.datasets import KINDS, resolve_dataset
 

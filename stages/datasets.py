@@ -107,7 +107,8 @@ def expand_root(entry: ManifestEntry, root: str, hint: str = "") -> Path:
     def substitute(match: re.Match) -> str:
         var = match.group(1) or match.group(2)
         if var not in os.environ or not os.environ[var]:
-            raise SetupError(f"{entry.where}: dataset {entry.name!r}: ${var} is not set" + (f"; {hint}" if hint else ""))
+            raise SetupError(f"{entry.where}: dataset {entry.name!r}: ${var} is not set"
+                             + (f"; {hint}" if hint else ""))
         return os.environ[var]
 
     path = Path(_ENV.sub(substitute, root)).expanduser()

@@ -12,9 +12,9 @@ What counts as a reference, and when it resolves:
       or line; failing that, in a .py file to method.md, in a markdown file to that file itself.
   (b) a path-like token ending in ``.md``: it must exist relative to the repository root, to the citing file's
       folder, or as a file of that name in docs/.
-  (c) in markdown, comments and docstrings, a relative path to a ``.py`` file whose first folder is a top-level folder of the repository
-      (``benchmarks/stream.py``, ``stages/ops/pca.py``) must exist. Paths in other projects' layouts and bare
-      file names are not checked.
+  (c) in markdown, comments and docstrings, a relative path to a ``.py`` file whose first folder is a top-level
+      folder of the repository (``benchmarks/stream.py``, ``stages/ops/pca.py``) must exist. Paths in other
+      projects' layouts and bare file names are not checked.
   Outside the repository: paths that climb out of it, or into the shared folder beside it, are allowed only under
   shared/data (the optional benchmark-data folder); the shared spec and seed folders never. In a .py comment or
   docstring an absolute path fails too (system paths such as /dev/null or /tmp/x excepted); in markdown, where

@@ -49,8 +49,8 @@ def _args(parser: argparse.ArgumentParser) -> None:
                         help="orient the normals consistently: Hoppe's MST, or the sign of a neural gradient field "
                              "(CPU profile, about a minute per 100k points)")
     parser.add_argument("--strict", action="store_true",
-                        help="refuse a cloud where some point's k neighbours have no plane (they coincide or lie on one "
-                             "line; without it such points are counted in one warning line)")
+                        help="refuse a cloud where some point's k neighbours have no plane (they coincide or lie on "
+                             "one line; without it such points are counted in one warning line)")
     parser.add_argument("--out", type=Path, default=None,
                         help="output .ply (points + normals), .xyz (+ .normals) or .normals; default CLOUD.normals.ply")
 

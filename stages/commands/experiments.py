@@ -96,7 +96,7 @@ def _train(args: argparse.Namespace, ws: Any, dataset: str, params: dict[str, di
 
 
 # -p is the base setting every experiment's overrides go on top of; --run trains, so it computes
-COMMANDS = (Command("experiments", "list the named experiments (Tables 1, 4, 5, Figure 1 (B)) and whether each is trained, or run "
-                    "them, under one or --seeds N training seeds (-p: the base setting under every experiment's "
-                    "overrides)", _experiments_args,
+COMMANDS = (Command("experiments", "list the named experiments (Tables 1, 4, 5, Figure 1 (B)) and whether each is "
+                    "trained, or run them, under one or --seeds N training seeds (-p: the base setting under every "
+                    "experiment's overrides)", _experiments_args,
                     cmd_experiments, params=True, datasets="one", compute=True),)

@@ -6,8 +6,8 @@ Each seed's numbers come from that seed's ``tables`` store, as ``normals report`
 ``per_shape_frame``); nothing here trains, it evaluates what is trained and not yet evaluated.
 
 - seeds_table1 (.md and .csv): one row per Table 1 experiment and per trained Table 4 and Figure 1 (B) experiment,
-  each column of the paper's table (docs/method.md §1.3) and the Average as the mean ± sample std (ddof=1) over the seeds it is trained
-  under; the csv has ``<column> mean`` / ``<column> std``, the seed count and the seeds.
+  each column of the paper's table (docs/method.md §1.3) and the Average as the mean ± sample std (ddof=1) over the
+  seeds it is trained under; the csv has ``<column> mean`` / ``<column> std``, the seed count and the seeds.
 - paired_intervals (.md and .csv): per compared pair (``PAIRS``) trained under at least one common seed, the mean over
   those seeds and every test shape of the per-shape RMSE difference (first minus second; negative: the first has
   the lower error) with its two-way paired bootstrap interval (stages/ops/intervals.py); "not shown" where the

@@ -32,7 +32,8 @@ VERSION = 1
 
 class NeuralFieldParams(Params):
     profile: Literal["cpu", "paper"] = Field("cpu", description="cpu: ~45 s per 100k cloud on CPU; paper: a GPU fit")
-    seed: int = Field(2023, ge=0, le=SEED_MAX, description="the fit's only source of randomness (NeuralGF's default 2023)")
+    seed: int = Field(2023, ge=0, le=SEED_MAX,
+                      description="the fit's only source of randomness (NeuralGF's default 2023)")
 
 
 OUTPUTS = (Output("normals", ("P", 3), "float32"),)

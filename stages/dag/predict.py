@@ -14,10 +14,10 @@ cores. The torch build (version, CPU kernels) is part of the key.
 """
 from __future__ import annotations
 
-from pipeline.context import Context
-from pipeline.datasets import DatasetView
 from pydantic import Field
 
+from pipeline.context import Context
+from pipeline.datasets import DatasetView
 from pipeline.errors import InputError
 from pipeline.stage import Dep, Derived, Params, Result, Stage
 from stages.normal_rows import KIND, OUTPUT, Row, declare_family, rows_result

@@ -20,8 +20,8 @@ from pipeline.errors import InputError
 from pipeline.files import read_regular
 from pipeline.stage import Output, Params, Result, Stage
 from stages.formats.cloud_formats import check_declared_counts
-from stages.naming import parse_shape_name
 from stages.formats.pcpnet_io import check_unit_normals, parse_float_table, parse_pidx
+from stages.naming import parse_shape_name
 
 NAME = "source"
 VERSION = 1

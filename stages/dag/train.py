@@ -42,8 +42,16 @@ from stages.naming import parse_shape_name
 from stages.training.shape_inputs import shape_arrays
 from stages.training.stream import TrainingShape
 from stages.training.threads import torch_build
-from stages.training.trainer import (PROFILES, REPRODUCIBLE_COLUMNS, TrainConfig, config_json, flatten_state,
-                                     global_points, patch_points, train)
+from stages.training.trainer import (
+    PROFILES,
+    REPRODUCIBLE_COLUMNS,
+    TrainConfig,
+    config_json,
+    flatten_state,
+    global_points,
+    patch_points,
+    train,
+)
 
 NAME = "train"
 # 2: weights no longer depend on the environment's thread count (fixed ``threads``), torch build in the key

@@ -31,7 +31,8 @@ class EpochSampler:
 
     def __post_init__(self) -> None:
         if len(self.sizes) != len(self.draws) or not self.sizes:
-            raise ValueError(f"sizes and draws must be equal-length and non-empty; got {len(self.sizes)}, {len(self.draws)}")
+            raise ValueError(f"sizes and draws must be equal-length and non-empty; got {len(self.sizes)}, "
+                             f"{len(self.draws)}")
         self.offsets = np.concatenate([[0], np.cumsum(self.sizes)])
         self.rng = np.random.default_rng(self.seed)
 

@@ -1,7 +1,7 @@
 """The cache repairs itself: a store without its completion record is planned as incomplete and recomputed; a damaged
-upstream found during a run is set aside and recomputed by the same run; temporaries of writers that are gone are removed
-at the start of a run while a live writer's are kept; a forced replace swaps the store atomically; verify and forced
-rewrites running together neither fail nor set a good store aside."""
+upstream found during a run is set aside and recomputed by the same run; temporaries of writers that are gone are
+removed at the start of a run while a live writer's are kept; a forced replace swaps the store atomically; verify and
+forced rewrites running together neither fail nor set a good store aside."""
 import json
 import os
 import shutil

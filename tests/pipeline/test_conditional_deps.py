@@ -122,7 +122,8 @@ def test_a_retired_parameter_keys_as_the_constant_it_was(tmp_path):
     after = Workspace(moved, ws.manifest_paths, ws.cache.root)
     for params in (None, {"gen": {"scale": 2.0}}, EXTRA):
         assert _keys(after.plan(params=params)) == _keys(ws.plan(params=params))
-    with pytest.raises(SetupError, match=r"^-p gen.sleep: stage 'gen' no longer takes 'sleep'; set nap.length instead$"):
+    with pytest.raises(SetupError,
+                       match=r"^-p gen.sleep: stage 'gen' no longer takes 'sleep'; set nap.length instead$"):
         after.plan(params={"gen": {"sleep": 1.0}})
     with pytest.raises(SetupError, match="'scale' is both a parameter and a retired parameter"):
         dataclasses.replace(gen, retired_params={"scale": Retired(1.0)})

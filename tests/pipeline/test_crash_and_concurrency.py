@@ -47,8 +47,8 @@ SCRIPT = textwrap.dedent("""
 def test_sigkill_during_a_store_write_leaves_no_complete_store(tmp_path, point):
     module, path, nth, needle = KILL_POINTS[point]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path), module, path, str(nth), needle], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path), module, path, str(nth), needle], cwd=REPO,
+                          env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == -9, proc.stderr
     ws = toy_workspace(tmp_path, shapes={"a": 40})
     params = {"gen": {"rows": 8}}

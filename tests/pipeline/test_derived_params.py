@@ -124,7 +124,8 @@ def test_a_derived_value_reaches_every_upstream_unit_and_its_key(tmp_path):
     gens = [i for i in big if i.unit.stage == "gen"]
     assert [i.params.k for i in gens] == [8, 8]
     assert gens[0].derived == {"k": "fit.profile=big", "width": "fit.profile=big"}
-    assert gens[0].to_json()["params"] == {"k": 8, "rows": 2, "width": 3} and gens[0].to_json()["derived"] == gens[0].derived
+    assert gens[0].to_json()["params"] == {"k": 8, "rows": 2, "width": 3}
+    assert gens[0].to_json()["derived"] == gens[0].derived
     assert _keys(big, "gen") != _keys(ws.plan(params={"gen": {"rows": 2}}), "gen")
     # an explicit value equal to the derived one is the same plan, keys included
     assert [i.key for i in ws.plan(params={**BIG, "gen": {"k": 8, "rows": 2}})] == [i.key for i in big]

@@ -24,10 +24,12 @@ def test_valid_manifest_and_merge(tmp_path):
 
 
 @pytest.mark.parametrize("text,message", [
-    ("datasets:\n  x:\n    kind: toy\n    shapes: {a: one}\n", r"m.yaml:4: dataset 'x': shapes.a must be an int; got 'one'$"),
+    ("datasets:\n  x:\n    kind: toy\n    shapes: {a: one}\n",
+     r"m.yaml:4: dataset 'x': shapes.a must be an int; got 'one'$"),
     ("datasets:\n  x:\n    kind: tyo\n", r"m.yaml:3: dataset 'x' has unknown kind 'tyo' \(known: toy\)"),
     ("datasets:\n  x:\n    shapes: {}\n", r"m.yaml:2: dataset 'x' needs a 'kind'"),
-    ("datasets:\n  x:\n    kind: toy\n    shapes: {}\n    colour: red\n", r"m.yaml:5: dataset 'x': colour must be absent \(no such field\); got 'red'$"),
+    ("datasets:\n  x:\n    kind: toy\n    shapes: {}\n    colour: red\n",
+     r"m.yaml:5: dataset 'x': colour must be absent \(no such field\); got 'red'$"),
     ("default: z\ndatasets: {}\n", r"manifest default 'z' is not a dataset"),
     ("datasets:\n  x: [\n", r"m.yaml:\d+: invalid YAML"),
     ("dataset: {}\n", r"m.yaml:1: unknown top-level key 'dataset'"),

@@ -189,8 +189,8 @@ def test_the_remote_key_of_a_datasets_file_is_consulted(source, tmp_path, monkey
 
 
 def _cli(tmp_path: Path, *args: str, env: dict | None = None):
-    return run_toy_cli([*args, "--manifest", str(tmp_path / "a" / "toy.yaml"), "--cache", str(tmp_path / "b" / "cache")],
-                       env=env)
+    return run_toy_cli([*args, "--manifest", str(tmp_path / "a" / "toy.yaml"), "--cache",
+                        str(tmp_path / "b" / "cache")], env=env)
 
 
 def test_an_unreachable_remote_is_one_line_and_exit_3_and_keep_going_computes_here(source, tmp_path):

@@ -21,7 +21,6 @@ from pipeline.errors import InputError
 from pipeline.stage import Dep, Output, Params, Pipeline, Result, Stage
 
 
-
 class ToyKind(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     kind: Literal["toy"]

@@ -135,7 +135,8 @@ def test_imported_file_with_wrong_row_count_fails_its_unit(tiny, tmp_path):
                      f"    imported: {{short: {folder}}}\n")
     mine = Workspace(PIPELINE, [SHIPPED_MANIFEST, manifest, extra], ws.cache.root)
     report = mine.run(datasets=["tiny"], params=PARAMS, only=["imported"], scheduler="sync", keep_going=True)
-    assert report.failures and "7 rows; expected 2000 (every point) or 80 (the .pidx points)" in report.failures[0].error
+    assert report.failures
+    assert "7 rows; expected 2000 (every point) or 80 (the .pidx points)" in report.failures[0].error
 
 
 def test_baseline_k_beyond_the_cached_knn_fails_clearly(tiny):
@@ -280,7 +281,8 @@ def test_trained_experiments_join_table1_and_the_ablation_table(tiny, capsys):
     t4 = {"train": {**PARAMS["train"], "weighting": "none", "qstn": False, "lambda_z": 0.0, "consistency": "mse"}}
     params = {**PARAMS, **t4}
     label = ws.open("train", "tiny", params=params).attrs["label"]
-    rmse = pd.DataFrame([{"column": c, "rmse": ws.open("evaluate", "tiny", u.member, params=params).attrs["rmse"][label]}
+    rmse = pd.DataFrame([{"column": c,
+                          "rmse": ws.open("evaluate", "tiny", u.member, params=params).attrs["rmse"][label]}
                          for u in ws.units("evaluate", "tiny")
                          for c in ws.open("evaluate", "tiny", u.member, params=params).attrs["columns"]])
     expected = rmse.groupby("column")["rmse"].mean()

@@ -12,7 +12,8 @@ from tests.pipeline.helpers import complete_store_dirs, file_bytes
 def _tiny(tmp_path, seed=0, name="tiny"):
     path = tmp_path / f"{name}-{seed}.yaml"
     path.write_text(f"datasets:\n  {name}:\n    kind: generated\n    points: 600\n    pidx: 50\n    seed: {seed}\n"
-                    "    train: [torus]\n    test: [d20]\n    analytic: [sphere_analytic]\n    train_noise: [0.0, 0.05]\n")
+                    "    train: [torus]\n    test: [d20]\n    analytic: [sphere_analytic]\n"
+                    "    train_noise: [0.0, 0.05]\n")
     return path
 
 

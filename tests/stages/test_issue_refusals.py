@@ -183,9 +183,10 @@ def test_a_neighbourhood_without_a_plane_is_flagged_or_refused(tmp_path, capsys,
     out = tmp_path / "o.ply"
     assert main(["estimate", str(source), "--k", "8", "--out", str(out)]) == 0
     err = _err(capsys)
-    match = re.fullmatch(rf"normals: warning: {re.escape(str(source))}: (\d+) of {total} points \(the first: point \d+\) "
-                         r"have 8 nearest neighbours that coincide or lie on one line: no plane fits them, so their "
-                         r"normals are arbitrary \(written anyway; --strict refuses\)", err[0]) if len(err) == 1 else None
+    pattern = (rf"normals: warning: {re.escape(str(source))}: (\d+) of {total} points \(the first: point \d+\) "
+               r"have 8 nearest neighbours that coincide or lie on one line: no plane fits them, so their "
+               r"normals are arbitrary \(written anyway; --strict refuses\)")
+    match = re.fullmatch(pattern, err[0]) if len(err) == 1 else None
     assert match, err
     flagged = int(match.group(1))
     # the crossing lines: every point but those near the crossing, whose 8 neighbours span both lines; the copies:

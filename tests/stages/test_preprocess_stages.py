@@ -104,7 +104,8 @@ def test_a_sigma_change_recomputes_only_confidence_and_its_dependents(tiny):
     ws = tiny[0]
     plan = ws.plan(["tiny"], params={**PARAMS, "confidence": {"sigma_n": 0.03}})
     rerun = {i.unit.stage for i in plan if i.action == "run"}
-    assert rerun == {"confidence", "train", "predict", "orient", "evaluate", "tables"}  # the kd-tree matching stays cached
+    # the kd-tree matching stays cached
+    assert rerun == {"confidence", "train", "predict", "orient", "evaluate", "tables"}
     reasons = {i.unit.stage: i.reasons[0] for i in plan if i.action == "run"}
     assert reasons["confidence"].kind == "params" and "confidence.sigma_n 0.06→0.03" in reasons["confidence"].detail
     assert reasons["train"].kind == "upstream" and "confidence.sigma_n" in reasons["train"].detail

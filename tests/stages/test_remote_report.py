@@ -25,7 +25,9 @@ def tiny(tmp_path_factory):
 
 def _stores(cache: Path) -> dict[str, int]:
     folder = cache / "stores"
-    return {d.name: len(complete_store_dirs(cache, d.name)) for d in sorted(folder.iterdir())} if folder.is_dir() else {}
+    if not folder.is_dir():
+        return {}
+    return {d.name: len(complete_store_dirs(cache, d.name)) for d in sorted(folder.iterdir())}
 
 
 def _report(manifest: Path, cache: Path, out: Path) -> dict[str, bytes]:

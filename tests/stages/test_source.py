@@ -118,8 +118,8 @@ def test_bad_input_corpus_gives_precise_errors_and_commits_nothing(tmp_path, cap
     _corrupt(root, "renorm100k", ".normals", _set(0, "0 0 1.0004"))
     manifest = _manifest(tmp_path, root, shapes, "    checksums: {checksum100k.xyz: '" + "0" * 64 + "'}\n")
     cache = tmp_path / "cache"
-    code = main(["run", "--units", "--manifest", str(manifest), "--cache", str(cache), "--keep-going", "--scheduler", "sync",
-                 "--only", "source"])
+    code = main(["run", "--units", "--manifest", str(manifest), "--cache", str(cache), "--keep-going",
+                 "--scheduler", "sync", "--only", "source"])
     out, err = capsys.readouterr()
     assert code == 1
     lines = {line.split(": ", 1)[0].split("/")[-1]: line for line in err.splitlines() if line.startswith("failed ")}

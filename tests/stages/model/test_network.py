@@ -13,8 +13,8 @@ import time
 import pytest
 import torch
 
-from stages.model.losses import LossTargets, total_loss
 from stages.model.config import NetworkConfig
+from stages.model.losses import LossTargets, total_loss
 from stages.model.network import Network, to_pca_frame, to_world
 from stages.model.qstn import quat_to_rotmat
 

@@ -4,8 +4,14 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from stages.ops.denoise import (denoise_points, feature_spread, filter_normals, plane_distance, sharp_features,
-                                update_positions)
+from stages.ops.denoise import (
+    denoise_points,
+    feature_spread,
+    filter_normals,
+    plane_distance,
+    sharp_features,
+    update_positions,
+)
 
 SIGMA = 0.01  # positional noise, 1% of the patches' half width
 
