@@ -23,8 +23,8 @@ the report), so edits to the working tree during the campaign change no key:
    damaged stores no unit read (upstream of stores the targets read, which the lazy plan does not need), which
    ``normals verify`` finds afterwards.
 
-Writes reports/benchmarks/kill_campaign.md and .json (``--report NAME``: NAME.md and .json), with the exact command
-at the top.
+Writes reports/benchmarks/kill_campaign.md and .json (``--report NAME``: the same under that name), with the exact
+command at the top.
 
     python benchmarks/kill_campaign.py [--kills 100] [--seed 0] [--signals KILL INT]
     python benchmarks/kill_campaign.py --signals CORRUPT --corrupt-rounds 10 --report kill_campaign_corrupt

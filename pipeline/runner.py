@@ -29,8 +29,16 @@ from pipeline.context import Context
 from pipeline.datasets import DatasetView
 from pipeline.errors import SetAside, SetupError, classify, describe
 from pipeline.graph import PlanItem
-from pipeline.interrupts import (cancel, cores, handling_signals, init_worker_process, sharing_cores, use_threads,
-                                 worker_share, worker_threads)
+from pipeline.interrupts import (
+    cancel,
+    cores,
+    handling_signals,
+    init_worker_process,
+    sharing_cores,
+    use_threads,
+    worker_share,
+    worker_threads,
+)
 from pipeline.remote import Remote
 from pipeline.stage import Pipeline
 from pipeline.store import publish

@@ -13,7 +13,7 @@ from pathlib import Path
 from pipeline.cli import Command
 from pipeline.errors import InputError, SetupError
 from pipeline.files import refuse_overwriting
-from stages.commands.estimate import _planeless
+from stages.commands.estimate import report_planeless
 from stages.formats.cloud_io import OUTPUT_SUFFIXES, output_files, read_cloud, write_normals
 from stages.formats.model_file import load_model_file
 from stages.ops.denoise import denoise_points
@@ -91,7 +91,7 @@ def cmd_denoise(args: argparse.Namespace, ws: None) -> int:
         else:
             normals, planeless = estimate_normals_checked(points, "pca", args.k)
             if planeless.any():
-                _planeless(args, planeless)
+                report_planeless(args, planeless)
     except ValueError as exc:
         raise InputError(f"{args.cloud}: {exc}") from None
     result = denoise_points(points, normals, k=args.neighbours, rounds=args.rounds,

@@ -66,7 +66,7 @@ def _check_sizes(args: argparse.Namespace) -> None:
                          + (f" at --degree {args.degree}" if args.method == "jet" else "") + f" needs k >= {lowest}")
 
 
-def _planeless(args: argparse.Namespace, planeless) -> None:
+def report_planeless(args: argparse.Namespace, planeless) -> None:
     """Refuse (``--strict``) or flag in one stderr line the points whose neighbourhood has no plane: their normals
     are some unit vector orthogonal to the neighbourhood's line (any where its points coincide), valid-looking and
     meaningless."""
@@ -118,7 +118,7 @@ def cmd_estimate(args: argparse.Namespace, ws: None) -> int:
         except ValueError as exc:
             raise InputError(f"{args.cloud}: {exc}") from None
     if planeless is not None and planeless.any():
-        _planeless(args, planeless)
+        report_planeless(args, planeless)
     if args.orient == "mst":
         normals = orient_mst(points, normals)
     elif args.orient == "neural_gf":

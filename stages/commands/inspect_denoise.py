@@ -2,9 +2,9 @@
 (docs/method.md §11), computed where missing, as a table per normal row and figures, under
 ``reports/<dataset>/denoise/`` by default:
 
-- denoise_table.md / .csv: per normal row and column, the means over the column's clouds of the distance to the
-  clean twin before and after (mean and RMS), the normal RMSE before and after, and the sharp-feature precision and
-  recall (means over the clouds where each is defined);
+- the table (``denoise_table`` .md and .csv): per normal row and column, the means over the column's clouds of
+  the distance to the clean twin before and after (mean and RMS), the normal RMSE before and after, and the
+  sharp-feature precision and recall (means over the clouds where each is defined);
 - denoise_<shape>.png for the first ``FIGURE_SHAPES`` clouds of each column: the noisy evaluation points and each
   row's denoised ones side by side, coloured by their distance to the clean surface on one scale.
 """
@@ -60,9 +60,9 @@ def plot_denoised(noisy: np.ndarray, pidx: np.ndarray, store: Any, path: Path, t
     """The evaluation points noisy[pidx] (noisy (N,3), pidx (P,) ids into it) and as each row of ``store`` (a
     ``denoise`` store) moved them, coloured by their distance to the clean surface on one scale (0 to the noisy
     points' 95th percentile), seen from one side."""
-    from stages.commands.report import _pyplot
+    from stages.commands.report_figures import pyplot
 
-    plt = _pyplot()
+    plt = pyplot()
     before = store["before"]
     panels = [("noisy", noisy[pidx], before)] + [
         (method, store["points"][m][pidx], store["after"][m]) for m, method in enumerate(store.attrs["methods"])]

@@ -41,7 +41,6 @@ from stages.commands.named_experiments import (
     trained_experiments,
 )
 from stages.commands.report_figures import DIGEST_KEY, error_maps, figure_digest, plot_pgp, png_text
-from stages.commands.report_figures import pyplot as _pyplot  # noqa: F401 (inspect_denoise imports it from here)
 from stages.commands.report_tables import (
     TABLES,
     TITLES,

@@ -8,7 +8,8 @@ lists hold it).
 
 ``columns`` is empty by default: the dataset then has no unit of this stage and, since ``denoise`` is on demand,
 none of that either, so a plain ``normals run`` denoises nothing. Naming columns (``-p
-'denoise_tables.columns=[0.6%,1.2%]'``) asks for their clouds' ``denoise`` units and no others (``Dep.select``); ``shapes`` narrows them to some shapes.
+'denoise_tables.columns=[0.6%,1.2%]'``) asks for their clouds' ``denoise`` units and no others (``Dep.select``);
+``shapes`` narrows them to some shapes.
 """
 from __future__ import annotations
 
