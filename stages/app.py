@@ -37,7 +37,7 @@ from stages.dag import (
     twin_match,
 )
 from stages.dag import denoise as denoise_stage
-from stages.datasets import KINDS, resolve_dataset
+from stages.datasets import SCHEMAS, resolve_dataset
 
 SHIPPED_MANIFEST = Path(__file__).resolve().parents[1] / "data_manifest.yaml"
 
@@ -71,7 +71,7 @@ PIPELINE = Pipeline(
             _with_sources_check(orient.STAGE), imported.STAGE, evaluate.STAGE, tables.STAGE, denoise_stage.STAGE,
             dataclasses.replace(denoise_tables.STAGE, inspector=inspect_denoise)),
     resolve_dataset=_resolve,
-    dataset_kinds=KINDS,
+    dataset_kinds=SCHEMAS,
     summarise=summarise_run,
     results=("train", "tables"),
 )

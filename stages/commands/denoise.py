@@ -14,7 +14,7 @@ from pipeline.cli import Command
 from pipeline.errors import InputError, SetupError
 from pipeline.files import refuse_overwriting
 from stages.commands.estimate import report_planeless
-from stages.formats.cloud_io import OUTPUT_SUFFIXES, output_files, read_cloud, write_normals
+from stages.formats.cloud_io import input_help, output_files, output_help, output_suffixes, read_cloud, write_normals
 from stages.formats.model_file import load_model_file
 from stages.ops.denoise import denoise_points
 from stages.ops.estimate import estimate_normals_checked
@@ -23,7 +23,7 @@ from stages.training.inference import cloud_normals
 
 
 def _args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("cloud", type=Path, help=".xyz, .ply, .pcd or any file trimesh reads")
+    parser.add_argument("cloud", type=Path, help=input_help())
     parser.add_argument("--method", choices=("pca", "model"), default="pca",
                         help="the normals the denoising follows: PCA, or a trained network ('model': the shipped "
                              "pretrained one unless --checkpoint)")
@@ -43,7 +43,7 @@ def _args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--strict", action="store_true",
                         help="refuse a cloud where some point's k neighbours have no plane (as `normals estimate`)")
     parser.add_argument("--out", type=Path, default=None,
-                        help="output .ply (points + normals) or .xyz (+ .normals); default CLOUD.denoised.ply")
+                        help=f"output {output_help(points=True)}; default CLOUD.denoised.ply")
 
 
 def _check(args: argparse.Namespace) -> Path:
@@ -65,7 +65,7 @@ def _check(args: argparse.Namespace) -> Path:
         raise SetupError(f"--out {out}: is a directory (expected a file name)")
     if not out.parent.is_dir():
         raise SetupError(f"--out {out}: folder {out.parent} does not exist")
-    suffixes = [s for s in OUTPUT_SUFFIXES if s != ".normals"]  # a denoised cloud is its points
+    suffixes = output_suffixes(points=True)  # a denoised cloud is its points
     if out.suffix.lower() not in suffixes:
         raise SetupError(f"--out {out}: unknown output format {out.suffix!r} (use {', '.join(suffixes)})")
     refuse_overwriting(output_files(out), [args.cloud])

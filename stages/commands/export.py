@@ -21,7 +21,7 @@ from pipeline.errors import EXIT_CODES, SetupError, worst
 from pipeline.files import read_regular, write_whole
 from pipeline.manifest import datasets_file
 from stages.datasets import PCPNET_TEST_LISTS
-from stages.formats.cloud_io import text_rows
+from stages.formats.cloud_io import mesh_suffixes, text_rows
 
 LIST_NAMES = {"train": "trainingset.txt", **{f"test/{c}": name for c, name in PCPNET_TEST_LISTS.items()}}
 
@@ -134,8 +134,9 @@ TEST_ONLY_MODEL = "synth"  # the dataset whose network predicts a test-only mesh
 
 def _add_meshes_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("paths", nargs="+", type=Path, metavar="FOLDER_OR_FILE",
-                        help="mesh files (OBJ, OFF, PLY, STL) and/or folders of them (every mesh in each), read in "
-                             "place; each mesh is a shape named by its file name without suffix")
+                        help=f"mesh files ({', '.join(s[1:].upper() for s in mesh_suffixes())}) and/or folders of "
+                             "them (every mesh in each), read in place; each mesh is a shape named by its file name "
+                             "without suffix")
     parser.add_argument("--name", required=True, help="name of the new dataset")
     parser.add_argument("--to", type=Path, default=None, help=TO_HELP)
     parser.add_argument("--points", type=int, default=100_000, help="points per generated cloud (default 100000)")

@@ -4,7 +4,8 @@ of OFF and binary STL. Each refuses a file whose header and body disagree with o
 counts.
 
 read_ply(path, data) / read_pcd(path, data) -> points (N,3) float64 (not yet range-checked);
-check_stl / check_off(path, data) raise InputError or return None; check_declared_counts(path) dispatches by suffix.
+check_stl / check_off(path, data) raise InputError or return None. ``stages.formats.cloud_io`` registers them under
+their suffixes.
 """
 from __future__ import annotations
 
@@ -13,7 +14,6 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError
-from pipeline.files import not_regular, read_regular
 from stages.formats.pcpnet_io import parse_float_table, text_problem
 
 _PCD_TYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("I", 4): "<i4", ("U", 4): "<u4", ("I", 2): "<i2", ("U", 2): "<u2",
@@ -273,18 +273,3 @@ def check_off(path: Path, data: bytes) -> None:
     if len(body) != vertices + faces:
         raise InputError(f"{path}: OFF header announces {vertices} vertices and {faces} faces "
                          f"({vertices + faces} rows), the body holds {len(body)} rows")
-
-
-def check_declared_counts(path: Path) -> None:
-    """Refuse a PLY, OFF or binary STL mesh whose header's counts disagree with its body, before trimesh reads it
-    without a word (the generator's meshes); files of other suffixes are left to their reader."""
-    path = Path(path)
-    problem = not_regular(path, "a mesh file")
-    if problem is not None:
-        raise InputError(problem)
-    check = {".ply": read_ply, ".off": check_off, ".stl": check_stl}.get(path.suffix.lower())
-    if check is not None:
-        data = read_regular(path, InputError, "a mesh file")
-        if not data.strip():
-            raise InputError(f"{path}: empty file")
-        check(path, data)
