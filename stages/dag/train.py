@@ -75,6 +75,9 @@ class TrainParams(Params):
     columns: tuple[Literal["None", "0.12%", "0.6%", "1.2%"], ...] | None = added_field(
         None, min_length=1, description="the noise columns whose training clouds it trains on (unset: all); "
                                         "[None]: the noise-free clouds only")
+    milestones: Literal["scaled", "profile"] = added_field(
+        "scaled", description="with epochs set, 'scaled' moves the profile's learning-rate steps to the same "
+                              "fractions of the run; 'profile' keeps them at the profile's epochs")
 
 
 OUTPUTS = (Output("weights", ("W",), "float32"), Output("log", ("S", len(REPRODUCIBLE_COLUMNS)), "float64"))
@@ -106,20 +109,24 @@ def label(params: TrainParams) -> str:
         notes.append(f"consistency={params.consistency}")
     if params.columns is not None:
         notes.append("trained on " + ", ".join(params.columns))
+    if params.milestones != "scaled":
+        notes.append("profile LR steps")
     return name + (f" [{', '.join(notes)}]" if notes else "")
 
 
 def train_config(params: TrainParams) -> TrainConfig:
     """The profile's setting with this unit's changes. An ``epochs`` other than the profile's scales its learning-rate
     milestones with it (docs/method.md §4): a shortened run still ends at the profile's lowest rate instead of
-    stopping at the first, so rows trained under one budget are compared at the end of their schedules."""
+    stopping at the first, so rows trained under one budget are compared at the end of their schedules.
+    ``milestones="profile"`` keeps the profile's epochs instead (a run shorter than them never steps down)."""
     base = PROFILES[params.profile]
     network = dataclasses.replace(base.network, global_branch=params.global_branch, qstn=params.qstn)
     loss = dataclasses.replace(base.loss, consistency=params.consistency,
                                **({} if params.lambda_z is None else {"lambda_z": params.lambda_z}))
     epochs = params.epochs or base.epochs
-    return dataclasses.replace(base, network=network, loss=loss, epochs=epochs,
-                               milestones=scaled_milestones(base.milestones, base.epochs, epochs),
+    milestones = base.milestones if params.milestones == "profile" else scaled_milestones(base.milestones,
+                                                                                         base.epochs, epochs)
+    return dataclasses.replace(base, network=network, loss=loss, epochs=epochs, milestones=milestones,
                                seed=params.seed, workers=params.workers, threads=params.threads)
 
 

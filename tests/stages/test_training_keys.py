@@ -123,6 +123,19 @@ def test_an_epochs_override_scales_the_profiles_learning_rate_milestones():
     assert scaled_milestones((7,), 10, 1) == (1,)  # never the first epoch
 
 
+def test_profile_milestones_keep_the_profiles_steps_and_only_a_set_value_enters_the_key(ws):
+    from stages.dag.train import TrainParams, label, train_config
+
+    assert train_config(TrainParams(profile="cpu", epochs=12, milestones="profile")).milestones == (25, 40)
+    assert train_config(TrainParams(profile="cpu", epochs=12, milestones="scaled")).milestones == (6, 10)
+    assert label(TrainParams(profile="cpu", milestones="profile")) == "Ours(N) [cpu, profile LR steps]"
+    unset = _keys(ws, BASE)
+    assert _keys(ws, {**BASE, "train": {**BASE.get("train", {}), "milestones": "scaled"}}) == unset
+    changed = _keys(ws, {**BASE, "train": {**BASE.get("train", {}), "milestones": "profile"}})
+    differs = {unit.split(":")[0] for unit in unset if changed[unit] != unset[unit]}
+    assert "train" in differs and not differs & {"source", "knn", "global_sampling", "pca_frames", "confidence"}
+
+
 def test_an_edited_profile_reruns_its_models_and_their_readers_but_nothing_upstream(ws, monkeypatch):
     import dataclasses
 
