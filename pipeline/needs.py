@@ -25,16 +25,22 @@ def store_reason(item: PlanItem) -> Reason:
     return next((r for r in item.reasons if r.kind not in (UNNEEDED, REMOTE)), item.reasons[0])
 
 
-def lazy_plan(plan: Sequence[PlanItem], only: frozenset[str],
-              on_remote: Callable[[PlanItem], str | None] | None = None) -> list[PlanItem]:
-    """``plan`` (in dependency order) with every ``run`` item that no result needs turned into ``skip``, and, where
-    ``on_remote(item)`` names a remote holding its store, a needed one into ``pull``. Items are replaced, never
-    changed in place: one item may be shared by several selections' plans, whose targets differ."""
+def _readers(plan: Sequence[PlanItem]) -> dict[Unit, list[Unit]]:
+    """unit -> the plan's units that read its store."""
     readers: dict[Unit, list[Unit]] = {}
     for item in plan:
         for by_member in item.deps.values():
             for dep_unit, _ in by_member.values():
                 readers.setdefault(dep_unit, []).append(item.unit)
+    return readers
+
+
+def lazy_plan(plan: Sequence[PlanItem], only: frozenset[str],
+              on_remote: Callable[[PlanItem], str | None] | None = None) -> list[PlanItem]:
+    """``plan`` (in dependency order) with every ``run`` item that no result needs turned into ``skip``, and, where
+    ``on_remote(item)`` names a remote holding its store, a needed one into ``pull``. Items are replaced, never
+    changed in place: one item may be shared by several selections' plans, whose targets differ."""
+    readers = _readers(plan)
     computes: set[Unit] = set()
     out: dict[Unit, PlanItem] = {}
     for item in reversed(plan):
@@ -74,11 +80,7 @@ def recovery_plan(plan: Sequence[PlanItem], done: set[Unit], broken: set[Unit],
         if item.unit in broken or any(u in blocked for by_member in item.deps.values() for u, _ in by_member.values()):
             blocked.add(item.unit)
     redo = {item.unit for item in plan if item.action in ("run", "pull") and item.unit not in done | blocked}
-    readers: dict[Unit, list[Unit]] = {}
-    for item in plan:
-        for by_member in item.deps.values():
-            for dep_unit, _ in by_member.values():
-                readers.setdefault(dep_unit, []).append(item.unit)
+    readers = _readers(plan)
     computes: set[Unit] = set()
     out: dict[Unit, PlanItem] = {}
     for item in reversed(plan):
