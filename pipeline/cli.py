@@ -27,18 +27,16 @@ import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 from pipeline.api import Workspace, default_cache_dir
 from pipeline.errors import EXIT_CODES, EXIT_MEANINGS, SetupError, classify, describe, worst
 from pipeline.graph import PlanItem
 from pipeline.manifest import DATASETS_ENV, DATASETS_FILE, manifests_in_effect
 from pipeline.remote import RemoteUnavailable
-from pipeline.stage import Pipeline, RunSummary
+from pipeline.screens import print_plan, print_run, run_json
+from pipeline.stage import Pipeline
 from pipeline.transfer import transfer_command
-
-if TYPE_CHECKING:
-    from pipeline.runner import RunReport
 
 EXIT_OK, EXIT_FAILED = EXIT_CODES["ok"], EXIT_CODES["input"]
 ERROR_LOG = Path("logs") / "errors.log"
@@ -155,35 +153,13 @@ def _plan_kwargs(args: argparse.Namespace) -> dict[str, Any]:
             "params": parse_overrides(args.params)}
 
 
-def _print_plan(plan: list[PlanItem]) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
-    table = Table("stage", "unit", "action", "reason", box=None, pad_edge=False)
-    for item in plan:
-        style = {"run": "yellow", "pull": "cyan"}.get(item.action, "dim")
-        table.add_row(item.unit.stage, str(item.unit), item.action,
-                      "; ".join(r.detail for r in item.reasons), style=style)
-    console = Console()
-    console.print(table)
-    console.print(plan_counts(plan))
-
-
-def plan_counts(plan: list[PlanItem]) -> str:
-    """``3 to run, 2 to pull, 40 to reuse, 50 not needed`` (pull and not needed only when there are some)."""
-    count = {action: sum(i.action == action for i in plan) for action in ("run", "pull", "reuse", "skip")}
-    parts = [f"{count['run']} to run"] + ([f"{count['pull']} to pull"] if count["pull"] else []) \
-        + [f"{count['reuse']} to reuse"] + ([f"{count['skip']} not needed"] if count["skip"] else [])
-    return ", ".join(parts)
-
-
 def cmd_plan(args: argparse.Namespace, ws: Workspace) -> int:
     plan = ws.plan(**_plan_kwargs(args))
     if args.json:
         print(json.dumps([item.to_json() for item in plan], indent=1))
     else:
         print("manifests: " + ", ".join(map(str, ws.manifest_paths)))  # which files decided the datasets
-        _print_plan(plan)
+        print_plan(plan)
     return EXIT_OK
 
 
@@ -224,9 +200,9 @@ def cmd_run(args: argparse.Namespace, ws: Workspace) -> int:
     if not failures and ws.pipeline.summarise is not None:
         summary = ws.pipeline.summarise(ws, plan, parse_overrides(args.params))
     if args.json:
-        print(json.dumps(_run_json(report, seconds, summary), indent=1))
+        print(json.dumps(run_json(report, seconds, summary), indent=1))
     elif not args.quiet:
-        _print_run(report, seconds, summary, units=args.units)
+        print_run(report, seconds, summary, units=args.units)
     for r in report.recovered:
         # a damaged input the run found, set aside and recomputed: the run's result stands, but the user hears of it
         print(f"recomputed after damage (found by {r.unit}): {r.error}", file=sys.stderr)
@@ -237,46 +213,6 @@ def cmd_run(args: argparse.Namespace, ws: Workspace) -> int:
         if r.traceback and _debug(args):
             print(r.traceback, file=sys.stderr, end="")
     return EXIT_CODES[worst(r.kind or "internal" for r in failures)]
-
-
-_STATUSES = ("computed", "pulled", "reused", "unneeded", "failed", "skipped", "not run")
-
-
-def _counts(report: RunReport) -> dict[str, int]:
-    return {s: n for s in _STATUSES if (n := sum(r.status == s for r in report.results))}
-
-
-def _print_run(report: RunReport, seconds: float, summary: RunSummary | None, units: bool) -> None:
-    """The run's screen: per unit and per stage only with ``units``; then one line of counts, and the domain's
-    result and the files it wrote."""
-    if units:
-        for result in report.results:
-            if result.status == "computed":
-                print(f"computed {result.unit}  ({result.seconds:.2f} s)")
-        for stage, counts in report.counts_by_stage().items():
-            print(f"{stage}: " + ", ".join(f"{counts[s]} {s}" for s in _STATUSES if counts[s]))
-    counts = _counts(report)
-    minutes, rest = divmod(round(seconds), 60)
-    took = f"{minutes} min {rest} s" if minutes else f"{seconds:.1f} s"
-    print(f"{len(report.results)} units: " + ", ".join(f"{n} {s}" for s, n in counts.items()) + f" in {took}"
-          + ("" if units else " (--units lists them)"))
-    not_run = counts.get("not run", 0)
-    if not_run:
-        print(f"{not_run} units not run: stopped after the first failure (--keep-going runs every unit that does not "
-              f"need a failed one)")
-    if summary is not None and summary.text:
-        print(summary.text.rstrip("\n"))
-        for path in summary.files:
-            print(f"  {path}")
-
-
-def _run_json(report: RunReport, seconds: float, summary: RunSummary | None) -> dict[str, Any]:
-    return {"counts": _counts(report), "seconds": round(seconds, 3),
-            "by_stage": {stage: dict(c) for stage, c in report.counts_by_stage().items()},
-            "failed": [{"unit": str(r.unit), "kind": r.kind, "error": r.error} for r in report.failures],
-            "recovered": [{"unit": str(r.unit), "error": r.error} for r in report.recovered],
-            "result": None if summary is None else dict(summary.data),
-            "files": [] if summary is None else [str(p) for p in summary.files]}
 
 
 def cmd_status(args: argparse.Namespace, ws: Workspace) -> int:

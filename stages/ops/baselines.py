@@ -1,13 +1,8 @@
 """Classical normal estimators: PCA plane fit and n-jet fit over cached kNN neighbourhoods (docs/method.md §6).
 
-Both take the cloud and a kNN index and return one unit normal per query:
-
-    pca_normals(points (N,3) f32|f64, idx (Q,K) i32, k)            -> (Q,3) f32
-    jet_normals(points (N,3) f32|f64, idx (Q,K) i32, k, degree=2)  -> (Q,3) f32
-    planeless_neighbourhoods(points, idx, k)                       -> (Q,) bool, True where no plane fits
-
-idx[q, j] = i means point i is the j-th nearest neighbour of query q (j=0 the query itself); rows are sorted by
-distance and hold no padding. Only the first k columns are read, so one kNN at the largest k serves every smaller k.
+``pca_normals`` and ``jet_normals`` take the cloud and a kNN index and return one unit normal per query;
+``planeless_neighbourhoods`` says where no plane fits. Only the first k columns of the index are read, so one kNN
+at the largest k serves every smaller k.
 
 The normals are unoriented. Their sign is fixed by one rule, the component of largest magnitude is positive, so the
 result does not depend on the sign an eigen solver happens to return. Arithmetic is float64 throughout; queries are
@@ -30,12 +25,25 @@ MAX_JET_DEGREE = 4
 
 
 def jet_coefficient_count(degree: int) -> int:
-    """Number of monomials x^a y^b with a + b <= degree: the unknowns of a degree-``degree`` jet fit."""
+    """The unknowns of a jet fit.
+
+    Args:
+        degree: the jet's degree, >= 0.
+
+    Returns:
+        The number of monomials x^a y^b with a + b <= degree.
+    """
     return (degree + 1) * (degree + 2) // 2
 
 
 def pca_normals(points: np.ndarray, idx: np.ndarray, k: int, *, block_rows: int | None = None) -> np.ndarray:
     """Plane-fit normals: the eigenvector of the smallest eigenvalue of each neighbourhood's covariance.
+
+    The covariance is taken about the neighbourhood centroid (as CGAL's and Open3D's PCA estimators do). Its smallest
+    eigenvector comes from a closed form that agrees with ``np.linalg.eigh`` within 1e-9 rad, far below float32
+    rounding, wherever that eigenvector is well defined, and from ``eigh`` itself where it is nearly not
+    (``_smallest_eigenvectors``). A degenerate neighbourhood (all points equal or collinear) has no unique normal; the
+    result is then some unit vector orthogonal to the spread.
 
     Args:
         points: (N, 3) float32 or float64, finite; the cloud.
@@ -45,13 +53,7 @@ def pca_normals(points: np.ndarray, idx: np.ndarray, k: int, *, block_rows: int 
         block_rows: queries per block; default sized so one (rows, k, 3) float64 block is about 2**21 floats.
 
     Returns:
-        (Q, 3) float32 unit normals, unoriented, largest-magnitude component positive.
-
-    The covariance is taken about the neighbourhood centroid (as CGAL's and Open3D's PCA estimators do). Its smallest
-    eigenvector comes from a closed form that agrees with ``np.linalg.eigh`` within 1e-9 rad, far below float32
-    rounding, wherever that eigenvector is well defined, and from ``eigh`` itself where it is nearly not
-    (``_smallest_eigenvectors``). A degenerate neighbourhood (all points equal or collinear) has no unique normal; the
-    result is then some unit vector orthogonal to the spread.
+        (Q, 3) float32: [q] query q's unit normal, unoriented, largest-magnitude component positive.
     """
     points, idx, k, block_rows = _validate(points, idx, k, block_rows, min_k=3, width=3)
     # (3, N): each coordinate contiguous, so each is gathered with one 1-D take; the copy is made once per call and
@@ -77,6 +79,12 @@ def jet_normals(
     The fit is exact whenever the neighbourhood lies on the graph of a polynomial of degree <= ``degree`` over the PCA
     plane (e.g. a quadric z = f(x, y) sampled symmetrically about its vertex, whatever the query's position on it).
 
+    Conditioning: local coordinates are divided by the neighbourhood radius (largest distance from the query), so
+    they lie in [-1, 1] and the monomials up to degree 4 stay O(1). The scaling is the same on all three axes, so the
+    gradient, and hence the normal, is unchanged by it. The system is solved by batched normal equations with a ridge
+    of 1e-12 times the mean diagonal: negligible for a well-posed fit, and it keeps a degenerate neighbourhood
+    (repeated or collinear points) solvable instead of failing the whole block.
+
     Args:
         points: (N, 3) float32 or float64, finite; the cloud.
         idx: (Q, K) int32 kNN index into ``points``; idx[q, j] = i means point i is the j-th nearest neighbour of
@@ -87,13 +95,7 @@ def jet_normals(
             floats.
 
     Returns:
-        (Q, 3) float32 unit normals, unoriented, largest-magnitude component positive.
-
-    Conditioning: local coordinates are divided by the neighbourhood radius (largest distance from the query), so
-    they lie in [-1, 1] and the monomials up to degree 4 stay O(1). The scaling is the same on all three axes, so the
-    gradient, and hence the normal, is unchanged by it. The system is solved by batched normal equations with a ridge
-    of 1e-12 times the mean diagonal: negligible for a well-posed fit, and it keeps a degenerate neighbourhood
-    (repeated or collinear points) solvable instead of failing the whole block.
+        (Q, 3) float32: [q] query q's unit normal, unoriented, largest-magnitude component positive.
     """
     check("degree", degree, int_in(1, MAX_JET_DEGREE))
     n_coef = jet_coefficient_count(int(degree))
@@ -107,13 +109,19 @@ def jet_normals(
 
 def planeless_neighbourhoods(points: np.ndarray, idx: np.ndarray, k: int, *,
                              block_rows: int | None = None) -> np.ndarray:
-    """(Q,) bool: True where neighbourhood q, the first k columns of idx[q], has no plane.
+    """Where a neighbourhood has no plane.
 
-    points, idx, k, block_rows: as ``pca_normals`` (3 <= k <= K). A neighbourhood has no plane when its points all
-    coincide (the rule ``pca_frames`` refuses a patch by: it has no radius) or lie on one line: its second principal
-    spread (standard deviation) is at most ``LINE_SPREAD`` of its first, the rule ``cloud_degeneracy`` applies to a
-    whole cloud. ``pca_normals`` and ``jet_normals`` give such a neighbourhood some unit vector orthogonal to its
-    line (any unit vector where its points coincide): a valid-looking normal that means nothing.
+    A neighbourhood has no plane when its points all coincide (the rule ``pca_frames`` refuses a patch by: it has
+    no radius) or lie on one line: its second principal spread (standard deviation) is at most ``LINE_SPREAD`` of
+    its first, the rule ``cloud_degeneracy`` applies to a whole cloud. ``pca_normals`` and ``jet_normals`` give such
+    a neighbourhood some unit vector orthogonal to its line (any unit vector where its points coincide): a
+    valid-looking normal that means nothing.
+
+    Args:
+        points, idx, k, block_rows: as ``pca_normals`` (3 <= k <= K).
+
+    Returns:
+        (Q,) bool: [q] True where neighbourhood q, the first k columns of idx[q], has no plane.
     """
     points, idx, k, block_rows = _validate(points, idx, k, block_rows, min_k=3, width=3)
     coords = np.ascontiguousarray(points.T)
@@ -128,7 +136,14 @@ def planeless_neighbourhoods(points: np.ndarray, idx: np.ndarray, k: int, *,
 
 
 def _jet_block(offsets: np.ndarray, degree: int) -> np.ndarray:
-    """(B, k, 3) float64 offsets from the query -> (B, 3) float64 unit jet normals."""
+    """Unit jet normals of a block of neighbourhoods.
+
+    Args:
+        offsets: (B, k, 3) float64, [b, j] neighbour j of neighbourhood b minus its query. degree: the jet's.
+
+    Returns:
+        (B, 3) float64: [b] neighbourhood b's unit normal, any sign.
+    """
     frames = _pca_frames(offsets)  # columns: height axis, then the two in-plane axes
     # (B, 3, k) rows height, u, v: coordinates about the query in the PCA frame, each row contiguous for the products.
     local = frames.transpose(0, 2, 1) @ offsets.transpose(0, 2, 1)
@@ -154,19 +169,31 @@ def _jet_block(offsets: np.ndarray, degree: int) -> np.ndarray:
 
 
 def _offsets(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """(N, 3) and (B, k) -> (B, k, 3) neighbour positions minus the query's (column 0)."""
+    """Neighbour positions minus their query's.
+
+    Args:
+        points: (N, 3) float. idx: (B, k) int ids, idx[:, 0] the queries.
+
+    Returns:
+        (B, k, 3): [b, j] points[idx[b, j]] - points[idx[b, 0]].
+    """
     # np.take is several times faster than fancy indexing with int32 indices.
     nbrs = np.take(points, idx, axis=0)
     return nbrs - nbrs[:, :1]
 
 
 def _pca_frames(offsets: np.ndarray) -> np.ndarray:
-    """(B, k, 3) float64 offsets from the query -> (B, 3, 3) eigenvectors of the neighbourhood's centroid covariance
-    as columns, eigenvalues ascending.
+    """The eigenvectors of each neighbourhood's centroid covariance.
 
     The covariance comes from sums of the offsets (S - m m^T / k). The shift to the query already removed the
     cloud's position, so the subtraction cancels only at the neighbourhood's own scale, and a second pass to centre
     the block is saved.
+
+    Args:
+        offsets: (B, k, 3) float64, [b, j] neighbour j of neighbourhood b minus its query.
+
+    Returns:
+        (B, 3, 3) float64: [b, :, c] neighbourhood b's c-th eigenvector, eigenvalues ascending in c.
     """
     k = offsets.shape[1]
     offsets_t = offsets.transpose(0, 2, 1)
@@ -176,14 +203,19 @@ def _pca_frames(offsets: np.ndarray) -> np.ndarray:
 
 
 def _centroid_covariances(coords: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """(3, N) float64 cloud coordinates and (B, k) neighbour ids -> (6, B) float64 entries xx, yy, zz, xy, xz, yz of
-    each neighbourhood's scatter matrix about its centroid (k times the covariance).
+    """Each neighbourhood's scatter matrix about its centroid (k times the covariance).
 
     Each coordinate is gathered into a contiguous (B, k) array and shifted to the query (column 0), so the scatter
     S - s s^T / k from the sums s and S of the shifted coordinates cancels only at the neighbourhood's own scale.
     Contiguous rows let the gathers be 1-D takes and S row-wise einsum dot products: a quarter of the time of an
     interleaved (B, k, 3) gather and the batched (B, 3, k) @ (B, k, 3) matmul over it (``_pca_frames``), measured
     on armadillo100k at k = 112.
+
+    Args:
+        coords: (3, N) float64, [a, i] coordinate a of point i. idx: (B, k) int ids, idx[:, 0] the queries.
+
+    Returns:
+        (6, B) float64: rows xx, yy, zz, xy, xz, yz, column b neighbourhood b's entries.
     """
     k = idx.shape[1]
     x, y, z = (np.take(c, idx) for c in coords)
@@ -208,8 +240,7 @@ _CLOSED_FORM_MIN_GAP = 1e-3
 
 
 def _smallest_eigenvectors(cov: np.ndarray) -> np.ndarray:
-    """(6, B) float64 symmetric 3x3 matrices as entries xx, yy, zz, xy, xz, yz -> (B, 3) float64 unit eigenvectors
-    of their smallest eigenvalues, any sign.
+    """The unit eigenvectors of the smallest eigenvalues of symmetric 3x3 matrices, any sign.
 
     Closed form (O. K. Smith 1961; Open3D's FastEigen3x3 is built the same way): the eigenvalues from the
     trigonometric solution of the characteristic cubic of B = (A - q I) / p, then the null vector of A - lambda0 I as
@@ -217,6 +248,12 @@ def _smallest_eigenvectors(cov: np.ndarray) -> np.ndarray:
     matrix: a sixth of the time of a batched ``np.linalg.eigh``. Rows whose computed smallest eigenvalue is (nearly)
     repeated, all-equal neighbourhoods included, get ``eigh``'s answer: there the eigenvector is ill-defined, and
     the closed form's error (see ``_CLOSED_FORM_MIN_GAP``) would grow without bound.
+
+    Args:
+        cov: (6, B) float64, rows xx, yy, zz, xy, xz, yz, column b matrix b's entries.
+
+    Returns:
+        (B, 3) float64: [b] matrix b's eigenvector.
     """
     # Divide by the trace: the closed form's cubes and squared cross products stay far from overflow at any scale.
     trace = cov[0] + cov[1] + cov[2]
@@ -253,7 +290,14 @@ def _smallest_eigenvectors(cov: np.ndarray) -> np.ndarray:
 
 
 def _canonical_sign(normals: np.ndarray) -> np.ndarray:
-    """Flip each row so its largest-magnitude component is positive."""
+    """Flip each row so its largest-magnitude component is positive.
+
+    Args:
+        normals: (B, 3) float.
+
+    Returns:
+        (B, 3): [b] normals[b] or -normals[b].
+    """
     largest = np.take_along_axis(normals, np.abs(normals).argmax(axis=1)[:, None], axis=1)
     return np.where(largest < 0, -normals, normals)
 

@@ -1,17 +1,10 @@
 """Per-point confidences of a training cloud against its clean twin (docs/method.md §7) and CND normals (§8).
 
-In:  noisy_points (N, 3) float, the training cloud; clean_points (M, 3) float, its noise-free twin (a clean cloud
-     is its own twin); noisy_normals (N, 3) and clean_normals (M, 3) float, their annotated normals (any
-     non-zero length; only directions count).
-Out: ``surface_distance`` -> ``SurfaceMatch(d_s, nearest)``:
-       d_s (N,) float32, Euclidean distance (not squared) from noisy point i to its nearest clean point;
-       nearest (N,) int32. nearest[i] = j means clean point j is the nearest clean point to noisy point i.
-     ``normal_discrepancy`` -> d_n (N,) float32 = (unoriented angle between noisy normal i and clean normal
-       nearest[i]) / (pi / 2), in [0, 1].
-     ``confidence_from_distance`` -> c (N,) float32: c_s = exp(-d_s / (scale * sigma_s)), scale = the clean cloud's
-       bounding-box diagonal (§9.6); c_n = exp(-d_n / sigma_n).
-     ``corrected_normals`` -> (N, 3), clean_normals[nearest]: the CND training target of every noisy point.
-     ``index_correspondence`` -> ``Correspondence``, whether X_noisy[i] is X_clean[i] plus noise (a data check).
+A training cloud (N points) is matched to its noise-free twin (M points; a clean cloud is its own twin):
+``surface_distance`` gives d_s and each noisy point's nearest clean point, ``normal_discrepancy`` d_n,
+``confidence_from_distance`` c_s = exp(-d_s / (s sigma_s)) (s the clean cloud's bounding-box diagonal, §9.6) and
+c_n = exp(-d_n / sigma_n), ``corrected_normals`` the CND training targets, and ``index_correspondence`` whether
+X_noisy[i] is X_clean[i] plus noise (a data check). Normals may have any non-zero length: only directions count.
 
 The raw distances d_s and d_n are what a cache keeps, so the matching computes no confidence;
 ``confidence_from_distance`` maps them for any sigma.
@@ -37,7 +30,11 @@ CORRESPONDENCE_FACTOR = 2.0
 
 
 class SurfaceMatch(NamedTuple):
-    """d_s (N,) float32 distances, nearest (N,) int32 clean ids."""
+    """Each noisy point's nearest clean point.
+
+    d_s: (N,) float32. d_s[i] is the Euclidean distance (not squared) from noisy point i to its nearest clean point.
+    nearest: (N,) int32. nearest[i] = j means clean point j is the nearest clean point to noisy point i.
+    """
 
     d_s: np.ndarray
     nearest: np.ndarray
@@ -61,15 +58,27 @@ class Correspondence:
 
 
 def bbox_diagonal(points: np.ndarray) -> float:
-    """Length of the axis-aligned bounding-box diagonal of points (N, 3), N >= 1: the scale s of c_s."""
+    """The length of a cloud's axis-aligned bounding-box diagonal: the scale s of c_s.
+
+    Args:
+        points: (N, 3) float, finite, N >= 1.
+
+    Returns:
+        ||max over i of points[i] - min over i of points[i]||, a float.
+    """
     points = _check_cloud("points", points)
     return float(np.linalg.norm(points.max(axis=0).astype(np.float64) - points.min(axis=0)))
 
 
 def confidence_from_distance(d: np.ndarray, sigma: float, scale: float = 1.0) -> np.ndarray:
-    """(N,) float32 exp(-d / (scale * sigma)): c_s from d_s with scale = s, c_n from d_n with scale = 1.
+    """Confidences from distances: c_s from d_s with scale = s, c_n from d_n with scale = 1.
 
-    d: (N,) float, finite, >= 0. sigma, scale: finite floats > 0.
+    Args:
+        d: (N,) float, finite, >= 0: d[i] point i's d_s or d_n.
+        sigma: finite float > 0 (sigma_s or sigma_n). scale: finite float > 0.
+
+    Returns:
+        (N,) float32: [i] exp(-d[i] / (scale * sigma)).
     """
     d = np.asarray(d)
     if d.ndim != 1 or d.dtype.kind != "f":
@@ -85,7 +94,12 @@ def confidence_from_distance(d: np.ndarray, sigma: float, scale: float = 1.0) ->
 def surface_distance(noisy_points: np.ndarray, clean_points: np.ndarray) -> SurfaceMatch:
     """d_s and the nearest clean point of every noisy point (docs/method.md §7).
 
-    noisy_points: (N, 3) float, finite. clean_points: (M, 3) float, finite, M >= 1.
+    Args:
+        noisy_points: (N, 3) float, finite, the training cloud. clean_points: (M, 3) float, finite, M >= 1, its
+            noise-free twin.
+
+    Returns:
+        SurfaceMatch(d_s (N,) float32, nearest (N,) int32), as its docstring says.
     """
     noisy_points = check_points(noisy_points, "noisy_points")
     clean_points = _check_cloud("clean_points", clean_points)
@@ -95,10 +109,16 @@ def surface_distance(noisy_points: np.ndarray, clean_points: np.ndarray) -> Surf
 
 
 def normal_discrepancy(noisy_normals: np.ndarray, clean_normals: np.ndarray, nearest: np.ndarray) -> np.ndarray:
-    """d_n (N,) float32 of every noisy point against the clean normal at its nearest clean point (docs/method.md §7).
+    """d_n of every noisy point against the clean normal at its nearest clean point (docs/method.md §7).
 
-    noisy_normals: (N, 3) float, finite, non-zero rows. clean_normals: (M, 3) float, finite, non-zero rows.
-    nearest: (N,) integer ids in [0, M), from ``surface_distance``.
+    Args:
+        noisy_normals: (N, 3) float, finite, non-zero rows: row i noisy point i's annotated normal.
+        clean_normals: (M, 3) float, finite, non-zero rows: row j clean point j's.
+        nearest: (N,) integer ids in [0, M), from ``surface_distance``.
+
+    Returns:
+        (N,) float32: [i] the unoriented angle between noisy normal i and clean normal nearest[i], over pi / 2,
+        in [0, 1].
     """
     noisy_normals = _check_normals("noisy_normals", noisy_normals)
     clean_normals = _check_normals("clean_normals", clean_normals)
@@ -111,19 +131,27 @@ def normal_discrepancy(noisy_normals: np.ndarray, clean_normals: np.ndarray, nea
 
 
 def corrected_normals(clean_normals: np.ndarray, nearest: np.ndarray) -> np.ndarray:
-    """(N, 3) clean_normals[nearest], in clean_normals' dtype: the CND-corrected normal of every noisy point (§8).
+    """The CND-corrected normal of every noisy point (§8): its nearest clean point's.
 
-    clean_normals: (M, 3) float, finite. nearest: (N,) integer ids in [0, M).
+    Args:
+        clean_normals: (M, 3) float, finite. nearest: (N,) integer ids in [0, M), from ``surface_distance``.
+
+    Returns:
+        (N, 3) in clean_normals' dtype: [i] clean_normals[nearest[i]].
     """
     clean_normals = check_points(clean_normals, "clean_normals")
     return clean_normals[_check_nearest(nearest, len(clean_normals))]
 
 
 def index_correspondence(noisy_points: np.ndarray, clean_points: np.ndarray, noise_std: float) -> Correspondence:
-    """Measure ||X_noisy[i] - X_clean[i]|| against the noise the noisy cloud should carry; see ``Correspondence``.
+    """Measure ||X_noisy[i] - X_clean[i]|| against the noise the noisy cloud should carry.
 
-    noisy_points: (N, 3) float, finite. clean_points: (M, 3) float, finite, M >= 1. noise_std: finite float
-    >= 0, the per-axis standard deviation of the noise, in the clouds' units.
+    Args:
+        noisy_points: (N, 3) float, finite. clean_points: (M, 3) float, finite, M >= 1.
+        noise_std: finite float >= 0, the per-axis standard deviation of the noise, in the clouds' units.
+
+    Returns:
+        Correspondence, as its docstring says.
     """
     noisy_points = check_points(noisy_points, "noisy_points")
     clean_points = _check_cloud("clean_points", clean_points)

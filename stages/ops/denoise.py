@@ -2,12 +2,8 @@
 filter the normals by a low-rank approximation of each neighbourhood's normal matrix, then move every point to
 agree with the filtered normals (docs/method.md §11).
 
-    filter_normals(normals (N,3) f32|f64, idx (N,k) i32)       -> (N,3) f64 unit, sign of the input kept
-    update_positions(points (N,3), normals (N,3), idx (N,k))   -> (N,3) f64, one position step
-    denoise_points(points (N,3), normals (N,3))                -> Denoised(points (N,3) f64, normals (N,3) f64)
-    feature_spread(normals (N,3), idx (Q,k) i32)                -> (Q,) f64 in [0, 0.5], the middle eigenvalue
-    sharp_features(normals (N,3), idx (Q,k) i32)                -> (Q,) bool, feature_spread >= threshold
-    plane_distance(points (Q,3), clean (N,3), clean normals (N,3)) -> (Q,) f64 distance to the clean surface
+``denoise_points`` runs the whole filter (``filter_normals``, then ``update_positions``); ``feature_spread``,
+``sharp_features`` and ``plane_distance`` measure the result against a clean cloud.
 
 idx[i, j] = m means point m is the j-th nearest neighbour of point i (j = 0: i itself); there is no fill value
 (k <= N). Normals need no consistent orientation: every quantity here is invariant under flipping any normal.
@@ -38,14 +34,18 @@ _TINY = 1e-12
 
 
 class Denoised(NamedTuple):
-    """points (N,3) f64, the moved positions; normals (N,3) f64 unit, the filtered normals they agree with."""
+    """A denoised cloud.
+
+    points: (N, 3) float64, [i] point i's moved position.
+    normals: (N, 3) float64 unit, [i] point i's filtered normal, the one its position agrees with.
+    """
 
     points: np.ndarray
     normals: np.ndarray
 
 
 def _check_idx(idx: np.ndarray, n: int, rows: int | None = None) -> np.ndarray:
-    """idx (rows, k) integer ids into n points (rows None: n rows, one per point)."""
+    """``idx`` checked: (rows, k) integer ids into n points (rows None: n rows, one per point)."""
     idx = np.asarray(idx)
     rows = n if rows is None else rows
     if idx.ndim != 2 or idx.shape[0] != rows or idx.dtype.kind not in "iu":
@@ -56,13 +56,27 @@ def _check_idx(idx: np.ndarray, n: int, rows: int | None = None) -> np.ndarray:
 
 
 def _gram(normals: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """(N,3,3) M_j^T M_j / k of every point's normal matrix."""
+    """The Gram matrices of every point's normal matrix.
+
+    Args:
+        normals: (N, 3) float unit. idx: (Q, k) int neighbour ids.
+
+    Returns:
+        (Q, 3, 3) float64: [j] M_j^T M_j / k, M_j = normals[idx[j]].
+    """
     rows = normals[idx]
     return np.einsum("nka,nkb->nab", rows, rows) / idx.shape[1]
 
 
 def _shrink_operators(normals: np.ndarray, idx: np.ndarray, shrink: float) -> np.ndarray:
-    """(N,3,3) P_j = V diag(s'/s) V^T of every point's normal matrix (module docstring)."""
+    """The shrinkage operators of every point's normal matrix (module docstring).
+
+    Args:
+        normals: (N, 3) float unit. idx: (N, k) int neighbour ids. shrink: as ``filter_normals``.
+
+    Returns:
+        (N, 3, 3) float64: [j] P_j = V diag(s'/s) V^T of M_j = normals[idx[j]].
+    """
     eigenvalues, vectors = np.linalg.eigh(_gram(normals, idx))
     s = np.sqrt(np.clip(eigenvalues, 0.0, None))
     safe = np.where(s > _TINY, s, 1.0)
@@ -71,14 +85,28 @@ def _shrink_operators(normals: np.ndarray, idx: np.ndarray, shrink: float) -> np
 
 
 def _similarity(normals: np.ndarray, neighbour_normals: np.ndarray, sigma: float) -> np.ndarray:
-    """(N,k) w_ij = exp(-(1 - (n_i . n_j)^2) / sigma^2): 1 for parallel normals (either sign), e^-1/sigma^2 at 90
-    degrees."""
+    """Normal-similarity weights: 1 for parallel normals (either sign), e^(-1/sigma^2) at 90 degrees.
+
+    Args:
+        normals: (N, 3) float unit. neighbour_normals: (N, k, 3), [i, j] the normal of point i's j-th neighbour.
+        sigma: float > 0.
+
+    Returns:
+        (N, k) float64: [i, j] w_ij = exp(-(1 - (n_i . n_j)^2) / sigma^2).
+    """
     cos = np.einsum("na,nka->nk", normals, neighbour_normals)
     return np.exp(-(1.0 - cos ** 2) / sigma ** 2)
 
 
 def _bilateral_mean(normals: np.ndarray, idx: np.ndarray, sigma: float) -> np.ndarray:
-    """(N,3) unit: each point's neighbours' normals, flipped to its side, averaged with ``_similarity`` weights."""
+    """Each point's neighbours' normals, flipped to its side, averaged with ``_similarity`` weights.
+
+    Args:
+        normals: (N, 3) float unit. idx: (N, k) int neighbour ids, idx[i, 0] = i. sigma: float > 0.
+
+    Returns:
+        (N, 3) float64 unit: [i] point i's mean.
+    """
     neighbour_normals = normals[idx]
     side = np.sign(np.einsum("na,nka->nk", normals, neighbour_normals))
     weights = _similarity(normals, neighbour_normals, sigma) * np.where(side == 0, 1.0, side)
@@ -91,13 +119,17 @@ def filter_normals(normals: np.ndarray, idx: np.ndarray, *, shrink: float = 0.3,
     """Low-rank filtered normals, then the bilateral mean (module docstring), ``iterations`` times over the same
     neighbourhoods.
 
-    normals: array of shape (N,3), float, nonzero rows (need not be unit or oriented).
-    idx: int array of shape (N,k), idx[i, j] = m: point m is i's j-th neighbour.
-    shrink: float >= 0, default=0.3; a normalised singular value below ``shrink`` is removed (s' = 0 for
-        s <= shrink), so 0 keeps every normal and 0.3 removes normal noise up to about 17 degrees.
-    iterations: int >= 0, default=2.
-    sigma: float > 0, default=0.35, the bilateral step's normal similarity (weight 1/e at 36 degrees, 3e-4 at 90).
-    Returns (N,3) float64 unit normals, each on the same side as its input (a dot product >= 0).
+    Args:
+        normals: (N, 3) float, nonzero rows (need not be unit or oriented): [i] point i's normal.
+        idx: (N, k) int. idx[i, j] = m means point m is i's j-th neighbour (j = 0: i itself).
+        shrink: float >= 0, default=0.3; a normalised singular value below ``shrink`` is removed (s' = 0 for
+            s <= shrink), so 0 keeps every normal and 0.3 removes normal noise up to about 17 degrees.
+        iterations: int >= 0, default=2.
+        sigma: float > 0, default=0.35, the bilateral step's normal similarity (weight 1/e at 36 degrees, 3e-4 at
+            90).
+
+    Returns:
+        (N, 3) float64 unit: [i] point i's filtered normal, on the same side as its input (a dot product >= 0).
     """
     normals = check_float_rows(normals, "normals")
     idx = _check_idx(idx, len(normals))
@@ -130,9 +162,13 @@ def update_positions(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, *
     edge) barely pulls, so a point stays on its own side of the edge. The move is along normals only, so points
     do not drift within the surface.
 
-    points: (N,3) float; normals: (N,3) float unit; idx: (N,k) int as in ``filter_normals``.
-    step: float in (0, 1], default=0.5; sigma: float > 0, default=0.35 (w = 1/e at 36 degrees).
-    Returns (N,3) float64.
+    Args:
+        points: (N, 3) float, [i] point i. normals: (N, 3) float unit, [i] its normal.
+        idx: (N, k) int as in ``filter_normals``.
+        step: float in (0, 1], default=0.5. sigma: float > 0, default=0.35 (w = 1/e at 36 degrees).
+
+    Returns:
+        (N, 3) float64: [i] point i's new position.
     """
     offsets = points[idx] - points[:, None, :]
     neighbour_normals = normals[idx]
@@ -147,16 +183,22 @@ def update_positions(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, *
 def denoise_points(points: np.ndarray, normals: np.ndarray, *, k: int = 32, rounds: int = 2,
                    normal_iterations: int = 2, shrink: float = 0.3, position_iterations: int = 20,
                    step: float = 0.5, sigma: float = 0.35) -> Denoised:
-    """``rounds`` times: the k nearest neighbours of the current points, the normals filtered over them
+    """A cloud denoised by its normals.
+
+    ``rounds`` times: the k nearest neighbours of the current points, the normals filtered over them
     (``filter_normals``), then ``position_iterations`` position steps (``update_positions``) with those normals.
 
-    points: (N,3) float32/float64 finite; normals: (N,3) float, one per point, any orientation.
-    k: int in [2, N], default=32, neighbours per point (itself included). On synth's 100k clouds at 1.2% noise the
-        noise spans a 16-neighbourhood: k = 16 (10 steps) left 64% of the mean distance to the surface with
-        ground-truth normals, k = 32 (20 steps) 24%, at about 2.5 times the time (block_steps100k).
-    rounds, normal_iterations, position_iterations: int >= 0; shrink, step as in the two steps; sigma, the normal
-        similarity of both (the bilateral mean and the position weights).
-    Returns Denoised(points (N,3) f64, normals (N,3) f64 unit).
+    Args:
+        points: (N, 3) float32/float64 finite, [i] point i. normals: (N, 3) float, [i] its normal, any orientation.
+        k: int in [2, N], default=32, neighbours per point (itself included). On synth's 100k clouds at 1.2% noise
+            the noise spans a 16-neighbourhood: k = 16 (10 steps) leaves 64% of the mean distance to the surface
+            with ground-truth normals, k = 32 (20 steps) 24%, at about 2.5 times the time (block_steps100k).
+        rounds, normal_iterations, position_iterations: int >= 0.
+        shrink, step: as in the two steps. sigma: the normal similarity of both (the bilateral mean and the
+            position weights).
+
+    Returns:
+        Denoised(points (N, 3) float64, normals (N, 3) float64 unit), as its docstring says.
     """
     points = check_points(points).astype(np.float64)
     normals = check_float_rows(normals, "normals")
@@ -176,30 +218,49 @@ def denoise_points(points: np.ndarray, normals: np.ndarray, *, k: int = 32, roun
 
 
 def feature_spread(normals: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """(Q,) f64: the middle eigenvalue of each neighbourhood's normal Gram matrix M_q^T M_q / k, in [0, 0.5]:
-    about the squared normal noise (radians) on a smooth patch, min(f, 1 - f) on a 90-degree edge whose other side
-    holds a fraction f of the neighbours.
+    """How far each neighbourhood's normals spread: about the squared normal noise (radians) on a smooth patch,
+    min(f, 1 - f) on a 90-degree edge whose other side holds a fraction f of the neighbours.
 
-    normals: (N,3) float, any orientation; idx: (Q,k) int, idx[q, j] = m: point m is query q's j-th neighbour (the
-    queries may be any Q points, e.g. the clean points nearest to a noisy cloud's evaluation points)."""
+    Args:
+        normals: (N, 3) float, any orientation.
+        idx: (Q, k) int. idx[q, j] = m means point m is query q's j-th neighbour (the queries may be any Q points,
+            e.g. the clean points nearest to a noisy cloud's evaluation points).
+
+    Returns:
+        (Q,) float64: [q] the middle eigenvalue of M_q^T M_q / k, M_q = normals[idx[q]], in [0, 0.5].
+    """
     normals = _unit(check_float_rows(normals, "normals"))
     idx = _check_idx(idx, len(normals), rows=len(np.asarray(idx)))
     return np.linalg.eigvalsh(_gram(normals, idx))[:, 1]
 
 
 def sharp_features(normals: np.ndarray, idx: np.ndarray, *, threshold: float = 0.05) -> np.ndarray:
-    """(Q,) bool: True where ``feature_spread`` >= ``threshold`` (float in (0, 0.5], default=0.05: a twentieth of
-    the neighbours' normals at 90 degrees to the rest, or half of them across a 27-degree edge, or normals spread by
-    about 13 degrees)."""
+    """Where a neighbourhood holds a sharp feature.
+
+    Args:
+        normals, idx: as ``feature_spread``.
+        threshold: float in (0, 0.5], default=0.05: a twentieth of the neighbours' normals at 90 degrees to the
+            rest, or half of them across a 27-degree edge, or normals spread by about 13 degrees.
+
+    Returns:
+        (Q,) bool: [q] whether ``feature_spread`` of neighbourhood q is >= ``threshold``.
+    """
     return feature_spread(normals, idx) >= threshold
 
 
 def plane_distance(points: np.ndarray, clean_points: np.ndarray, clean_normals: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
-    """The distance of each of points (Q,3) to the clean surface, as |(p - c) . n_c| to the tangent plane of its
-    nearest clean point c (clean_points (N,3), clean_normals (N,3) unit) -> (distance (Q,) f64, nearest (Q,) i32,
-    nearest[q] = m: clean point m is the nearest to point q). The plain distance to the nearest clean point would
-    add the clean cloud's spacing (on a 20k-point twin of the size of the noise)."""
+    """The distance of each point to the clean surface, as |(p - c) . n_c| to the tangent plane of its nearest
+    clean point c. The plain distance to the nearest clean point would add the clean cloud's spacing (on a
+    20k-point twin of the size of the noise).
+
+    Args:
+        points: (Q, 3) float. clean_points: (N, 3) float. clean_normals: (N, 3) float unit, [m] clean point m's.
+
+    Returns:
+        distance: (Q,) float64, [q] point q's distance.
+        nearest: (Q,) int32. nearest[q] = m means clean point m is the nearest to point q.
+    """
     match = surface_distance(points, clean_points)
     offsets = np.asarray(points, np.float64) - clean_points[match.nearest]
     return np.abs(np.einsum("qa,qa->q", offsets, clean_normals[match.nearest])), match.nearest

@@ -36,8 +36,12 @@ ONE_SHOT_ENTRIES = 1 << 24
 
 
 class CheckedNormals(NamedTuple):
-    """normals (N,3) float32 as ``estimate_normals``; planeless (N,) bool, True where point i's neighbourhood has
-    no plane (``planeless_neighbourhoods``), so normals[i] is arbitrary."""
+    """Normals and where they mean nothing.
+
+    normals: (N, 3) float32, as ``estimate_normals``: [i] point i's unit normal.
+    planeless: (N,) bool. planeless[i] is True where point i's neighbourhood has no plane
+        (``planeless_neighbourhoods``), so normals[i] is arbitrary.
+    """
 
     normals: np.ndarray
     planeless: np.ndarray
@@ -45,20 +49,37 @@ class CheckedNormals(NamedTuple):
 
 def estimate_normals(points: np.ndarray, method: str = "pca", k: int = 112, degree: int = 2,
                      on_block=None) -> np.ndarray:
-    """(N,3) float32 unit normals of points (N,3) by ``pca`` or ``jet`` over each point's k nearest neighbours
-    (itself included). ``on_block(done)`` is called after each block of queries with its row count."""
+    """Unit normals of a whole cloud by PCA or n-jet over each point's k nearest neighbours (itself included).
+
+    Args:
+        points: (N, 3) float32 or float64, finite.
+        method: ``pca`` or ``jet``.
+        k: neighbours per point, in [3, N] for pca, [jet_coefficient_count(degree), N] for jet.
+        degree: the jet's degree (jet only).
+        on_block: None, or called as on_block(done) after each block of points with its row count.
+
+    Returns:
+        (N, 3) float32: [i] point i's unit normal, unoriented, largest-magnitude component positive.
+    """
     return _estimate(points, method, k, degree, on_block, None)
 
 
 def estimate_normals_checked(points: np.ndarray, method: str = "pca", k: int = 112, degree: int = 2,
                              on_block=None) -> CheckedNormals:
-    """``estimate_normals`` and which points' neighbourhoods have no plane, from the same neighbour sets."""
+    """``estimate_normals`` and which points' neighbourhoods have no plane, from the same neighbour sets.
+
+    Args:
+        points, method, k, degree, on_block: as ``estimate_normals``.
+
+    Returns:
+        CheckedNormals(normals (N, 3) float32, planeless (N,) bool), as its docstring says.
+    """
     planeless = np.empty(len(points), dtype=bool)
     return CheckedNormals(_estimate(points, method, k, degree, on_block, planeless), planeless)
 
 
 def _estimate(points: np.ndarray, method: str, k: int, degree: int, on_block, planeless: np.ndarray | None):
-    """The normals; ``planeless[i]`` set for every point where it is given."""
+    """``estimate_normals``'s normals (N, 3) float32; ``planeless`` (N,) bool, where given, set for every point."""
     if method not in ("pca", "jet"):
         raise ValueError(f"method must be 'pca' or 'jet'; got {method!r}")
     lowest = 3 if method == "pca" else jet_coefficient_count(degree)
@@ -96,14 +117,17 @@ def _estimate(points: np.ndarray, method: str, k: int, degree: int, on_block, pl
 def nanoflann_knn(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """The k nearest neighbours of every point, by one exact nanoflann query (point-cloud-utils) on every core.
 
-    points: (N, 3) float64, C-contiguous, finite; 1 <= k <= N.
-    Returns ``order`` (N,) int64, the point ids in Morton order, and ``idx`` (N, k) int64: idx[i] are the ids of
-    the k nearest points to point order[i], sorted by distance.
-
     Distances are float64, as cKDTree's, so each row holds the same set as ``KnnIndex.query`` up to points tied at
     the k-th distance; tied points may come in another order, and a duplicate of a point may come before it.
     Neither changes a PCA or jet normal beyond float32 rounding (a duplicate has the query's own coordinates). The
     ``knn`` stage, whose rows are stored and must keep cKDTree's exact order, never uses this.
+
+    Args:
+        points: (N, 3) float64, C-contiguous, finite. k: in [1, N].
+
+    Returns:
+        order: (N,) int64, the point ids in Morton order.
+        idx: (N, k) int64. idx[i, j] is the id of the j-th nearest point to point order[i] (j = 0 nearest).
     """
     import point_cloud_utils as pcu  # imported here: its start-up is a quarter of a second
 

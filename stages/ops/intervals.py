@@ -1,8 +1,6 @@
 """Spread over training seeds and paired bootstrap intervals for comparing two trained methods.
 
-    seed_mean_std(values (S, ...))                 -> SeedSummary(mean (...), std (...)), over the S seeds
-    paired_bootstrap(a (S, H), b (S, H), ...)      -> PairedInterval(difference, low, high, level, shown)
-
+``seed_mean_std`` summarises S seeds' results; ``paired_bootstrap`` compares two methods' per-shape errors.
 S: training seeds; H: test shapes. ``a[s, h]`` and ``b[s, h]`` are the per-shape unoriented RMSE (degrees) of two
 methods on test shape h, both trained under seed s: row s of ``a`` is paired with row s of ``b``, column h with column
 h, so the caller passes only the seeds both methods were trained under.
@@ -29,7 +27,11 @@ _CHUNK = 1000
 
 @dataclass(frozen=True)
 class SeedSummary:
-    """mean and std (ddof=1; NaN for one seed) over the seed axis; float64, each the shape of one seed's values."""
+    """Results summarised over the seed axis.
+
+    mean: float64 of one seed's values' shape, the mean over the S seeds.
+    std: float64, the same shape, the sample standard deviation over them (ddof=1; NaN for one seed).
+    """
 
     mean: np.ndarray
     std: np.ndarray
@@ -37,8 +39,11 @@ class SeedSummary:
 
 @dataclass(frozen=True)
 class PairedInterval:
-    """difference: mean of a - b over seeds and shapes; [low, high]: its percentile interval at ``level``;
-    shown: the interval excludes 0."""
+    """A difference of two methods with its interval.
+
+    difference: the mean of a - b over seeds and shapes. low, high: its percentile interval at ``level``.
+    level: the interval's coverage. shown: whether the interval excludes 0.
+    """
 
     difference: float
     low: float
@@ -106,6 +111,13 @@ def paired_bootstrap(a: np.ndarray, b: np.ndarray, *, resamples: int = 10_000, s
 
 
 def _draw_counts(rng: np.random.Generator, n: int, size: int) -> np.ndarray:
-    """(n, size) f64: counts[r, i] = how often item i is drawn among ``size`` draws with replacement in resample r."""
+    """How often each item is drawn in bootstrap resamples.
+
+    Args:
+        rng: the generator. n: resamples. size: items, each resample drawing ``size`` with replacement.
+
+    Returns:
+        (n, size) float64: [r, i] how often item i is drawn in resample r.
+    """
     drawn = rng.integers(0, size, size=(n, size)) + size * np.arange(n)[:, None]
     return np.bincount(drawn.ravel(), minlength=n * size).reshape(n, size).astype(np.float64)

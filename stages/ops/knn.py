@@ -1,15 +1,8 @@
 """k nearest neighbours of query points in one cloud, sorted by distance, the query itself first.
 
-In:  points (N, 3) float32/float64, the cloud;
-     queries (Q,) integer point ids, or (Q, 3) float positions;
-     k, the neighbours per query, 1 <= k <= N (the query counts as its own first neighbour).
-Out: ``Neighbours(idx, dist)``:
-     idx (Q, k) int32. idx[q, j] = i means point i is the j-th nearest point to query q (j = 0 nearest);
-       for id queries idx[q, 0] is the query's own id, even when a duplicate point also sits at distance 0.
-     dist (Q, k) float32, Euclidean distances (not squared), non-decreasing along each row;
-       dist[:, -1] is the k-th neighbour distance, the patch radius of docs/method.md §2.3.
-
+``knn(points, queries, k)`` or ``KnnIndex(points).query(queries, k)`` -> ``Neighbours(idx, dist)``, each (Q, k).
 Every slot holds a real neighbour because k <= N is required: there is no fill value.
+
 The trees are built once per cloud by ``KnnIndex`` and reused by every query through it; queries run in row
 blocks so that the backend's float64/int64 temporaries stay near block * k * 16 bytes. Id queries are visited in
 the kd-tree's leaf order (``locality_order``): consecutive queries then walk the same branches and touch the same
@@ -40,22 +33,37 @@ PYKDTREE_MAX_K = 16
 
 
 class Neighbours(NamedTuple):
-    """idx (Q, k) int32 neighbour ids sorted by distance; dist (Q, k) float32 Euclidean distances."""
+    """The k nearest neighbours of Q queries.
+
+    idx: (Q, k) int32. idx[q, j] = i means point i is the j-th nearest point to query q (j = 0 nearest); for id
+        queries idx[q, 0] is the query's own id, even when a duplicate point also sits at distance 0.
+    dist: (Q, k) float32. dist[q, j] is the Euclidean distance (not squared) from query q to idx[q, j],
+        non-decreasing along each row; dist[:, -1] is the k-th neighbour distance, the patch radius of
+        docs/method.md §2.3.
+    """
 
     idx: np.ndarray
     dist: np.ndarray
 
 
 def knn_backend(k: int) -> str:
-    """The backend ``KnnIndex.query`` uses for this k: ``"pykdtree"`` for k <= PYKDTREE_MAX_K, else ``"scipy"``."""
+    """The backend ``KnnIndex.query`` uses for k neighbours.
+
+    Args:
+        k: the neighbours per query.
+
+    Returns:
+        ``"pykdtree"`` for k <= PYKDTREE_MAX_K, else ``"scipy"``.
+    """
     return "pykdtree" if k <= PYKDTREE_MAX_K else "scipy"
 
 
 class KnnIndex:
     """One cloud's kd-trees, each built on first use and reused by later queries.
 
-    points: array of shape (N, 3), float32 or float64, finite. Stored as a float64 copy so that both
-    backends rank neighbours by the same float64 distances.
+    Args:
+        points: (N, 3) float32 or float64, finite; row i point i. Stored as a float64 copy so that both backends
+            rank neighbours by the same float64 distances.
     """
 
     def __init__(self, points: np.ndarray):
@@ -70,12 +78,16 @@ class KnnIndex:
         return len(self.points)
 
     def query(self, queries: np.ndarray, k: int, *, block: int = DEFAULT_BLOCK, workers: int = -1) -> Neighbours:
-        """The k nearest neighbours of each query; see the module docstring for shapes and order.
+        """The k nearest neighbours of each query, sorted by distance.
 
-        queries: (Q,) integer point ids in [0, N), or (Q, 3) float finite positions.
-        k: int in [1, N].
-        block: int >= 1, query rows per backend call (bounds memory, never changes the result).
-        workers: threads of a scipy query (-1: every core); pykdtree always uses every OpenMP thread.
+        Args:
+            queries: (Q,) integer point ids in [0, N), or (Q, 3) float finite positions; row q query q.
+            k: int in [1, N]; an id query counts as its own first neighbour.
+            block: int >= 1, query rows per backend call (bounds memory, never changes the result).
+            workers: threads of a scipy query (-1: every core); pykdtree always uses every OpenMP thread.
+
+        Returns:
+            Neighbours(idx (Q, k) int32, dist (Q, k) float32), as its docstring says.
         """
         check("k", k, int_in(1, self.n), f" (N = {self.n})")
         check("block", block, Count)
@@ -97,7 +109,14 @@ class KnnIndex:
         return Neighbours(idx, dist)
 
     def locality_order(self, ids: np.ndarray) -> np.ndarray:
-        """(Q,) positions into ``ids`` (point ids (Q,)) sorted by the points' places in the scipy tree's leaves."""
+        """An order of id queries by the points' places in the scipy tree's leaves.
+
+        Args:
+            ids: (Q,) point ids.
+
+        Returns:
+            (Q,) int64: order[j] = q means ids[q] is the j-th in leaf order.
+        """
         if self._leaf_rank is None:
             self._leaf_rank = np.empty(self.n, dtype=np.int64)
             self._leaf_rank[self._tree("scipy").indices] = np.arange(self.n)
@@ -132,6 +151,13 @@ def knn(points: np.ndarray, queries: np.ndarray, k: int, *, block: int = DEFAULT
     """The k nearest neighbours of each query in points: ``KnnIndex(points).query(queries, k, block=block)``.
 
     Build a ``KnnIndex`` yourself to query one cloud several times without rebuilding its tree.
+
+    Args:
+        points: (N, 3) float32 or float64, finite. queries: (Q,) point ids or (Q, 3) positions. k: in [1, N].
+        block: query rows per backend call.
+
+    Returns:
+        Neighbours(idx (Q, k) int32, dist (Q, k) float32).
     """
     return KnnIndex(points).query(queries, k, block=block)
 
@@ -142,6 +168,9 @@ def _put_query_first(idx: np.ndarray, ids: np.ndarray) -> None:
     A tree returns duplicates at distance 0 in any order. Where the query is in the row at slot j > 0, slots 0..j
     all hold distance 0, so swapping slots 0 and j keeps the order. Where more than k - 1 duplicates pushed the
     query out of the row, every slot holds distance 0: shift the row right by one, dropping the last slot.
+
+    Args:
+        idx: (B, k) int32 neighbour ids, rows sorted by distance. ids: (B,) the rows' query ids.
     """
     # Only rows whose first slot is not the query need a look; on a cloud without duplicates there are none.
     rows = np.flatnonzero(idx[:, 0] != ids)

@@ -1,13 +1,7 @@
 """Evaluation metrics of the PCPNet-family protocol (docs/method.md §1.2-1.4).
 
-Per shape, on its P evaluated (.pidx) points:
-
-    unoriented_angles(pred (P,3), gt (P,3))                 -> (P,) f64 degrees in [0, 90]
-    oriented_angles(pred (P,3), gt (P,3), global_flip=True) -> OrientedAngles(angles (P,) f64 in [0, 180], flipped)
-    rmse(angles (P,))                                       -> float, sqrt(mean a^2)
-    pgp_curve(angles (P,), thresholds (T,))                 -> (T,) f64, fraction of points with a < alpha (strict)
-    pgp_auc(curve (T,), thresholds (T,))                    -> float, trapezoid area / threshold span
-    cnd_reference(noisy_points (P,3), clean_points (M,3), clean_normals (M,3)) -> (P,3) reference normals
+Per shape, on its P evaluated (.pidx) points: ``unoriented_angles`` and ``oriented_angles`` (the errors),
+``rmse``, ``pgp_curve`` and ``pgp_auc`` (their summaries), and ``cnd_reference`` (the CND reference normals).
 
 Across shapes (§1.3): ``category_mean`` averages per-shape values (RMSE or PGP curves) over a list's shapes, and
 ``table_average`` averages the category columns into the "Average" column.
@@ -62,7 +56,7 @@ def unoriented_angles(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
         gt: (P, 3) float, finite, no zero rows; ground-truth normals.
 
     Returns:
-        (P,) float64 degrees.
+        (P,) float64: [p] point p's angle in degrees, in [0, 90].
     """
     return np.degrees(np.arccos(np.abs(_cosines(pred, gt))))
 
@@ -92,7 +86,14 @@ def oriented_angles(pred: np.ndarray, gt: np.ndarray, *, global_flip: bool = Tru
 
 
 def rmse(angles: np.ndarray) -> float:
-    """Per-shape RMSE sqrt(mean_j a_j^2) of (P,) angle errors in degrees (P >= 1)."""
+    """Per-shape RMSE of angle errors.
+
+    Args:
+        angles: (P,) float, finite, P >= 1: [p] point p's error in degrees.
+
+    Returns:
+        sqrt(mean_p angles[p]^2), in degrees.
+    """
     angles = _check_angles(angles)
     return float(np.sqrt(np.mean(angles**2)))
 
@@ -105,7 +106,8 @@ def pgp_curve(angles: np.ndarray, thresholds: Sequence[float] | np.ndarray = PGP
         thresholds: (T,) finite thresholds in degrees; default the integers 0..30.
 
     Returns:
-        (T,) float64 fractions in [0, 1]; PGP(0) is always 0 and a point exactly at alpha is not counted.
+        (T,) float64: [t] the fraction of points with an error below thresholds[t], in [0, 1]; PGP(0) is always 0
+        and a point exactly at alpha is not counted.
     """
     angles = np.sort(_check_angles(angles))
     thresholds = _check_thresholds(thresholds, increasing=False)
@@ -214,7 +216,14 @@ def table_average(columns: Mapping[str, float] | Sequence[float], *, expected: I
 
 
 def _cosines(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
-    """Row-wise cosine of the angle between pred and gt, clipped to [-1, 1] against rounding."""
+    """Row-wise cosines of the angles between two sets of normals.
+
+    Args:
+        pred, gt: (P, 3) float, finite, no zero rows.
+
+    Returns:
+        (P,) float64: [p] the cosine of the angle between pred[p] and gt[p], clipped to [-1, 1] against rounding.
+    """
     pred = _unit_rows("pred", pred)
     gt = _unit_rows("gt", gt)
     if pred.shape != gt.shape:

@@ -1,15 +1,6 @@
 """Training and inference batches assembled from one shape's cached arrays by index gathers (docs/method.md §2.3-2.5).
 
-Per shape (all loaded whole):
-    points (N,3) f32, normals (N,3) f32 GT (or the CND-corrected targets), ids (Q,) int32 query ids,
-    knn (Q,K) int32 neighbours sorted by distance (query first), kth (Q,) f32 K-th distance, frames (Q,3,3) f32,
-    global_idx (D,Q,R) int32 eq. 1 draws with -1 fill, dmax (Q,) f32.
-A sample is (row q, draw d). ``assemble`` returns, for B samples:
-    patch (B,K,3) f32: (points[knn[q]] - p_q) / kth[q] @ frames[q]; the query at the origin, in the unit ball.
-    global_sample (B,R,3) f32: (points[global_idx[d,q]] - p_q) / dmax[q] @ frames[q]; -1 slots are zeros.
-    normal (B,3) f32: normals[ids[q]] @ frames[q], the target in the patch frame.
-    neighbour_normals (B,M,3) f32: normals[knn[q,:M]] @ frames[q].
-    frames (B,3,3) f32: to map a prediction n' back to the world frame, n' @ frames[q].T.
+A shape's arrays (``ShapeArrays``, loaded whole) give samples (row q, draw d); a ``Batch`` holds B of them.
 
 ``PatchSource`` holds shapes' arrays as torch tensors on one device (the CUDA device in training, so that a batch is
 a few index operations there), every shape's ids offset into the concatenation, so a batch of samples from any mix
@@ -18,8 +9,8 @@ points, its subtraction of the query writing them channel-first (3, B, L), where
 are passes over contiguous rows, and a last pass writing (B, L, 3). ``assemble`` is one shape's batch as NumPy
 arrays.
 
-The bits are what NumPy's float32 ``(p - p_q) / kth @ frames`` gave (this module's computation before, on OpenBLAS):
-the subtraction and division are IEEE float32 ops; a product of M >= 2 rows with a frame is BLAS sgemm's, per
+The bits are NumPy's float32 ``(p - p_q) / kth @ frames`` on OpenBLAS, the reference the tests emulate: the
+subtraction and division are IEEE float32 ops; a product of M >= 2 rows with a frame is BLAS sgemm's, per
 output entry fma(x2, f2k, fma(x1, f1k, fma(x0, f0k, +0))), which torch's ``addcmul`` computes as one fused
 multiply-add per term in its FMA-capable CPU kernels (AVX2 here; ATEN_CPU_CAPABILITY=default has none, and the bits
 then differ by an ulp) and, as nvcc contracts it, on CUDA (not checked on a GPU); the target normal, and the
@@ -41,7 +32,18 @@ from pipeline.validation import check, int_in
 
 @dataclass(frozen=True)
 class ShapeArrays:
-    """One shape's cached arrays (shapes as the module docstring says)."""
+    """One shape's cached arrays, checked against each other's shapes.
+
+    points: (N, 3) float32, row i point i.
+    normals: (N, 3) float32, row i point i's GT normal (or its CND-corrected target).
+    ids: (Q,) int32, ids[q] the point id of query q.
+    knn: (Q, K) int32. knn[q, j] = i means point i is the j-th nearest neighbour of query q (j = 0 the query).
+    kth: (Q,) float32, kth[q] the distance to query q's K-th neighbour.
+    frames: (Q, 3, 3) float32, frames[q] query q's PCA frame U (columns the principal directions).
+    global_idx: (D, Q, R) int32. global_idx[d, q, j] = i means point i is the j-th of query q's eq. 1 draw d; -1 fill
+        where N < R.
+    dmax: (Q,) float32, dmax[q] query q's distance to the farthest point.
+    """
 
     points: np.ndarray
     normals: np.ndarray
@@ -63,8 +65,17 @@ class ShapeArrays:
 
 
 class Batch(NamedTuple):
-    """The arrays of the module docstring: NumPy from ``assemble``, torch tensors on the source's device from
-    ``PatchSource.batch``."""
+    """B samples' network inputs, in the patch frame: NumPy from ``assemble``, torch tensors on the source's device
+    from ``PatchSource.batch``. For sample b of (query q, draw d), with p_q = points[ids[q]]:
+
+    patch: (B, K, 3) float32. patch[b, j] = (points[knn[q, j]] - p_q) / kth[q] @ frames[q]: the query at the origin,
+        in the unit ball.
+    global_sample: (B, R, 3) float32. global_sample[b, j] = (points[global_idx[d, q, j]] - p_q) / dmax[q] @
+        frames[q]; -1 slots are zeros.
+    normal: (B, 3) float32, normals[ids[q]] @ frames[q], the target in the patch frame.
+    neighbour_normals: (B, M, 3) float32, [b, j] normals[knn[q, j]] @ frames[q].
+    frames: (B, 3, 3) float32, frames[q]: a prediction n' maps back to the world frame as n' @ frames[q].T.
+    """
 
     patch: np.ndarray
     global_sample: np.ndarray
@@ -74,8 +85,13 @@ class Batch(NamedTuple):
 
 
 class PatchSource:
-    """``shapes``' arrays (one K and one R for all) as torch tensors on ``device``; ``batch`` assembles samples of
-    any of them. Memory: a copy of every array, the index arrays int32."""
+    """Shapes' arrays as torch tensors on one device; ``batch`` assembles samples of any of them. Memory: a copy of
+    every array, the index arrays int32.
+
+    Args:
+        shapes: one or more ShapeArrays of one K and one R; shape s is index s of ``batch``.
+        device: the torch device the tensors live on.
+    """
 
     def __init__(self, shapes: Sequence[ShapeArrays], device="cpu"):
         import torch
@@ -99,8 +115,14 @@ class PatchSource:
             return torch.from_numpy(np.concatenate(parts).astype(dtype, copy=False)).to(device)
 
         def quads(parts):
-            """(N, 3) arrays -> (N,) complex128: each row's 3 floats and a zero as one 16-byte item, which one
-            gather moves twice as fast as three 4-byte gathers."""
+            """Rows as 16-byte items, which one gather moves twice as fast as three 4-byte gathers.
+
+            Args:
+                parts: (N_s, 3) float32 arrays.
+
+            Returns:
+                (sum N_s,) complex128 on the device: [i] row i's 3 floats and a zero.
+            """
             rows = np.zeros((sum(len(p) for p in parts), 4), dtype=np.float32)
             rows[:, :3] = np.concatenate(parts)
             return torch.from_numpy(rows.view(np.complex128)[:, 0]).to(device)
@@ -117,8 +139,17 @@ class PatchSource:
                                for s, o in zip(shapes, point_offset)], np.int32)
 
     def batch(self, shape: np.ndarray, rows: np.ndarray, draws: np.ndarray, m: int) -> Batch:
-        """The samples (shape[b], rows[b], draws[b]) (B,) int, m neighbour normals each (m <= K), as tensors on
-        the device (module docstring)."""
+        """B samples as tensors on the device.
+
+        Args:
+            shape: (B,) int, [b] sample b's shape (its index in ``shapes``).
+            rows: (B,) int, [b] sample b's query row q in that shape, in [0, Q).
+            draws: (B,) int, [b] its draw d, in [0, D).
+            m: neighbour normals per sample, in [1, K].
+
+        Returns:
+            Batch, as its docstring says, M = m.
+        """
         import torch
 
         shape, rows, draws = (np.asarray(a, dtype=np.int64) for a in (shape, rows, draws))
@@ -156,8 +187,14 @@ class PatchSource:
 
 
 def _gather(quads, idx, centre=None):
-    """Rows idx (B, L) of ``PatchSource`` quads, minus centre (3, B, 1) if given -> (3, B, L) f32, channel-first
-    so that the passes after it run over contiguous rows."""
+    """Points gathered channel-first, so that the passes after it run over contiguous rows.
+
+    Args:
+        quads: (N,) ``PatchSource`` quads, item i point i. idx: (B, L) int ids. centre: (3, B, 1) float32 or None.
+
+    Returns:
+        (3, B, L) float32: [a, b, j] coordinate a of point idx[b, j], minus centre[a, b] if given.
+    """
     import torch
 
     rows = quads.index_select(0, idx.reshape(-1)).view(torch.float32).view(*idx.shape, 4)[..., :3].permute(2, 0, 1)
@@ -166,9 +203,17 @@ def _gather(quads, idx, centre=None):
 
 
 def _turn(x, frames, fused=True):
-    """x (3, B, L) -> x @ frames (B, L, 3) f32 contiguous, rounded as BLAS rounds it: fused, sgemm's
+    """Rows turned into their frames, rounded as BLAS rounds it: fused, sgemm's
     fma(x2, f2k, fma(x1, f1k, fma(x0, f0k, +0))); else ((0 + x0 f0k) + x1 f1k) + x2 f2k (np.einsum, sgemv).
-    Both start from +0, so an all-zero row turns to +0, not -0 (the +0 is added in the last pass)."""
+    Both start from +0, so an all-zero row turns to +0, not -0 (the +0 is added in the last pass).
+
+    Args:
+        x: (3, B, L) float32, [a, b, j] coordinate a of row j of sample b. frames: (B, 3, 3) float32.
+        fused: the sgemm rounding (True) or the sgemv one.
+
+    Returns:
+        (B, L, 3) float32 contiguous: [b, j] x[:, b, j] @ frames[b].
+    """
     import torch
 
     f = frames.permute(1, 2, 0).unsqueeze(3)  # (j, k, B, 1)
@@ -188,8 +233,17 @@ def _turn(x, frames, fused=True):
 
 
 def assemble(shape: ShapeArrays, rows: np.ndarray, draws: np.ndarray, m: int) -> Batch:
-    """The batch of samples (rows[b], draws[b]) of one shape as NumPy arrays; m neighbour normals per sample
-    (m <= K). A caller assembling many batches keeps one ``PatchSource`` instead (this copies the shape's arrays)."""
+    """A batch of one shape's samples as NumPy arrays. A caller assembling many batches keeps one ``PatchSource``
+    instead (this copies the shape's arrays).
+
+    Args:
+        shape: the shape's arrays.
+        rows: (B,) int, [b] sample b's query row q, in [0, Q). draws: (B,) int, [b] its draw d, in [0, D).
+        m: neighbour normals per sample, in [1, K].
+
+    Returns:
+        Batch, as its docstring says, M = m.
+    """
     rows = np.asarray(rows, dtype=np.int64)
     draws = np.asarray(draws, dtype=np.int64)
     if rows.shape != draws.shape or rows.ndim != 1:

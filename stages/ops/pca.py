@@ -1,15 +1,7 @@
 """PCA frames of local patches and the patches expressed in them (docs/method.md §2.5).
 
-In:  points (N, 3) float32/float64, the cloud;
-     idx (Q, k) int32 from ``knn`` with point-id queries. idx[q, j] = i means point i is the j-th nearest
-       neighbour of query q; idx[q, 0] is the query itself, the patch centre;
-     radius (Q,) float, the k-th neighbour distance (``knn(...).dist[:, -1]``), > 0;
-     frames (Q, 3, 3) float, for ``normalise_patch``.
-Out: ``pca_frames`` -> frames (Q, 3, 3) float32. frames[q] = U, whose columns are the principal directions of
-       patch q in decreasing variance: column 2, the least-variance direction, is roughly the surface normal.
-       Row-vector convention: a patch point p maps to p' = p @ U, back to the world by p' @ U.T.
-     ``normalise_patch`` -> (Q, k, 3) float32, each patch centred at its query, divided by its radius (so it lies
-       in the unit ball) and rotated by its frame; row j is neighbour idx[q, j], row 0 the origin.
+``pca_frames`` gives each patch's frame U; ``normalise_patch`` the patch centred, scaled and rotated into it.
+Row-vector convention: a patch point p maps to p' = p @ U, back to the world by p' @ U.T.
 
 U is computed as the eigenvectors of the 3x3 covariance of the centred, normalised patch, in float64. That is
 the left-singular basis of SHS's SVD of the 3 x k centred patch, up to the sign of each column; LAPACK leaves
@@ -33,8 +25,15 @@ LINE_SPREAD = 1e-5
 
 
 def cloud_degeneracy(points: np.ndarray) -> str | None:
-    """Why no normal is defined anywhere on points (N, 3) float: ``all N points are identical`` or ``all N points
-    lie on one line``; None when the cloud spans a plane or more. Cheap: one 3x3 covariance."""
+    """Why no normal is defined anywhere on a cloud (cheap: one 3x3 covariance).
+
+    Args:
+        points: (N, 3) float, finite.
+
+    Returns:
+        ``all N points are identical`` or ``all N points lie on one line``; None when the cloud spans a plane or
+        more.
+    """
     points = check_points(points)
     if np.ptp(points, axis=0).max() == 0:
         return f"all {len(points)} points are identical"
@@ -46,16 +45,31 @@ def cloud_degeneracy(points: np.ndarray) -> str | None:
 
 
 def patch_radius(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """(Q,) float32 radius of each patch: the distance from its query (idx[:, 0]) to its last, farthest point
-    (idx[:, -1]; kNN rows are sorted by distance). points (N, 3) float; idx (Q, k) int ids."""
+    """The radius of each patch: the distance from its query to its last, farthest point.
+
+    Args:
+        points: (N, 3) float. idx: (Q, k) int ids, rows sorted by distance (``knn``): idx[q, 0] query q,
+            idx[q, -1] its farthest neighbour.
+
+    Returns:
+        (Q,) float32: [q] the distance from points[idx[q, 0]] to points[idx[q, -1]].
+    """
     return np.linalg.norm(points[idx[:, -1]] - points[idx[:, 0]], axis=1).astype(np.float32)
 
 
 def pca_frames(points: np.ndarray, idx: np.ndarray, radius: np.ndarray, *, block: int = DEFAULT_BLOCK) -> np.ndarray:
-    """(Q, 3, 3) float32 frames U of the normalised patches, columns in decreasing variance (column 2 ~ normal).
+    """The PCA frames U of the normalised patches.
 
-    points: (N, 3) float, finite. idx: (Q, k) int32 ids in [0, N), idx[:, 0] the queries. radius: (Q,) float,
-    finite, > 0. block: int >= 1, patches per block (bounds memory, never changes the result).
+    Args:
+        points: (N, 3) float, finite.
+        idx: (Q, k) int32 ids in [0, N) from ``knn`` with point-id queries: idx[q, j] = i means point i is the j-th
+            nearest neighbour of query q; idx[q, 0] is the query itself, the patch centre.
+        radius: (Q,) float, finite, > 0: the k-th neighbour distance (``knn(...).dist[:, -1]``).
+        block: int >= 1, patches per block (bounds memory, never changes the result).
+
+    Returns:
+        (Q, 3, 3) float32: frames[q] = U, whose columns are the principal directions of patch q in decreasing
+        variance: column 2, the least-variance direction, is roughly the surface normal.
     """
     points, idx, radius = _check_patches(points, idx, radius, block)
     frames = np.empty((len(idx), 3, 3), dtype=np.float32)
@@ -74,9 +88,16 @@ def pca_frames(points: np.ndarray, idx: np.ndarray, radius: np.ndarray, *, block
 def normalise_patch(
     points: np.ndarray, idx: np.ndarray, radius: np.ndarray, frames: np.ndarray, *, block: int = DEFAULT_BLOCK
 ) -> np.ndarray:
-    """(Q, k, 3) float32 patches centred at their queries, scaled by 1 / radius and rotated by their frames.
+    """Patches centred at their queries, scaled by 1 / radius (so they lie in the unit ball) and rotated by their
+    frames.
 
-    points, idx, radius, block: as ``pca_frames``. frames: (Q, 3, 3) float, finite, usually ``pca_frames``'s.
+    Args:
+        points, idx, radius, block: as ``pca_frames``.
+        frames: (Q, 3, 3) float, finite, usually ``pca_frames``'s: frames[q] patch q's U.
+
+    Returns:
+        (Q, k, 3) float32: [q, j] neighbour idx[q, j] in patch q's frame, ((p - p_query) / radius[q]) @ U; row 0
+        the origin.
     """
     points, idx, radius = _check_patches(points, idx, radius, block)
     frames = np.asarray(frames)
@@ -92,7 +113,14 @@ def normalise_patch(
 
 
 def _normalised(points: np.ndarray, idx: np.ndarray, radius: np.ndarray) -> np.ndarray:
-    """(B, k, 3) float64 patches minus their query, over their radius."""
+    """Patches minus their query, over their radius.
+
+    Args:
+        points: (N, 3) float. idx: (B, k) int ids, idx[:, 0] the queries. radius: (B,) float.
+
+    Returns:
+        (B, k, 3) float64: [b, j] (points[idx[b, j]] - points[idx[b, 0]]) / radius[b].
+    """
     patch = points[idx].astype(np.float64)
     patch -= patch[:, :1]
     patch /= radius[:, None, None].astype(np.float64)

@@ -4,7 +4,7 @@ import shutil
 
 import pytest
 
-from pipeline.cli import plan_counts
+from pipeline.screens import plan_counts
 from tests.pipeline.helpers import complete_store_dirs, plan_actions, toy_log, toy_workspace
 
 

@@ -80,7 +80,7 @@ def test_frames_are_orthonormal_and_global_samples_hold_the_query(tiny):
     idx = sample["idx"]
     assert idx.shape == (1, 60, 128) and (idx[0] == ids[:, None]).any(axis=1).all()
     assert all(len(set(row.tolist())) == 128 for row in idx[0])
-    # R is not stored: the stored seed rebuilds it, and with it the stored row itself
+    # U (the uniform set) is not stored: the stored seed rebuilds it, and with it the stored row itself
     points = ws.open("source", "tiny", "d201500", params=PARAMS)["points"]
     again = global_sample(points, ids[:3], 128, seed=sample.attrs["seed"])
     np.testing.assert_array_equal(again.idx[0], idx[0, :3])

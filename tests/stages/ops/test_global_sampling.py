@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from stages.ops import global_sampling
+from stages.ops import global_sampling, global_sampling_cells, global_sampling_keys
 from stages.ops.global_sampling import (
     draw_random_set,
     global_sample,
@@ -28,8 +28,8 @@ def _eq1_weights(points: np.ndarray, query: int) -> np.ndarray:
 
 
 def _exact_law(points: np.ndarray, query: int, r: int, keep: int | None = None) -> dict[tuple, float]:
-    """P(final ordered row) by enumerating every R (of r' = r's size) and every ordered sequential draw of its first
-    ``keep`` ids (default r), then forcing the query into them."""
+    """P(final ordered row) by enumerating every uniform set U (of r' = r's size) and every ordered sequential draw
+    of its first ``keep`` ids (default r), then forcing the query into them."""
     n = len(points)
     law: Counter = Counter()
     subsets = list(itertools.combinations(range(n), random_set_size(r)))
@@ -49,7 +49,7 @@ def _exact_law(points: np.ndarray, query: int, r: int, keep: int | None = None) 
 
 
 def _sequential_oracle(points: np.ndarray, query: int, r: int, rng: np.random.Generator) -> list[int]:
-    """Slow reference: R uniform, then one weighted rng.choice at a time over the ids not yet drawn."""
+    """Slow reference: U uniform, then one weighted rng.choice at a time over the ids not yet drawn."""
     n = len(points)
     g = _eq1_weights(points, query)
     g[rng.choice(n, random_set_size(r), replace=False)] = 1.0
@@ -71,13 +71,13 @@ WAYS = pytest.mark.parametrize(("keys_below", "budget"), [(1e9, 1.0), (0, 1e9), 
 
 def _way(monkeypatch, keys_below, budget):
     monkeypatch.setattr(global_sampling, "KEYS_BELOW", keys_below)
-    monkeypatch.setattr(global_sampling, "PROPOSAL_BUDGET", budget)
+    monkeypatch.setattr(global_sampling_cells, "PROPOSAL_BUDGET", budget)
 
 
 @WAYS
 @pytest.mark.parametrize(("r", "keep"), [(3, None), (4, 2)], ids=["whole-rows", "first-2-of-4"])
 def test_ordered_rows_follow_the_exact_law(keys_below, budget, r, keep, monkeypatch):
-    """Kept prefixes too: the first 2 of r' = 4 (R of 2 ids) with the query forced into them."""
+    """Kept prefixes too: the first 2 of r' = 4 (U of 2 ids) with the query forced into them."""
     _way(monkeypatch, keys_below, budget)
     query, draws = 1, 12000
     law = _exact_law(LINE, query, r, keep)
@@ -144,7 +144,7 @@ def test_rows_hold_the_query_distinct_ids_and_fill_only_past_n(n, r):
 
 @pytest.mark.parametrize(("n", "r", "keep"), list(itertools.product((5, 50, 400), (7, 64), (1, 3, 6))))
 def test_kept_rows_are_prefixes_holding_the_query_with_r_primes_random_set(n, r, keep):
-    """keep ids of an r'-draw: distinct, the query among them, -1 past N only, R as large as r' makes it."""
+    """keep ids of an r'-draw: distinct, the query among them, -1 past N only, U as large as r' makes it."""
     rng = np.random.default_rng(n * r + keep)
     points = rng.random((n, 3))
     queries = rng.permutation(n)[:9]
@@ -186,11 +186,11 @@ def test_weights_rebuild_the_draw_bit_for_bit(monkeypatch):
         off_r = np.setdiff1d(np.arange(500), out.r_set[d, q])
         np.testing.assert_allclose(g[off_r], closed[off_r], rtol=1e-6)
         assert (g[out.r_set[d, q]] == 1).all() and g[queries[q]] == 1
-        # R replays from the public generator: the first batch it draws.
+        # U replays from the public generator: the first batch it draws.
         rng, batch = query_rng(seed, d, queries[q]), random_set_batch(500, m)
         np.testing.assert_array_equal(draw_random_set(rng, 500, m, batch), out.r_set[d, q])
         np.testing.assert_array_equal(random_set(seed, d, int(queries[q]), 500, r), out.r_set[d, q])
-        # Rows drawn by keys replay as Exp(1) keys over g, in order, from the doubles after R's batch.
+        # Rows drawn by keys replay as Exp(1) keys over g, in order, from the doubles after U's batch.
         rng = query_rng(seed, d, queries[q])
         rng.random(batch)
         keys = rng.standard_exponential(500) / g
@@ -202,11 +202,12 @@ def test_weights_rebuild_the_draw_bit_for_bit(monkeypatch):
 
 @pytest.mark.parametrize("batch", [None, 1, 4], ids=["one-batch", "second-source-one-at-a-time", "sometimes-short"])
 def test_the_random_set_is_a_uniform_subset_in_uniform_order(batch):
-    """R's law (every ordered m-subset equally likely), also where the first batch is short and R comes from the
+    """U's law (every ordered m-subset equally likely), also where the first batch is short and U comes from the
     second source (always with batches of 1 double, about 60% of rows with 4)."""
     n, m, trials = 6, 3, 12000
     batch = batch or random_set_batch(n, m)
-    rows = np.array([draw_random_set(global_sampling._Streams([3]).fresh(0, t), n, m, batch) for t in range(trials)])
+    streams = global_sampling_keys.Streams([3])
+    rows = np.array([draw_random_set(streams.fresh(0, t), n, m, batch) for t in range(trials)])
     assert all(len(set(row)) == m for row in rows.tolist()) and rows.min() >= 0 and rows.max() < n
     ordered = Counter(map(tuple, rows.tolist()))
     cells = list(itertools.permutations(range(n), m))  # 120 ordered triples, each 1/120
@@ -216,8 +217,8 @@ def test_the_random_set_is_a_uniform_subset_in_uniform_order(batch):
 
 @WAYS
 @pytest.mark.parametrize("batch", [None, 930], ids=["batch", "short-batches"])
-def test_random_set_rebuilds_every_rows_r(keys_below, budget, batch, monkeypatch):
-    """The R a block draws (vectorised over its rows, or row by row) is the one ``random_set`` rebuilds, also for
+def test_random_set_rebuilds_every_rows_uniform_set(keys_below, budget, batch, monkeypatch):
+    """The U a block draws (vectorised over its rows, or row by row) is the one ``random_set`` rebuilds, also for
     rows whose first batch was short (930 doubles, the expected count for 800 ids of 3000: about half the rows)."""
     _way(monkeypatch, keys_below, budget)
     if batch is not None:
@@ -231,7 +232,7 @@ def test_random_set_rebuilds_every_rows_r(keys_below, budget, batch, monkeypatch
 
 def test_a_rows_stream_continues_where_its_doubles_left_off():
     """A thread's generator moved to a row after k doubles is the row's own generator after k doubles; rows differ."""
-    streams = global_sampling._Streams([4, 2])
+    streams = global_sampling_keys.Streams([4, 2])
     whole = streams.fresh(1, 77).random(40)
     np.testing.assert_array_equal(streams.at(1, 77, 25).random(15), whole[25:])
     np.testing.assert_array_equal(query_rng((4, 2), 1, 77).random(40), whole)
@@ -263,7 +264,7 @@ def test_dmax_is_the_full_scans_maximum_bit_for_bit(name, points):
 def test_cell_bounds_cover_every_weight_and_proposals_weigh_as_rebuilt(name, points):
     """The envelope's premise (h_c >= g_j for every point of cell c) and the proposal weights' bits."""
     coords = np.asarray(points, dtype=np.float64).T.copy()
-    cells = global_sampling._Cells(coords)
+    cells = global_sampling_cells.Cells(coords)
     cell_of = np.repeat(np.arange(len(cells.count)), cells.count)  # by position
     for query in np.random.default_rng(2).choice(len(points), 12, replace=False):
         dmax = global_sample(points, np.array([query]), 4).dmax[0]
@@ -272,7 +273,7 @@ def test_cell_bounds_cover_every_weight_and_proposals_weigh_as_rebuilt(name, poi
         assert (upper[0, cell_of] >= g).all() and (lower[0, cell_of] <= g).all()
         slots = np.arange(len(points))
         np.testing.assert_array_equal(
-            global_sampling._proposal_weights(cells, slots, coords[:, query], np.float64(dmax)), g)
+            global_sampling_cells.proposal_weights(cells, slots, coords[:, query], np.float64(dmax)), g)
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -290,7 +291,7 @@ def test_the_guide_finds_each_masss_cell_as_a_binary_search_does(seed):
     value[on_boundary] = cumulative[row[on_boundary], rng.integers(0, cells, 300)]
     value[300:320] = cumulative[row[300:320], -1]
     want = np.minimum([np.searchsorted(cumulative[b], v, side="right") for b, v in zip(row, value)], cells - 1)
-    got = global_sampling._Guide(cumulative).cell_of(value, row)
+    got = global_sampling_cells.Guide(cumulative).cell_of(value, row)
     np.testing.assert_array_equal(got, row * cells + want)
 
 
@@ -303,7 +304,7 @@ def test_a_large_cloud_draws_by_proposals_within_the_budget(monkeypatch):
     def no_keys(*args):
         raise AssertionError("the key pass ran")
 
-    monkeypatch.setattr(global_sampling, "_smallest", no_keys)
+    monkeypatch.setattr(global_sampling_keys, "smallest", no_keys)
     got = global_sample(points, queries, 50, draws=2, seed=9)
     np.testing.assert_array_equal(got.idx, want.idx)
 
