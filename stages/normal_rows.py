@@ -103,8 +103,8 @@ def rows_of(store: Any) -> list[Row]:
 
 def parse_selector(text: str) -> tuple[str, dict[str, str]]:
     """``FAMILY[:PARAM=VALUE,...]`` -> (family, {param: value text}); ValueError naming the selector if malformed.
-    A family is a lower-case name (``pca``), so a row label (``PCA (k=112)``, what ``orient.sources`` once took) is
-    refused rather than matching nothing."""
+    A family is a lower-case name (``pca``), so a row label (``PCA (k=112)``, what a user reading the tables may
+    type) is refused rather than matching nothing."""
     family, _, rest = text.partition(":")
     wanted = {}
     for pair in filter(None, rest.split(",")):

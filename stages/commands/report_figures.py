@@ -123,7 +123,7 @@ def error_maps(ws: Any, name: str, evaluated: Evaluated, folder: Path, maps: int
         if png_text(path, DIGEST_KEY) != digest:
             todo.append((shape, method, path, digest))
     if todo:
-        # the lazy plan of the tables skips a missing intermediate store: these stores are targets now
+        # the lazy plan of the tables skips a missing intermediate store, so this plan makes them its targets
         plan = ws.plan([name], only=["evaluate", "source"], params=evaluated.params)
         run_missing(ws, plan)
         stores = ws.open_many("evaluate", name, [t[0] for t in todo], plan=plan)

@@ -16,8 +16,8 @@ from stages.ops.baselines import jet_normals, pca_normals
 from stages.selectors import is_test_shape
 
 NAME = "baseline"
-# 2: attrs ``rows`` (each row's identity) beside ``methods``; 3: PCA's smallest eigenvector in closed form (bits
-# differ from LAPACK's at float32 rounding)
+# bumped whenever the same inputs would give other bytes, so no store of other code is reused (the git log of this
+# file says what each bump changed)
 VERSION = 3
 
 

@@ -17,7 +17,8 @@ from stages.ops.metrics import PGP_THRESHOLDS, cnd_reference, oriented_angles, p
 from stages.selectors import clean_twin, is_test_shape
 
 NAME = "evaluate"
-# 2: rows from every normal-rows provider; attrs ``rows`` (the rows' identities)
+# bumped whenever the same inputs would give other bytes, so no store of other code is reused (the git log of this
+# file says what each bump changed)
 VERSION = 2
 OUTPUTS = (
     Output("unoriented", ("M", "P"), "float32"),

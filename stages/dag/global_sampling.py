@@ -5,8 +5,8 @@ Only the first L = ``keep`` ids of each r'-draw are drawn and stored: the first 
 themselves its law's first L, and a network reads no more than its R. ``keep`` left unset is the largest R the plan's
 readers (train, predict, pretrained) take, and r' where nothing reads the stores.
 
-``dmax`` and each row's uniform set U (the paper's random set) define its probabilities. U is not stored (it was
-40% of the stage's bytes): it is the first draw of the row's own generator,
+``dmax`` and each row's uniform set U (the paper's random set) define its probabilities. U is not stored (it would
+be 40% of the stage's bytes): it is the first draw of the row's own generator,
 ``stages.ops.global_sampling.random_set(attrs["seed"], draw, query, N, r')``, and ``sampling_weights`` rebuilds the
 weights from it. Seeds are per (shape, draw, query).
 ``train`` reads the first R points of each draw, so the plan refuses an r' below its profile's R.
@@ -24,12 +24,8 @@ from pipeline.validation import SEED_MAX
 from stages.ops.global_sampling import global_sample
 
 NAME = "global_sampling"
-# 2: rows of clouds of 32 r' points or more drawn by rejection from a cell envelope (the same law, other bits:
-# docs/method.md §2.4); U rebuilt from the seed instead of stored. 3: those rows drawn a block at a time, U's extra
-# mass kept with probability 1 - g, first rounds sized from each row's expected yield, and proposals from 8 r' points
-# on (32 r' before: the same law, other bits). 4: only the first ``keep`` ids drawn, the query forced into them; each
-# row's variates from its place in one PCG64DXSM stream per shape, U the first m distinct of a batch of uniforms
-# (the same law, other bits); dmax bounded by every cell's outermost point (the same floats)
+# bumped whenever the same inputs would give other bytes, so no store of other code is reused (the git log of this
+# file says what each bump changed)
 VERSION = 4
 
 

@@ -19,7 +19,8 @@ from stages.normal_rows import KIND, OUTPUT, Row, declare_family, rows_result
 from stages.selectors import has_imports, imported_methods
 
 NAME = "imported"
-# 2: attrs ``rows`` (each row's identity) beside ``methods``
+# bumped whenever the same inputs would give other bytes, so no store of other code is reused (the git log of this
+# file says what each bump changed)
 VERSION = 2
 OUTPUTS = (OUTPUT,)
 

@@ -28,8 +28,8 @@ from stages.training.threads import torch_build
 from stages.training.trainer import global_points, patch_points
 
 NAME = "predict"
-# 2: attrs ``rows`` (the row's identity) beside ``methods``; 3: the network's channels-last forward (other float32
-# rounding)
+# bumped whenever the same inputs would give other bytes, so no store of other code is reused (the git log of this
+# file says what each bump changed)
 VERSION = 3
 OUTPUTS = (OUTPUT,)
 

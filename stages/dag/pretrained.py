@@ -25,7 +25,8 @@ from stages.training.shape_inputs import shape_arrays
 from stages.training.threads import torch_build
 
 NAME = "pretrained"
-# 2: the network's channels-last forward (other float32 rounding)
+# bumped whenever the same inputs would give other bytes, so no store of other code is reused (the git log of this
+# file says what each bump changed)
 VERSION = 2
 OUTPUTS = (OUTPUT,)
 

@@ -17,7 +17,8 @@ new ``confidence.sigma_n`` recomputes the cheap confidences and reuses this unit
 
 ``columns`` picks the training clouds by noise column (``[None]``: the noise-free ones, Figure 1 (B)'s strategy B;
 unset: every training cloud): the Deps read those clouds only (``select``), so no other cloud's stores are made for
-it. It was added after stores existed, so unset it is no part of the key (``added_field``).
+it. Unset, it is no part of the key (``added_field``), so the stores of every run that does not set it keep their
+keys.
 
 The bytes depend on torch's intra-op thread count, so the stage fixes it (``threads``, default 1: one thread per
 training degrades gracefully on a shared machine, reports/benchmarks/threads.md) instead of taking the
@@ -54,9 +55,8 @@ from stages.training.trainer import (
 )
 
 NAME = "train"
-# 2: weights no longer depend on the environment's thread count (fixed ``threads``), torch build in the key
-# 3: the QSTN starts at the identity rotation; an ``epochs`` override scales the learning-rate milestones
-# 4: the network's 1x1 convolutions as channels-last linear maps (the same function, other float32 rounding)
+# bumped whenever the same inputs would give other bytes, so no store of other code is reused (the git log of this
+# file says what each bump changed)
 VERSION = 4
 
 

@@ -132,7 +132,7 @@ def nanoflann_knn(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     import point_cloud_utils as pcu  # imported here: its start-up is a quarter of a second
 
     # Morton order of a 1024^3 grid over the bounding cube: consecutive queries are neighbours in space, which
-    # made this query 1.3x faster than in the file's own order on armadillo100k (whose rows are shuffled).
+    # makes this query 1.3x faster than in the file's own order on armadillo100k (whose rows are shuffled).
     low = points.min(axis=0)
     span = float((points.max(axis=0) - low).max()) or 1.0
     cells = ((points - low) * (1023 / span)).astype(np.int64)

@@ -1,7 +1,7 @@
 """``Dep(when=...)``: a Dep taken only under some of the consumer's params is absent otherwise (no members, no key
 entry, no closure), so adding it leaves the other settings' keys unchanged; ``Stage(on_demand=True)``: a stage with
 only the units a taken Dep reads, none when nobody asks; ``Stage(retired_params=...)``: a parameter moved away keys
-as the constant it was.
+as the constant its stores were made with.
 
 Toy: gen -> consumer (per shape; ``mode=extra`` also reads the on-demand ``extra`` of the same shape) -> the toy's
 double and total beside it."""

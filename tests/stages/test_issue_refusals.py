@@ -76,8 +76,9 @@ def test_the_output_never_overwrites_the_input(cloud, capsys, given, out):
 @pytest.mark.parametrize("scale, offset", [(1e-7, 0.0), (1.0, 1e6), (1.0, 0.0)])
 @pytest.mark.parametrize("suffix", [".xyz", ".ply"])
 def test_the_output_holds_every_point_exactly(tmp_path, capsys, scale, offset, suffix):
-    """Micrometre clouds came back as 0.000000 and clouds offset by 1e6 moved by 0.03: now the points read back
-    as the input's floats, in text (shortest round-trip form) and in PLY (float64 where float32 would move one)."""
+    """Micrometre clouds and clouds offset by 1e6 (which %.6f text would round to 0.000000, and float32 would move
+    by 0.03) read back as the input's floats, in text (shortest round-trip form) and in PLY (float64 where float32
+    would move one)."""
     points = np.random.default_rng(1).normal(size=(N, 3)) * scale + offset
     source = tmp_path / "s.xyz"
     source.write_text("".join(" ".join(repr(float(v)) for v in row) + "\n" for row in points))

@@ -1,7 +1,8 @@
 """``neural_field``: NeuralGF's field per test cloud, keyed by the cloud and the field's settings alone, with units
-only where an ``orient`` with ``neural_gf`` reads it. An MST-only orient keys as before the field had its own stage;
-with ``neural_gf`` the oriented rows are bit for bit those of fitting the field inside orient (orient version 2's
-code, below as ``_orient_as_before``); another model reuses every field.
+only where an ``orient`` with ``neural_gf`` reads it. An MST-only orient keys as an orient without the field's stage
+(its settings as orient's own params), so MST stores made that way are reused; with ``neural_gf`` the oriented rows
+are bit for bit those of fitting the field inside orient (the reference ``_orient_as_before``); another model reuses
+every field.
 
 The fits use a small field (``NeuralGFConfig.cpu`` patched for the test, sync scheduler): the stage's key names the
 profile, not its settings, so these stores live in the test's own cache only."""
@@ -63,7 +64,7 @@ class _ParamsBefore(orient.OrientParams):
 
 
 def test_an_mst_only_orient_keys_as_before_and_asks_for_no_field(tiny):
-    """Against a plan of the pipeline as it was: orient with the field's settings as its own params, no neural_field
+    """Against a plan of a pipeline whose orient takes the field's settings as its own params, with no neural_field
     Dep or stage (and no key_extra: MST uses no torch)."""
     before = _with_orient(tiny, dataclasses.replace(orient.STAGE, params=_ParamsBefore, retired_params={},
                                                     deps=(orient.STAGE.deps[0],)))
@@ -76,7 +77,7 @@ def test_an_mst_only_orient_keys_as_before_and_asks_for_no_field(tiny):
 
 
 def _orient_as_before(ws: Workspace, shape: str, params) -> np.ndarray:
-    """orient version 2's compute of the neural_gf rows: the field fitted inside the unit (cpu profile, one
+    """The reference compute of the neural_gf rows: the field fitted inside the orient unit (cpu profile, one
     thread, seed 2023) and its outward normals at the evaluation points giving the sign."""
     from stages.training.neural_field import NeuralGFConfig, fit_neural_gf, outward_normals
 

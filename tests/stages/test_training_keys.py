@@ -57,7 +57,7 @@ def test_the_profile_alone_sets_the_patch_size_plan_wide(ws):
     assert {i.unit.member for i in frames} >= {"torus2k", "d202k_noise_white_1.00e-01"}  # training and test shapes
     assert all(i.params.k == 128 and i.derived == {"k": "train.profile=cpu"} for i in frames)
     explicit = _with(CPU, "pca_frames", k=128)
-    assert _keys(ws, explicit) == {str(i.unit): i.key for i in plan}  # dropping the now-derived flag keeps every key
+    assert _keys(ws, explicit) == {str(i.unit): i.key for i in plan}  # a -p giving the derived k keeps every key
 
 
 @pytest.mark.parametrize(("extra", "message"), [

@@ -1,12 +1,13 @@
-"""The channels-last network (1x1 convs as F.linear, split convs, eval BatchNorm folded) against the channels-first
-forward it replaced (commit f46c039), kept below as ``_reference`` and run on the same modules, so on the same
+"""The channels-last network (1x1 convs as F.linear, split convs, eval BatchNorm folded) against the plain
+channels-first forward of the same layers (as of commit f46c039), kept below as ``_reference`` and run on the same
+modules, so on the same
 parameters: the same function, outputs, parameter gradients and BatchNorm running statistics, in train and eval
 mode.
 
 Float64 shows the math is the same (agreement to ~1e-11). In float32 eval mode both are within 1e-5 of each other.
-In float32 training mode BatchNorm's batch statistics amplify rounding: at random init the old code's own gradients
-are off its float64 ones by more than their size (some channels have almost no variance), so there the shipped
-(trained) model is used, and the new code is held to the old code's distance from float64.
+In float32 training mode BatchNorm's batch statistics amplify rounding: at random init the reference's own
+gradients are off its float64 ones by more than their size (some channels have almost no variance), so there the
+shipped (trained) model is used, and the network is held to the reference's distance from float64.
 """
 import copy
 
