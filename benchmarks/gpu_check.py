@@ -53,7 +53,7 @@ def keys_global_sample(points, queries, r: int, generator, block: int = 256):
 
     points (N, 3) float32 tensor and queries (Q,) int64 tensor on the device; generator: a torch.Generator there.
     Per block of queries: distances to every point, g = clip(1 - 1.5 d / d_max, 0.05, 1), the m = int(r / 1.5)
-    points of the random set R (the m smallest of uniform keys) set to 1, then the r smallest of E / g in
+    points of the uniform set U (the m smallest of uniform keys) set to 1, then the r smallest of E / g in
     increasing order (docs/method.md §2.4).
     """
     import torch

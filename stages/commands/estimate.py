@@ -12,7 +12,7 @@ from pathlib import Path
 from pipeline.cli import Command
 from pipeline.errors import InputError, SetupError
 from pipeline.files import refuse_overwriting
-from stages.formats.cloud_io import OUTPUT_SUFFIXES, output_files, read_cloud, write_normals
+from stages.formats.cloud_io import OUTPUT_SUFFIXES, input_help, output_files, output_help, read_cloud, write_normals
 from stages.formats.model_file import load_model_file
 from stages.ops.baselines import MAX_JET_DEGREE, jet_coefficient_count
 from stages.ops.estimate import BLOCK, estimate_normals_checked
@@ -38,7 +38,7 @@ def accuracy_class(method: str, k: int | None = None) -> str:
 def _args(parser: argparse.ArgumentParser) -> None:
     model, pca = accuracy_class("model"), accuracy_class("pca", 112)
     measured = f" (measured: {model}; PCA at k=112: {pca}; see stages/pretrained/MODEL_CARD.md)" if model else ""
-    parser.add_argument("cloud", type=Path, help=".xyz, .ply, .pcd or any file trimesh reads")
+    parser.add_argument("cloud", type=Path, help=input_help())
     parser.add_argument("--method", choices=("pca", "jet", "model"), default="pca",
                         help="'model': a trained network, the shipped pretrained one unless --checkpoint" + measured)
     parser.add_argument("--checkpoint", type=Path, default=None,
@@ -52,7 +52,7 @@ def _args(parser: argparse.ArgumentParser) -> None:
                         help="refuse a cloud where some point's k neighbours have no plane (they coincide or lie on "
                              "one line; without it such points are counted in one warning line)")
     parser.add_argument("--out", type=Path, default=None,
-                        help="output .ply (points + normals), .xyz (+ .normals) or .normals; default CLOUD.normals.ply")
+                        help=f"output {output_help()}; default CLOUD.normals.ply")
 
 
 def _check_sizes(args: argparse.Namespace) -> None:

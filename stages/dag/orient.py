@@ -14,9 +14,9 @@ where one does), so an MST-only orient's key carries nothing of it. Which unorie
 selects, by identity, rows of every stage that provides normal rows (``pca:k=112`` and ``network`` by default: PCA
 at k = 112 and every trained network).
 
-The field's settings were orient's own parameters (``neural_gf_profile``, ``seed``) up to version 2; they are
-retired at their defaults (``retired_params``), so the keys of MST-only units, and their stores, are those of
-before. Orient itself uses no torch: the torch build enters through neural_field's key.
+``neural_gf_profile`` and ``seed`` are retired parameters (``retired_params``), held at the values that
+neural_field's own parameters now carry, so that an MST-only unit's key names nothing of the field. Orient itself
+uses no torch: the torch build enters through neural_field's key.
 """
 from __future__ import annotations
 
@@ -34,10 +34,7 @@ from stages.ops.orient_mst import graph_neighbours, orient_mst, orient_through_c
 from stages.selectors import is_test_shape
 
 NAME = "orient"
-# 2: rows chosen by identity from every normal-rows provider; attrs ``rows`` beside ``methods``. Still 2 with the
-# field in its own stage: a key of before names the same rows, computed the same way (an MST-only key is unchanged;
-# a neural_gf key is new, as it now names neural_field's). 3: the MST's bridge normals by nanoflann's kNN and PCA's
-# closed-form eigenvector (stages/ops/estimate.py; bits differ at float32 rounding, and where k-th neighbours tie)
+# the version names how the rows are computed (the changes of each version are in the git log)
 VERSION = 3
 
 

@@ -1,10 +1,7 @@
 """Normal orientation: Hoppe's minimum-spanning-tree propagation and sign correction by a field (docs/method.md §5).
 
-    orient_mst(points (N,3) f32|f64, normals (N,3) f32|f64, k=10) -> (N,3) f32, normals[i] times +-1
-    orient_through_cloud(cloud (N,3), ids (P,), normals (P,3), bridge (N,3), k=10) -> (P,3) f32, normals[p] times +-1
-    sign_correct(normals (N,3) f32|f64, field (N,3) f32|f64)   -> (N,3) f32, sign(field[i] . normals[i]) normals[i]
-
-Both only choose a sign per row: every output row is the input row or its negation, with the input's length (f32).
+Every function here only chooses a sign per row: each output row is the input row or its negation, with the input's
+length (float32).
 
 ``orient_mst`` (Hoppe et al. 1992; docs/method.md §5.2): the symmetric kNN graph of the points (edge i-j when j is among
 the k nearest neighbours of i or i among those of j) with edge cost 1 - |n_i . n_j| + EDGE_EPSILON, its minimum
@@ -41,8 +38,15 @@ EDGE_EPSILON = 1e-9
 
 
 def graph_neighbours(points: np.ndarray, k: int) -> np.ndarray:
-    """(N, k) int32: the k nearest neighbours of every point, itself excluded; the MST's graph, reusable by calls
-    of ``orient_mst`` on the same points."""
+    """The MST's graph: every point's k nearest neighbours, reusable by calls of ``orient_mst`` on the same points.
+
+    Args:
+        points: (N, 3) float32 or float64, finite; the cloud, N >= 2.
+        k: neighbours per point, itself excluded, an int in [1, N - 1].
+
+    Returns:
+        (N, k) int32: row i holds the ids of point i's k nearest neighbours, nearest first.
+    """
     points = check_points(points)
     n = points.shape[0]
     check("k", k, int_in(1, n - 1), f" (N = {n})")
@@ -52,9 +56,20 @@ def graph_neighbours(points: np.ndarray, k: int) -> np.ndarray:
 
 def orient_through_cloud(cloud: np.ndarray, ids: np.ndarray, normals: np.ndarray, bridge: np.ndarray,
                          k: int = 10, *, neighbours: np.ndarray | None = None) -> np.ndarray:
-    """Orient normals (P, 3) at the points cloud[ids] (ids (P,) distinct, in [0, N)) by ``orient_mst`` over the
-    whole cloud (N, 3), whose other points carry the unoriented ``bridge`` normals (N, 3); -> (P, 3) f32, each
-    row normals[p] or -normals[p]. ``neighbours``: ``graph_neighbours(cloud, k)`` when already computed."""
+    """Orient normals known at some points of a cloud by ``orient_mst`` over the whole cloud.
+
+    Args:
+        cloud: (N, 3) float, finite; every point of the cloud.
+        ids: (P,) distinct integer ids in [0, N); normals[p] belongs to cloud[ids[p]].
+        normals: (P, 3) float, finite, no zero rows; the normals to orient, any sign.
+        bridge: (N, 3) float, finite, no zero rows; unoriented normals of every cloud point (e.g. PCA's), carried
+            by the points that are not in ``ids``.
+        k: neighbours per point in the graph.
+        neighbours: (N, k) ``graph_neighbours(cloud, k)`` when already computed.
+
+    Returns:
+        (P, 3) float32: row p is normals[p] or -normals[p].
+    """
     bridge = _check_normals(bridge, check_points(cloud).shape[0])
     ids = np.asarray(ids)
     if ids.ndim != 1 or ids.dtype.kind not in "iu" or len(np.unique(ids)) != len(ids):
