@@ -75,6 +75,9 @@ class TrainParams(Params):
     columns: tuple[Literal["None", "0.12%", "0.6%", "1.2%"], ...] | None = added_field(
         None, min_length=1, description="the noise columns whose training clouds it trains on (unset: all); "
                                         "[None]: the noise-free clouds only")
+    qstn_start: Literal["identity", "default"] = added_field(
+        "identity", description="'default': the QSTN's last layer keeps PyTorch's default init (train version 2's "
+                                "start) instead of starting at no rotation")
     milestones: Literal["scaled", "profile"] = added_field(
         "scaled", description="with epochs set, 'scaled' moves the profile's learning-rate steps to the same "
                               "fractions of the run; 'profile' keeps them at the profile's epochs")
@@ -111,6 +114,8 @@ def label(params: TrainParams) -> str:
         notes.append("trained on " + ", ".join(params.columns))
     if params.milestones != "scaled":
         notes.append("profile LR steps")
+    if params.qstn_start != "identity":
+        notes.append("QSTN default start")
     return name + (f" [{', '.join(notes)}]" if notes else "")
 
 
@@ -127,7 +132,8 @@ def train_config(params: TrainParams) -> TrainConfig:
     milestones = base.milestones if params.milestones == "profile" else scaled_milestones(base.milestones,
                                                                                          base.epochs, epochs)
     return dataclasses.replace(base, network=network, loss=loss, epochs=epochs, milestones=milestones,
-                               seed=params.seed, workers=params.workers, threads=params.threads)
+                               seed=params.seed, workers=params.workers, threads=params.threads,
+                               qstn_start=params.qstn_start)
 
 
 def scaled_milestones(milestones: tuple[int, ...], base_epochs: int, epochs: int) -> tuple[int, ...]:

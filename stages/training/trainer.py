@@ -23,7 +23,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import Field
@@ -45,8 +45,10 @@ class TrainConfig:
     by ``gamma`` (not below ``lr_floor``); samples_per_shape: patches per shape per epoch (the epoch draws
     samples_per_shape x shapes samples uniformly without replacement from all shapes' queries, §2.2); workers:
     DataLoader workers assembling batches on the CPU (none on CUDA); threads:
-    torch intra-op threads on CPU (the reductions of a step split by it, so it decides the bits). A bad value raises
-    ValueError (``pipeline.validation`` wording)."""
+    torch intra-op threads on CPU (the reductions of a step split by it, so it decides the bits); qstn_start:
+    ``identity`` (the QSTN's last layer starts at zero: no rotation) or ``default`` (PyTorch's default init of that
+    layer, the start of train version 2; docs/method.md §3.2). A bad value raises ValueError (``pipeline.validation``
+    wording)."""
 
     network: NetworkConfig = field(default_factory=NetworkConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -60,6 +62,11 @@ class TrainConfig:
     seed: Int = Field(2022, ge=0)
     workers: Int = Field(0, ge=0)
     threads: Int = Field(1, ge=1)
+    qstn_start: Literal["identity", "default"] = "identity"
+
+
+# fields added after stores were keyed by the config: left out of its JSON at their default, so those keys stand
+_ADDED_DEFAULTS = {"qstn_start": "identity"}
 
 
 # Measured here (2 CPU cores): the cpu network takes 0.50 s per batch of 64 (127 patches/s), so 50 epochs of
@@ -110,7 +117,11 @@ def build_model(config: TrainConfig):
     from stages.model.network import Network
 
     torch.manual_seed(config.seed)
-    return Network(config.network)
+    model = Network(config.network)
+    if config.qstn_start == "default" and model.qstn is not None:
+        # drawn after the whole network, so every other layer starts as under the identity start
+        model.qstn.head[-1].reset_parameters()
+    return model
 
 
 def _append_csv(path: Path, rows: list[list[float]]) -> None:
@@ -213,4 +224,6 @@ def load_state(model, weights: np.ndarray, layout: list[dict]) -> None:
 
 
 def config_json(config: TrainConfig) -> dict:
-    return dataclasses.asdict(config)
+    """The config as JSON, without the added fields that hold their default (see ``_ADDED_DEFAULTS``)."""
+    return {name: value for name, value in dataclasses.asdict(config).items()
+            if name not in _ADDED_DEFAULTS or value != _ADDED_DEFAULTS[name]}

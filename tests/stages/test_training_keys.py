@@ -123,6 +123,29 @@ def test_an_epochs_override_scales_the_profiles_learning_rate_milestones():
     assert scaled_milestones((7,), 10, 1) == (1,)  # never the first epoch
 
 
+def test_the_qstns_default_start_rotates_and_only_a_set_value_enters_the_key(ws):
+    import torch
+
+    from stages.dag.train import TrainParams, label, train_config
+    from stages.training.trainer import build_model, config_json
+
+    identity = train_config(TrainParams(profile="cpu"))
+    default = train_config(TrainParams(profile="cpu", qstn_start="default"))
+    assert "qstn_start" not in config_json(identity) and config_json(default)["qstn_start"] == "default"
+    patch = torch.randn(4, 128, 3)
+    with torch.no_grad():
+        still = build_model(identity).eval().qstn(patch).rotation
+        turned = build_model(default).eval().qstn(patch).rotation
+    assert torch.allclose(still, torch.eye(3).expand(4, 3, 3), atol=1e-6)
+    assert (turned - torch.eye(3)).abs().amax() > 0.05  # PyTorch's init: a rotation away from the PCA frame
+    assert label(TrainParams(qstn_start="default")) == "Ours(N) [quick, QSTN default start]"
+    unset = _keys(ws, BASE)
+    assert _keys(ws, {**BASE, "train": {**BASE["train"], "qstn_start": "identity"}}) == unset
+    changed = _keys(ws, {**BASE, "train": {**BASE["train"], "qstn_start": "default"}})
+    differs = {unit.split(":")[0] for unit in unset if changed[unit] != unset[unit]}
+    assert "train" in differs and not differs & {"source", "knn", "global_sampling", "pca_frames", "confidence"}
+
+
 def test_profile_milestones_keep_the_profiles_steps_and_only_a_set_value_enters_the_key(ws):
     from stages.dag.train import TrainParams, label, train_config
 
