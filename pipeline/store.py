@@ -358,9 +358,12 @@ def verify_store(path: Path, key: str) -> None:
 
 
 class StoreReader:
-    """Read-only view of one complete store. ``reader[name]`` loads an array whole and checks its checksum, so a
-    damaged store is never silently used: a store of a cache found damaged is set aside as ``verify`` would, and
-    the SetAside error raised tells the run to recompute it (Workspace.run does, in a further pass)."""
+    """Read-only view of one complete store. ``reader[name]`` loads an array whole and checks it, so a damaged store
+    is never silently used: every chunk against its crc32c as zarr decodes it, the array's files against the sizes
+    the record lists (zarr would read a missing chunk as its fill value), and the store against a swap during the
+    read; a store written before the chunk checksums, against the array's recorded sha256 instead. A store found
+    damaged is set aside as ``verify`` would, and the SetAside error raised tells the run to recompute it
+    (Workspace.run does, in a further pass). ``verify`` and a pull still compare every array's sha256."""
 
     def __init__(self, path: Path, key: str):
         seal = seal_of(path, key)
@@ -403,13 +406,28 @@ class StoreReader:
     def _load(self, name: str) -> str | None:
         """Read ``name`` into the reader's cache; the problem in one line if it is unreadable or mismatched."""
         import zarr
+        from zarr.codecs import Crc32cCodec
 
+        recorded = self.record["arrays"][name]
         try:
-            data = zarr.open_group(store=str(self.path), mode="r")[name][...]
+            array = zarr.open_group(store=str(self.path), mode="r")[name]
+            data = array[...]
         except Exception as exc:  # any decode failure of a damaged chunk or metadata file means damaged
             return f"{self.path}: array {name!r} unreadable ({type(exc).__name__}: {exc})"
-        if array_digest(data) != self.record["arrays"][name]["sha256"]:
-            return f"{self.path}: array {name!r} does not match its recorded checksum"
+        if not any(isinstance(codec, Crc32cCodec) for codec in array.compressors):
+            if array_digest(data) != recorded["sha256"]:
+                return f"{self.path}: array {name!r} does not match its recorded checksum"
+        else:
+            # the chunks were checked as they were decoded; the whole-array sha256 would cost twice the read
+            files = {f: size for f, size in (self.record.get("files") or {}).items() if f.startswith(f"{name}/")}
+            gone = missing_file(self.path, {"files": files})
+            if gone is not None:
+                return f"{self.path}: array {name!r} damaged: {gone}"
+            if seal_of(self.path, self.key) != self._seal:
+                return f"{self.path}: array {name!r} read while another store replaced this one"
+            if (data.dtype.str, list(data.shape)) != (recorded["dtype"], list(recorded["shape"])):
+                return f"{self.path}: array {name!r} is {data.dtype.str} {data.shape}, recorded " \
+                       f"{recorded['dtype']} {tuple(recorded['shape'])}"
         data.setflags(write=False)
         self._cache[name] = data
         return None

@@ -3,6 +3,7 @@ or truncated chunk is seen by the plan (one stat per file) and a flipped byte by
 way the store is set aside and recomputed where a result needs it, by the run that found it, never used."""
 import json
 
+import numpy as np
 import pytest
 
 from pipeline.errors import StoreError
@@ -142,3 +143,33 @@ def test_the_cli_run_recomputes_a_damaged_input_and_says_so(ws, tmp_path):
     (line,) = [x for x in proc.stderr.splitlines() if x.startswith("recomputed after damage")]
     assert "(found by double:t/a)" in line and f"{key}.zarr" in line and "checksum" in line
     assert file_bytes(store) == expected
+
+
+def test_a_chunk_deleted_after_the_plan_fails_the_read_instead_of_reading_fill_values(ws):
+    store, key = _gen_store(ws)
+    reader = StoreReader(store, key)  # opened as a unit would open it, after its plan
+    _chunks(store)[2].unlink()
+    with pytest.raises(StoreError, match=r"array 'values' damaged: values/c/2/0 is missing; set aside as"):
+        reader["values"]
+
+
+def test_a_store_written_before_the_chunk_checksums_is_checked_by_its_sha256(tmp_path):
+    from unittest import mock
+
+    from zarr.codecs import BloscCodec
+
+    from pipeline import store as store_mod
+    from pipeline.stage import Output
+
+    path = tmp_path / "k.zarr"
+    values = np.arange(600, dtype=np.float32).reshape(200, 3)
+    with mock.patch.object(store_mod, "chunk_codecs", lambda: [BloscCodec(**store_mod.COMPRESSOR)]):
+        store_mod.publish(path, "k", "gen", (Output("values", ("N", 3), "float32", chunk_rows=64),),
+                          {"values": values}, {})
+    np.testing.assert_array_equal(StoreReader(path, "k")["values"], values)
+    chunk = sorted(p for p in (path / "values" / "c").rglob("*") if p.is_file())[0]
+    data = bytearray(chunk.read_bytes())
+    data[-1] ^= 0x01  # blosc's lz4 may still decode it: only the sha256 tells
+    chunk.write_bytes(bytes(data))
+    with pytest.raises(StoreError, match="does not match its recorded checksum"):
+        StoreReader(path, "k")["values"]
