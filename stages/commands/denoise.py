@@ -13,12 +13,10 @@ from pathlib import Path
 from pipeline.cli import Command
 from pipeline.errors import InputError, SetupError
 from pipeline.files import refuse_overwriting
-from stages.commands.estimate import report_planeless
-from stages.formats.cloud_io import input_help, output_files, output_help, output_suffixes, read_cloud, write_normals
-from stages.formats.model_file import load_model_file
+from stages.commands.estimate import chosen_model, read_planar_cloud, report_planeless
+from stages.formats.cloud_io import input_help, output_files, output_help, output_suffixes, write_normals
 from stages.ops.denoise import denoise_points
 from stages.ops.estimate import estimate_normals_checked
-from stages.ops.pca import cloud_degeneracy
 from stages.training.inference import cloud_normals
 
 
@@ -74,15 +72,8 @@ def _check(args: argparse.Namespace) -> Path:
 
 def cmd_denoise(args: argparse.Namespace, ws: None) -> int:
     out = _check(args)
-    model = None
-    if args.method == "model":
-        from stages import pretrained
-
-        model = load_model_file(args.checkpoint or pretrained.card(pretrained.DEFAULT).verified_file())
-    points = read_cloud(args.cloud)
-    degenerate = cloud_degeneracy(points)
-    if degenerate is not None:
-        raise InputError(f"{args.cloud}: {degenerate}: no plane fits it, so normals are undefined")
+    model = chosen_model(args)
+    points = read_planar_cloud(args.cloud)
     if args.neighbours > len(points):
         raise InputError(f"{args.cloud}: --neighbours {args.neighbours} exceeds its {len(points)} points")
     try:

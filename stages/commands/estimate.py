@@ -66,6 +66,25 @@ def _check_sizes(args: argparse.Namespace) -> None:
                          + (f" at --degree {args.degree}" if args.method == "jet" else "") + f" needs k >= {lowest}")
 
 
+def chosen_model(args: argparse.Namespace):
+    """The network of ``--method model`` (``--checkpoint`` or the shipped one), or None for another method."""
+    if args.method != "model":
+        return None
+    from stages import pretrained
+
+    return load_model_file(args.checkpoint or pretrained.card(pretrained.DEFAULT).verified_file())
+
+
+def read_planar_cloud(path: Path):
+    """The cloud (N,3) at ``path``, refused (InputError) where no plane fits the whole of it: every normal of such a
+    cloud would be arbitrary, and a written file of them reads as valid to whatever consumes it next."""
+    points = read_cloud(path)
+    degenerate = cloud_degeneracy(points)
+    if degenerate is not None:
+        raise InputError(f"{path}: {degenerate}: no plane fits it, so normals are undefined")
+    return points
+
+
 def report_planeless(args: argparse.Namespace, planeless) -> None:
     """Refuse (``--strict``) or flag in one stderr line the points whose neighbourhood has no plane: their normals
     are some unit vector orthogonal to the neighbourhood's line (any where its points coincide), valid-looking and
@@ -94,17 +113,8 @@ def cmd_estimate(args: argparse.Namespace, ws: None) -> int:
     if out.suffix.lower() not in OUTPUT_SUFFIXES:
         raise SetupError(f"--out {out}: unknown output format {out.suffix!r} (use {', '.join(OUTPUT_SUFFIXES)})")
     refuse_overwriting(output_files(out), [args.cloud])
-    model = None
-    if args.method == "model":
-        from stages import pretrained
-
-        model = load_model_file(args.checkpoint or pretrained.card(pretrained.DEFAULT).verified_file())
-    points = read_cloud(args.cloud)
-    # Refused, not warned about: every normal of such a cloud would be arbitrary, and a written file of them reads
-    # as valid to whatever consumes it next.
-    degenerate = cloud_degeneracy(points)
-    if degenerate is not None:
-        raise InputError(f"{args.cloud}: {degenerate}: no plane fits it, so normals are undefined")
+    model = chosen_model(args)
+    points = read_planar_cloud(args.cloud)
     err = Console(stderr=True)
     with Progress(console=err, disable=not err.is_terminal or len(points) <= BLOCK) as progress:
         task = progress.add_task(model.label if model else f"{args.method} k={args.k}", total=len(points))
