@@ -117,6 +117,13 @@ def parse_selector(text: str) -> tuple[str, dict[str, str]]:
     return family.strip(), wanted
 
 
+def parse_selectors(selectors: tuple[str, ...]) -> tuple[str, ...]:
+    """``selectors`` unchanged once each parses (``parse_selector``): a stage parameter's validator."""
+    for selector in selectors:
+        parse_selector(selector)
+    return selectors
+
+
 # family -> the names of the parameters its rows carry, for the families whose rows' values are known only once
 # computed; a provider declares its family here (``declare_family``), so that ``orient.sources`` is resolved
 # against every family at plan time.

@@ -26,7 +26,7 @@ from pydantic import Field, field_validator
 
 from pipeline.context import Context
 from pipeline.stage import Dep, Output, Params, Result, Stage
-from stages.normal_rows import KIND, Row, matches, parse_selector, rows_of
+from stages.normal_rows import KIND, Row, matches, parse_selectors, rows_of
 from stages.ops.denoise import denoise_points, plane_distance, sharp_features
 from stages.ops.knn import KnnIndex
 from stages.ops.metrics import rmse, unoriented_angles
@@ -54,9 +54,7 @@ class DenoiseParams(Params):
     @field_validator("sources")
     @classmethod
     def _selectors(cls, sources: tuple[str, ...]) -> tuple[str, ...]:
-        for selector in sources:
-            parse_selector(selector)
-        return sources
+        return parse_selectors(sources)
 
 
 OUTPUTS = (Output("points", ("M", "N", 3), "float32", chunks=(1, None, None)),

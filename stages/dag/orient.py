@@ -28,7 +28,7 @@ from pydantic import Field, field_validator
 from pipeline.context import Context
 from pipeline.errors import SetupError
 from pipeline.stage import Dep, Params, Result, Retired, Stage
-from stages.normal_rows import KIND, OUTPUT, Row, matches, parse_selector, rows_of, rows_result, unmatched
+from stages.normal_rows import KIND, OUTPUT, Row, matches, parse_selectors, rows_of, rows_result, unmatched
 from stages.ops.estimate import estimate_normals
 from stages.ops.orient_mst import graph_neighbours, orient_mst, orient_through_cloud, sign_correct
 from stages.selectors import is_test_shape
@@ -54,9 +54,7 @@ class OrientParams(Params):
     @field_validator("sources")
     @classmethod
     def _selectors(cls, sources: tuple[str, ...]) -> tuple[str, ...]:
-        for selector in sources:
-            parse_selector(selector)
-        return sources
+        return parse_selectors(sources)
 
 
 OUTPUTS = (OUTPUT,)
