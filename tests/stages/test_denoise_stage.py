@@ -6,7 +6,8 @@ import pytest
 
 from pipeline.api import Workspace
 from pipeline.errors import SetupError
-from stages.app import PIPELINE, SHIPPED_MANIFEST, main
+from stages.app import PIPELINE, main
+from tests.tiny import tiny_dataset
 
 FIELDS = "points: 2000\npidx: 100\ntrain: [torus]\ntest: [ball]\nanalytic: []\ntrain_noise: [0.0, 0.05]"
 BASE = {"knn": {"k": 128}, "global_sampling": {"r": 128}, "queries": {"pool": 100}, "train": {"epochs": 1}}
@@ -17,11 +18,7 @@ NOISY = "ball2k_noise_white_1.00e-01"
 
 @pytest.fixture(scope="module")
 def ws(tmp_path_factory) -> Workspace:
-    root = tmp_path_factory.mktemp("denoise")
-    manifest = root / "tiny.yaml"
-    manifest.write_text("datasets:\n  tiny:\n    kind: generated\n" + "".join(f"    {line}\n" for line in
-                                                                             FIELDS.splitlines()))
-    return Workspace(PIPELINE, [SHIPPED_MANIFEST, manifest], root / "cache")
+    return tiny_dataset(tmp_path_factory.mktemp("denoise"), FIELDS)[0]
 
 
 def test_no_unit_unless_columns_are_named(ws):

@@ -5,7 +5,7 @@ import pytest
 
 from pipeline.api import Workspace
 from pipeline.errors import SetupError
-from stages.app import PIPELINE, SHIPPED_MANIFEST
+from tests.tiny import tiny_dataset
 
 FIELDS = "points: 2000\npidx: 80\ntrain: [torus]\ntest: [d20]\nanalytic: []\ntrain_noise: [0.0, 0.05]"
 BASE = {"knn": {"k": 128}, "global_sampling": {"r": 128}, "queries": {"pool": 100}, "train": {"epochs": 1}}
@@ -14,11 +14,7 @@ CLEAN, NOISY = "torus2k", "torus2k_noise_white_5.00e-02"
 
 @pytest.fixture(scope="module")
 def ws(tmp_path_factory) -> Workspace:
-    root = tmp_path_factory.mktemp("subset")
-    manifest = root / "tiny.yaml"
-    manifest.write_text("datasets:\n  tiny:\n    kind: generated\n" + "".join(f"    {line}\n" for line in
-                                                                             FIELDS.splitlines()))
-    return Workspace(PIPELINE, [SHIPPED_MANIFEST, manifest], root / "cache")
+    return tiny_dataset(tmp_path_factory.mktemp("subset"), FIELDS)[0]
 
 
 def _with_columns(columns) -> dict:
