@@ -211,6 +211,16 @@ class Workspace:
         report.recovered = recovered
         return report
 
+    def _stage_set(self, names: Iterable[str] | None, option: str) -> set[str] | None:
+        """``names`` as a set (None stays None), or SetupError ``OPTION NAME: unknown stage`` for one that is none."""
+        if names is None:
+            return None
+        chosen = set(names)
+        for name in sorted(chosen):
+            if name not in self.pipeline.stage_names:
+                raise SetupError(f"{option} {name}: unknown stage (stages: {', '.join(self.pipeline.stage_names)})")
+        return chosen
+
     def transfer(self, direction: Literal["push", "pull"], remote: Remote, datasets: Iterable[str] | None = None,
                  only: Iterable[str] = (), params: Mapping[str, Mapping[str, Any]] | None = None,
                  stages: Iterable[str] | None = None, on_done=None) -> list[Transfer]:
@@ -219,10 +229,7 @@ class Workspace:
         ``on_done(transfer)`` is called after each. A pulled store is checked before it is published: one that fails
         is refused (its error kept) and the others go on. A remote that cannot be reached stops it
         (RemoteUnavailable)."""
-        wanted = None if stages is None else set(stages)
-        for name in sorted(wanted or ()):
-            if name not in self.pipeline.stage_names:
-                raise SetupError(f"--stage {name}: unknown stage (stages: {', '.join(self.pipeline.stage_names)})")
+        wanted = self._stage_set(stages, "--stage")
         out = []
         plan = self.plan(datasets, only, params=params, lazy=False)
         if direction == "pull":
@@ -356,10 +363,7 @@ class Workspace:
         references. Datasets that cannot be resolved keep what their unit records reference. ``keep_stages``: keep
         referenced stores of these stages only (e.g. the pipeline's ``results``), dropping intermediate ones, which
         the lazy plan recomputes only where a unit that runs needs them."""
-        kept_stages = None if keep_stages is None else set(keep_stages)
-        for name in sorted(kept_stages or ()):
-            if name not in self.pipeline.stage_names:
-                raise SetupError(f"gc --keep {name}: unknown stage (stages: {', '.join(self.pipeline.stage_names)})")
+        kept_stages = self._stage_set(keep_stages, "gc --keep")
         keep: set[str] = set()
         for name in sorted(self.manifest.datasets):
             try:
