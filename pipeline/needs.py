@@ -65,7 +65,6 @@ def lazy_plan(plan: Sequence[PlanItem], only: frozenset[str],
     return [out[item.unit] for item in plan]
 
 
-
 def recovery_plan(plan: Sequence[PlanItem], done: set[Unit], broken: set[Unit],
                   complete: Callable[[PlanItem], bool]) -> list[PlanItem]:
     """The plan of a run's next pass, after some of its units found an input damaged and set it aside.
@@ -84,9 +83,10 @@ def recovery_plan(plan: Sequence[PlanItem], done: set[Unit], broken: set[Unit],
     computes: set[Unit] = set()
     out: dict[Unit, PlanItem] = {}
     for item in reversed(plan):
-        needed = item.unit in redo or (item.unit not in blocked and not complete(item)
+        present = complete(item)  # a file-system look per store: once
+        needed = item.unit in redo or (item.unit not in blocked and not present
                                        and any(u in computes for u in readers.get(item.unit, ())))
-        if item.unit in done or (item.action == "reuse" and complete(item)):
+        if item.unit in done or (item.action == "reuse" and present):
             out[item.unit] = item if item.action == "reuse" else dataclasses.replace(item, action="reuse")
         elif needed:
             computes.add(item.unit)
