@@ -2,6 +2,10 @@
 
 Test shapes: their ``.pidx`` points, in file order. Training shapes: a seeded pool of ``pool`` distinct points
 (all points when the cloud is smaller or ``pool`` is ``all``), sorted for locality of the later gathers.
+
+The ids depend on the cloud's role in its dataset, and one cloud may be a training cloud of one dataset and a test
+cloud of another (synth-val tests on synth's training clouds) in one cache, so the role is part of the key
+(``key_extra``): the test role's only, so that every training unit keeps the key it had before the role was keyed.
 """
 from __future__ import annotations
 
@@ -12,6 +16,7 @@ import numpy as np
 from pydantic import Field
 
 from pipeline.context import Context
+from pipeline.datasets import DatasetView
 from pipeline.stage import Dep, Output, Params, Result, Stage
 from pipeline.validation import SEED_MAX
 
@@ -46,5 +51,10 @@ def compute(ctx: Context, params: QueriesParams) -> Result:
     return Result({"ids": ids}, {"role": role})
 
 
-STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=QueriesParams, deps=(Dep("source"),),
+def role_key(view: DatasetView, shape: str | None, params: QueriesParams) -> dict | None:
+    """{"role": "test"} for a cloud this dataset tests on, None (nothing added to the key) for a training cloud."""
+    return None if view.in_group(shape, "train") else {"role": "test"}
+
+
+STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=QueriesParams, deps=(Dep("source"),), key_extra=role_key,
               description="query ids: pidx for test shapes, a seeded pool for training shapes")
