@@ -71,6 +71,19 @@ datasets:
     seed: 0
     paper_block: PCPNet
 
+  # For choosing settings (patch reach, schedules) without looking at synth's test clouds: six of synth's nine
+  # training shapes to train on, the other three as its test columns. Its clouds are synth's clouds of those names
+  # (same points and seed), so their stores are shared.
+  synth-val:
+    kind: generated
+    description: validation split of synth's training shapes (6 train, 3 held out), for choosing settings
+    points: 100000
+    seed: 0
+    paper_block: PCPNet
+    train: [machined_part, blob, cross_boxes, ellipsoid, torus, wavy_sheet]
+    test: [torus_knot, gear, cup]
+    analytic: []
+
   # The same structure at 20k points with fewer shapes: the quick default job and what tests use.
   synth-mini:
     kind: generated

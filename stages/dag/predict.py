@@ -25,7 +25,7 @@ from stages.selectors import is_test_shape
 from stages.training.inference import load_network, predict_normals
 from stages.training.shape_inputs import shape_arrays
 from stages.training.threads import torch_build
-from stages.training.trainer import global_points, patch_points
+from stages.training.trainer import global_points, patch_points, reached_neighbours
 
 NAME = "predict"
 # bumped whenever the same inputs would give other bytes, so no store of other code is reused (the git log of this
@@ -41,13 +41,14 @@ class PredictParams(Params):
 def compute(ctx: Context, params: PredictParams) -> Result:
     trained = ctx.load("train")
     network = trained.attrs["config"]["network"]
-    k, r = network["patch_points"], network["global_points"]
+    k, r, reach = network["patch_points"], network["global_points"], network.get("patch_reach", 1)
     frames = ctx.load("pca_frames")
-    if frames.attrs["k"] != k:  # the plan sizes the frames by the model's train.profile: stores of another plan
+    # the plan sizes the frames by the model's train.profile: stores of another plan (a reaching patch computes its own)
+    if reach == 1 and frames.attrs["k"] != k:
         raise InputError(f"{ctx.member}: the network ({trained.attrs['label']}) reads {k}-point patches, but this "
                          f"dataset's frames are for {frames.attrs['k']} points: give -p train.profile as the model "
                          f"was trained")
-    arrays = shape_arrays(ctx.load, k, r, draws=1)
+    arrays = shape_arrays(ctx.load, k, r, draws=1, reach=reach)
     normals = predict_normals(load_network(trained), arrays, network["global_branch"])
     return rows_result([Row("network", train=trained.attrs["label"])], normals[None], len(normals))
 
@@ -76,7 +77,9 @@ def has_model(view: DatasetView, params: PredictParams) -> bool:
 declare_family("network")  # its rows carry no parameters: ``network`` selects them all
 
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=PredictParams, key_extra=key_extra,
-              deps=(Dep("source"), Dep("queries"), Dep("knn"),
+              deps=(Dep("source"), Dep("queries"),
+                    Dep("knn", derive=(Derived("k", ("train.profile", "train.reach"), reached_neighbours,
+                                               at_least=True),)),
                     Dep("global_sampling", derive=(Derived("r", ("train.profile",), global_points, at_least=True),
                                                    Derived("keep", ("train.profile",), global_points, at_least=True))),
                     Dep("pca_frames", derive=(Derived("k", ("train.profile",), patch_points),)),

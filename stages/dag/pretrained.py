@@ -43,7 +43,8 @@ def row_label(card: pretrained.Card) -> str:
 def compute(ctx: Context, params: PretrainedParams) -> Result:
     card = pretrained.card(params.model)
     model_file = load_model_file(card.verified_file())
-    arrays = shape_arrays(ctx.load, card.patch_points, card.global_points, draws=1, frames="computed")
+    arrays = shape_arrays(ctx.load, card.patch_points, card.global_points, draws=1, frames="computed",
+                          reach=card.patch_reach)
     network = network_from_parts(model_file.network, model_file.weights, model_file.layout)
     normals = predict_normals(network, arrays, model_file.network["global_branch"])
     return rows_result([Row("network", train=row_label(card))], normals[None], len(normals))
@@ -57,8 +58,12 @@ def model_files(view: DatasetView, shape: str | None, params: PretrainedParams) 
     return {} if params.model is None else {params.model: pretrained.card(params.model).file}
 
 
-def patch_points(model: str | None) -> int | None:
-    return None if model is None else pretrained.card(model).patch_points
+def reached_neighbours(model: str | None) -> int | None:
+    """The neighbours the shipped network's patches span: knn.k's lower bound."""
+    if model is None:
+        return None
+    card = pretrained.card(model)
+    return card.patch_points * card.patch_reach
 
 
 def global_points(model: str | None) -> int | None:
@@ -74,7 +79,8 @@ declare_family("network")  # its rows carry no parameters: ``network`` selects t
 
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=PretrainedParams, key_extra=key_extra,
               input_files=model_files,
-              deps=(Dep("source"), Dep("queries"), Dep("knn", derive=(Derived("k", ("model",), patch_points, True),)),
+              deps=(Dep("source"), Dep("queries"),
+                    Dep("knn", derive=(Derived("k", ("model",), reached_neighbours, True),)),
                     Dep("global_sampling", derive=(Derived("r", ("model",), global_points, True),
                                                    Derived("keep", ("model",), global_points, True)))),
               applies=is_test_shape, enabled=has_model, provides=(KIND,),

@@ -28,6 +28,7 @@ the whole setting the profile and params resolve to.
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -35,11 +36,14 @@ from pydantic import Field
 
 from pipeline.context import Context
 from pipeline.datasets import DatasetView
-from pipeline.errors import SetupError
+from pipeline.errors import InputError, SetupError
 from pipeline.stage import Dep, Derived, Output, Params, Result, Stage, added_field
 from pipeline.validation import SEED_MAX
+from stages import pretrained
 from stages.datasets import NOISE_COLUMNS
+from stages.formats.model_file import ModelFile, load_model_file
 from stages.naming import parse_shape_name
+from stages.training.init_model import network_mismatch
 from stages.training.shape_inputs import shape_arrays
 from stages.training.stream import TrainingShape
 from stages.training.threads import torch_build
@@ -51,6 +55,7 @@ from stages.training.trainer import (
     flatten_state,
     global_points,
     patch_points,
+    reached_neighbours,
     train,
 )
 
@@ -78,6 +83,12 @@ class TrainParams(Params):
     qstn_start: Literal["identity", "default"] = added_field(
         "identity", description="'default': the QSTN's last layer keeps PyTorch's default init (train version 2's "
                                 "start) instead of starting at no rotation")
+    reach: int = added_field(
+        1, ge=1, le=8, description="the local patch's K points span the reach x K nearest: the K - K // 2 nearest and "
+                                   "K // 2 spread over the rest (1: the K nearest, the paper's patch)")
+    init: str | None = added_field(
+        None, description="a model file (normals export-model) or a shipped network's name: training starts from its "
+                          "weights (fine-tuning); its network must be the one this run trains")
     milestones: Literal["scaled", "profile"] = added_field(
         "scaled", description="with epochs set, 'scaled' moves the profile's learning-rate steps to the same "
                               "fractions of the run; 'profile' keeps them at the profile's epochs")
@@ -116,6 +127,10 @@ def label(params: TrainParams) -> str:
         notes.append("profile LR steps")
     if params.qstn_start != "identity":
         notes.append("QSTN default start")
+    if params.reach != 1:
+        notes.append(f"reach {params.reach}x")
+    if params.init is not None:
+        notes.append(f"from {Path(params.init).stem}")
     return name + (f" [{', '.join(notes)}]" if notes else "")
 
 
@@ -125,7 +140,8 @@ def train_config(params: TrainParams) -> TrainConfig:
     stopping at the first, so rows trained under one budget are compared at the end of their schedules.
     ``milestones="profile"`` keeps the profile's epochs instead (a run shorter than them never steps down)."""
     base = PROFILES[params.profile]
-    network = dataclasses.replace(base.network, global_branch=params.global_branch, qstn=params.qstn)
+    network = dataclasses.replace(base.network, global_branch=params.global_branch, qstn=params.qstn,
+                                  patch_reach=params.reach)
     loss = dataclasses.replace(base.loss, consistency=params.consistency,
                                **({} if params.lambda_z is None else {"lambda_z": params.lambda_z}))
     epochs = params.epochs or base.epochs
@@ -146,7 +162,7 @@ def load_training_shape(ctx: Context, shape: str, config: TrainConfig, params: T
     """One shape's arrays for the stream: patches of the first K neighbours, global samples of the first R draws (the
     plan made pca_frames.k = K and global_sampling.r, keep >= R, so the stores fit)."""
     arrays = shape_arrays(lambda stage: ctx.load(stage, shape), config.network.patch_points,
-                          config.network.global_points, targets=params.target)
+                          config.network.global_points, targets=params.target, reach=config.network.patch_reach)
     if params.weighting == "none":
         weight = np.ones(len(arrays.ids), np.float32)
     else:
@@ -158,7 +174,8 @@ def compute(ctx: Context, params: TrainParams) -> Result:
     config = train_config(params)
     shapes = ctx.dep_members("source")
     data = [load_training_shape(ctx, s, config, params) for s in shapes]
-    model, log = train(data, config, ctx.workdir(), ctx.logdir() / "log.csv")
+    start = None if params.init is None else fitting_model(init_path(params.init), config.network)
+    model, log = train(data, config, ctx.workdir(), ctx.logdir() / "log.csv", init=start)
     weights, layout = flatten_state(model)
     return Result({"weights": weights, "log": np.ascontiguousarray(log[:, :len(REPRODUCIBLE_COLUMNS)])},
                   {"layout": layout, "config": config_json(config), "label": label(params),
@@ -170,7 +187,9 @@ def confidence_read(params: TrainParams) -> tuple[str, ...]:
     return {"c_s": ("sigma_s",), "c_n": ("sigma_n",), "none": ()}[params.weighting]
 
 
-_DEPS = (*(Dep(name, select=training_shapes) for name in ("source", "queries", "knn", "twin_match")),
+_DEPS = (*(Dep(name, select=training_shapes) for name in ("source", "queries", "twin_match")),
+         Dep("knn", select=training_shapes, derive=(Derived("k", ("profile", "reach"), reached_neighbours,
+                                                            at_least=True),)),
          Dep("global_sampling", select=training_shapes,
              derive=(Derived("r", ("profile",), global_points, at_least=True),
                      Derived("keep", ("profile",), global_points, at_least=True))),
@@ -184,6 +203,44 @@ def key_extra(view: DatasetView, shape: str | None, params: TrainParams) -> dict
     return {"config": config_json(train_config(params)), **torch_build(uses_cuda=True)}
 
 
+def init_path(init: str) -> Path:
+    """The model file ``train.init`` names: a shipped network's (checked against its card) or a path; SetupError if
+    it names neither."""
+    if init in pretrained.names():
+        try:
+            return pretrained.card(init).verified_file()
+        except InputError as exc:
+            raise SetupError(f"train.init={init}: {exc}") from None
+    path = Path(init).expanduser()
+    if not path.is_file():
+        raise SetupError(f"train.init={init}: no such model file, nor a shipped network "
+                         f"(shipped: {', '.join(pretrained.names()) or 'none'})")
+    return path.resolve()
+
+
+def fitting_model(path: Path, network) -> ModelFile:
+    """The model file at ``path`` if its network is ``network``; SetupError naming the file and what differs (or
+    that it is no model file) otherwise."""
+    try:
+        model = load_model_file(path)
+    except InputError as exc:
+        raise SetupError(str(exc)) from None
+    mismatch = network_mismatch(dict(model.network), network)
+    if mismatch is not None:
+        raise SetupError(f"{path}: {mismatch}: train.init needs a model of the same profile and switches")
+    return model
+
+
+def init_file(view: DatasetView, shape: str | None, params: TrainParams) -> dict[str, Path]:
+    """The model file training starts from, checked when the plan is made to fit the network this unit trains
+    (``stages.training.init_model``); none unless ``init`` is set, so no other key changes."""
+    if params.init is None:
+        return {}
+    path = init_path(params.init)
+    fitting_model(path, train_config(params).network)
+    return {"init": path}
+
+
 def has_training_shapes(view: DatasetView, member: None) -> bool:
     """A dataset gets a train unit only where it has training shapes (a test-only dataset reads another's)."""
     return bool(view.groups.get("train"))
@@ -191,5 +248,5 @@ def has_training_shapes(view: DatasetView, member: None) -> bool:
 
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=TrainParams, deps=_DEPS, scope="global",
               applies=has_training_shapes,
-              key_extra=key_extra,
+              key_extra=key_extra, input_files=init_file,
               description="the two-branch network trained with confidence weights")

@@ -28,7 +28,9 @@ class NetworkConfig:
     fusion_width > position_width + code. encoder_width: PointEncoder output width (its PileConvs run at twice
     it). decoder_width, attention_width: fusion/decoder width and the attention query/value width.
     qstn_widths: ``QSTN`` widths, 5 ints >= 1. global_branch: False drops the global encoder (Table 4 "single
-    branch"). qstn: False replaces the QSTN by the identity (Table 4 without "+ QSTN").
+    branch"). qstn: False replaces the QSTN by the identity (Table 4 without "+ QSTN"). patch_reach: the local
+    patch's K points span the query's patch_reach x K nearest (``stages.ops.patches.patch_ranks``; 1: the K nearest,
+    the paper's patch; docs/method.md §2.3).
     Every width and count is an int >= 1 unless a larger minimum is given; a bad value raises ValueError
     (``pipeline.validation`` wording).
     """
@@ -48,6 +50,7 @@ class NetworkConfig:
     qstn_widths: tuple[Annotated[Int, Field(ge=1)], ...] = Field(PAPER_WIDTHS, min_length=5, max_length=5)
     global_branch: bool = True
     qstn: bool = True
+    patch_reach: Int = Field(1, ge=1, le=64)
 
     @model_validator(mode="after")
     def _check_sizes(self) -> NetworkConfig:

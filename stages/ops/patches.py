@@ -186,6 +186,24 @@ class PatchSource:
                      neighbour_normals=_turn(close, frames, fused=m > 1), frames=frames)
 
 
+def patch_ranks(k: int, reach: int) -> np.ndarray:
+    """The neighbour ranks of a K-point patch that reaches to its query's ``reach`` x K nearest points: the nearest
+    K - K // 2 whole, then K // 2 spread evenly over the ranks after them up to reach x K - 1, so that the network sees
+    the surface near the query at full density and, sparser, as far as a wide PCA would (docs/method.md §2.3).
+
+    Args:
+        k: K, points per patch, >= 2. reach: >= 1; 1 gives the K nearest, ranks 0..K-1.
+
+    Returns:
+        (K,) int64, strictly increasing: [j] the rank (0 the query) of patch row j among the query's neighbours.
+    """
+    check("k", k, int_in(2, None))
+    check("reach", reach, int_in(1, None))
+    near = k - k // 2
+    far = np.round(np.linspace(near, reach * k - 1, k - near)).astype(np.int64)
+    return np.concatenate([np.arange(near, dtype=np.int64), far])
+
+
 def _gather(quads, idx, centre=None):
     """Points gathered channel-first, so that the passes after it run over contiguous rows.
 

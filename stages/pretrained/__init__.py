@@ -23,7 +23,8 @@ DEFAULT = "ours_n_cpu_synth"
 class Card:
     """name; file: the model file; sha256 of it; label: the table row name; patch_points K and global_points R of
     the network; r_prime: the global draws' size it was trained on; accuracy: {dataset: {column: RMSE}};
-    trained: how it was made (dataset, command, keys)."""
+    trained: how it was made (dataset, command, keys); patch_reach: the patches span the patch_reach x K nearest
+    (``stages.ops.patches.patch_ranks``; 1 on a card that does not say)."""
 
     name: str
     file: Path
@@ -34,6 +35,7 @@ class Card:
     r_prime: int
     accuracy: dict[str, dict[str, float]]
     trained: dict[str, Any]
+    patch_reach: int = 1
 
     def verified_file(self) -> Path:
         """The model file, after checking it against the card's digest (InputError if it differs or is gone)."""
@@ -58,4 +60,5 @@ def card(name: str, folder: Path | None = None) -> Card:
         raise SetupError(f"no shipped model {name!r} (shipped: {known})")
     data = json.loads(path.read_text())
     return Card(name, path.with_name(data["file"]), data["sha256"], data["label"], data["patch_points"],
-                data["global_points"], data["r_prime"], data.get("accuracy", {}), data.get("trained", {}))
+                data["global_points"], data["r_prime"], data.get("accuracy", {}), data.get("trained", {}),
+                data.get("patch_reach", 1))

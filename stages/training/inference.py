@@ -25,7 +25,7 @@ from pipeline.interrupts import check_interrupted
 from stages.formats.model_file import ModelFile
 from stages.ops.global_sampling import global_sample
 from stages.ops.knn import KnnIndex
-from stages.ops.patches import PatchSource, ShapeArrays
+from stages.ops.patches import PatchSource, ShapeArrays, patch_ranks
 from stages.ops.pca import pca_frames
 from stages.training.threads import fixed_threads
 
@@ -86,8 +86,10 @@ def cloud_normals(points: np.ndarray, model_file: ModelFile, *, seed: int | Sequ
 
     network = model_file.network
     k, r = network["patch_points"], network["global_points"]
-    if len(points) < k:
-        raise ValueError(f"the model's patches have {k} points; the cloud has only {len(points)}")
+    reach = network.get("patch_reach", 1)
+    if len(points) < reach * k:
+        raise ValueError(f"the model's patches span {reach * k} points; the cloud has only {len(points)}")
+    ranks = patch_ranks(k, reach)
     model = network_from_parts(network, model_file.weights, model_file.layout)
     index = KnnIndex(points)
     order = index.locality_order(np.arange(len(points), dtype=np.int64))
@@ -95,10 +97,11 @@ def cloud_normals(points: np.ndarray, model_file: ModelFile, *, seed: int | Sequ
 
     def block(start: int) -> tuple[np.ndarray, np.ndarray]:
         ids = order[start:start + BLOCK]
-        found = index.query(ids, k, workers=1)
+        found = index.query(ids, reach * k, workers=1)
+        knn = found.idx if reach == 1 else np.ascontiguousarray(found.idx[:, ranks])
         radius = found.dist[:, -1]
         sample = global_sample(points, ids, model_file.r_prime, keep=r, draws=1, seed=seed, workers=1)
-        arrays = ShapeArrays(points, zeros, ids, found.idx, radius, pca_frames(points, found.idx, radius),
+        arrays = ShapeArrays(points, zeros, ids, knn, radius, pca_frames(points, knn, radius),
                              np.ascontiguousarray(sample.idx[:, :, :r]), sample.dmax)
         return ids, predict_normals(model, arrays, network["global_branch"])
 

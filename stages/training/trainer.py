@@ -67,6 +67,7 @@ class TrainConfig:
 
 # fields added after stores were keyed by the config: left out of its JSON at their default, so those keys stand
 _ADDED_DEFAULTS = {"qstn_start": "identity"}
+_ADDED_NETWORK_DEFAULTS = {"patch_reach": 1}
 
 
 # Measured here (2 CPU cores): the cpu network takes 0.50 s per batch of 64 (127 patches/s), so 50 epochs of
@@ -90,6 +91,12 @@ PROFILES = {
 def patch_points(profile: str) -> int:
     """K of ``profile``'s network: pca_frames.k for every shape the model reads."""
     return PROFILES[profile].network.patch_points
+
+
+def reached_neighbours(profile: str, reach: int) -> int:
+    """The neighbours a patch of ``profile``'s K reaching ``reach`` x K reads (``patch_ranks``): knn.k's lower
+    bound."""
+    return reach * patch_points(profile)
 
 
 def global_points(profile: str) -> int:
@@ -132,20 +139,26 @@ def _append_csv(path: Path, rows: list[list[float]]) -> None:
         fh.writelines(",".join(f"{v:.6g}" for v in row) + "\n" for row in rows)
 
 
-def train(shapes: Sequence[TrainingShape], config: TrainConfig, workdir: Path, log_csv: Path | None = None):
+def train(shapes: Sequence[TrainingShape], config: TrainConfig, workdir: Path, log_csv: Path | None = None,
+          init=None):
     """Train on ``shapes``; returns (model in eval mode on the CPU, log (S, len(LOG_COLUMNS)) float64). Each
-    finished epoch's rows are appended to ``log_csv`` (with header), so a long run can be watched."""
+    finished epoch's rows are appended to ``log_csv`` (with header), so a long run can be watched. ``init``: a
+    ``ModelFile`` of ``config.network`` whose weights the run starts from (fine-tuning) instead of the seeded
+    initialisation; a resumed run starts from its checkpoint either way."""
     with fixed_threads(config.threads):
-        return _train(shapes, config, workdir, log_csv)
+        return _train(shapes, config, workdir, log_csv, init)
 
 
-def _train(shapes: Sequence[TrainingShape], config: TrainConfig, workdir: Path, log_csv: Path | None):
+def _train(shapes: Sequence[TrainingShape], config: TrainConfig, workdir: Path, log_csv: Path | None, init):
     import torch
 
     from stages.model.losses import LossTargets, total_loss
 
     device = _device()
-    model = build_model(config).to(device)
+    model = build_model(config)
+    if init is not None:
+        load_state(model, init.weights, init.layout)
+    model = model.to(device)
     optimiser = torch.optim.Adam(model.parameters(), lr=config.lr)
     schedule = torch.optim.lr_scheduler.LambdaLR(
         optimiser, lambda epoch: max(config.gamma ** sum(epoch >= m for m in config.milestones),
@@ -224,6 +237,11 @@ def load_state(model, weights: np.ndarray, layout: list[dict]) -> None:
 
 
 def config_json(config: TrainConfig) -> dict:
-    """The config as JSON, without the added fields that hold their default (see ``_ADDED_DEFAULTS``)."""
-    return {name: value for name, value in dataclasses.asdict(config).items()
-            if name not in _ADDED_DEFAULTS or value != _ADDED_DEFAULTS[name]}
+    """The config as JSON, without the added fields, its own or its network's, that hold their default (see
+    ``_ADDED_DEFAULTS``)."""
+    def kept(value: dict, added: dict) -> dict:
+        return {name: v for name, v in value.items() if name not in added or v != added[name]}
+
+    json = kept(dataclasses.asdict(config), _ADDED_DEFAULTS)
+    json["network"] = kept(json["network"], _ADDED_NETWORK_DEFAULTS)
+    return json

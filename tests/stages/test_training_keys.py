@@ -65,7 +65,7 @@ def test_the_profile_alone_sets_the_patch_size_plan_wide(ws):
     ({"global_sampling": {"r": 100}},
      "-p global_sampling.r=100 conflicts with train.profile=cpu, which needs global_sampling.r >= 192"),
     ({"knn": {"k": 100}},
-     "-p knn.k=100 conflicts with pca_frames.k=128 (from train.profile=cpu), which needs knn.k >= 128"),
+     "-p knn.k=100 conflicts with train.profile=cpu, train.reach=1, which needs knn.k >= 128"),
 ])
 def test_a_setting_the_profile_cannot_read_is_refused_at_plan_time(ws, extra, message):
     params = {**CPU, **{stage: {**CPU.get(stage, {}), **values} for stage, values in extra.items()}}
@@ -218,3 +218,23 @@ def test_a_test_only_dataset_sizes_its_inputs_by_the_model_it_reads(tmp_path, ca
     assert all(i["derived"]["k"] == "dataset 'paper' train.profile=paper" for i in frames)
     assert draws and {i["params"]["keep"] for i in draws} == {global_points("paper")}
     assert all(i["params"]["r"] >= global_points("paper") for i in draws)
+
+
+def test_a_reaching_patch_needs_its_neighbours_and_only_a_set_value_enters_the_key(ws):
+    from stages.dag.train import TrainParams, label, train_config
+    from stages.training.trainer import config_json
+
+    assert "patch_reach" not in config_json(train_config(TrainParams(profile="cpu")))["network"]
+    assert config_json(train_config(TrainParams(profile="cpu", reach=4)))["network"]["patch_reach"] == 4
+    assert label(TrainParams(profile="cpu", reach=4)) == "Ours(N) [cpu, reach 4x]"
+    with pytest.raises(SetupError) as err:
+        ws.plan(["tiny"], params=_with(BASE, "train", reach=2))
+    assert str(err.value) == ("-p knn.k=128 conflicts with train.profile=quick, train.reach=2, which needs "
+                              "knn.k >= 256")
+    wide = _with(BASE, "knn", k=256)
+    unset = _keys(ws, wide)
+    assert _keys(ws, _with(wide, "train", reach=1)) == unset
+    changed = _keys(ws, _with(wide, "train", reach=2))
+    differs = {unit.split(":")[0] for unit in unset if changed[unit] != unset[unit]}
+    assert {"train", "predict", "evaluate"} <= differs
+    assert not differs & {"source", "knn", "global_sampling", "pca_frames", "confidence"}

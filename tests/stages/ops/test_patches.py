@@ -118,3 +118,31 @@ def test_inconsistent_arrays_are_refused():
     s = _shape()
     with pytest.raises(ValueError, match=r"frames must have shape \(30, 3, 3\)"):
         ShapeArrays(s.points, s.normals, s.ids, s.knn, s.kth, s.frames[:3], s.global_idx, s.dmax)
+
+
+@pytest.mark.parametrize("k", [2, 3, 16, 128, 129])
+def test_a_patch_of_reach_one_is_the_k_nearest(k):
+    from stages.ops.patches import patch_ranks
+
+    assert np.array_equal(patch_ranks(k, 1), np.arange(k))
+
+
+@pytest.mark.parametrize(("k", "reach"), [(16, 2), (128, 4), (129, 3), (128, 8)])
+def test_a_reaching_patch_keeps_the_nearest_half_whole_and_ends_at_its_reach(k, reach):
+    from stages.ops.patches import patch_ranks
+
+    ranks = patch_ranks(k, reach)
+    near = k - k // 2
+    assert len(ranks) == k and np.all(np.diff(ranks) > 0)  # K distinct ranks, sorted by distance
+    assert np.array_equal(ranks[:near], np.arange(near)) and ranks[-1] == reach * k - 1
+    gaps = np.diff(ranks[near:])
+    assert gaps.max() - gaps.min() <= 1  # the far half evenly spaced (rounded)
+
+
+def test_a_patch_rank_count_or_reach_out_of_range_is_refused():
+    from stages.ops.patches import patch_ranks
+
+    with pytest.raises(ValueError, match="reach"):
+        patch_ranks(16, 0)
+    with pytest.raises(ValueError, match="k"):
+        patch_ranks(1, 2)

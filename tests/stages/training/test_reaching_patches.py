@@ -1,0 +1,57 @@
+"""Patches that reach past their K nearest (``train.reach``): the stage inputs and a user's scan take the same ranks of
+the same neighbours, with the radius and the PCA frame of the points the network sees."""
+import numpy as np
+import pytest
+
+from stages.ops.patches import patch_ranks
+from stages.ops.pca import pca_frames
+from stages.training.shape_inputs import shape_arrays
+
+
+def _stores(points: np.ndarray, ids: np.ndarray, k: int) -> dict:
+    order = np.argsort(np.linalg.norm(points[None] - points[ids][:, None], axis=2), axis=1, kind="stable")
+    rng = np.random.default_rng(1)
+    return {"source": {"points": points, "normals": np.tile(np.float32([0, 0, 1]), (len(points), 1))},
+            "knn": {"idx": order[:, :k].astype(np.int32)}, "queries": {"ids": ids},
+            "global_sampling": {"idx": rng.integers(0, len(points), (1, len(ids), 8)).astype(np.int32),
+                                "dmax": np.ones(len(ids), np.float32)}}
+
+
+def test_a_reaching_patch_takes_its_ranks_with_their_radius_and_frame():
+    points = np.random.default_rng(0).normal(size=(300, 3)).astype(np.float32)
+    ids = np.arange(0, 300, 30)
+    stores = _stores(points, ids, 64)
+    arrays = shape_arrays(stores.__getitem__, 16, 8, reach=4)
+    expected = stores["knn"]["idx"][:, patch_ranks(16, 4)]
+    radius = np.linalg.norm(points[expected[:, -1]] - points[ids], axis=1)
+    assert np.array_equal(arrays.knn, expected) and expected[:, -1].tolist() == stores["knn"]["idx"][:, 63].tolist()
+    assert np.allclose(arrays.kth, radius, rtol=1e-6)
+    assert np.array_equal(arrays.frames, pca_frames(points, expected, arrays.kth))
+
+
+def test_a_knn_store_narrower_than_the_reach_is_refused_naming_the_fix():
+    points = np.random.default_rng(0).normal(size=(100, 3)).astype(np.float32)
+    stores = _stores(points, np.arange(5), 32)
+    with pytest.raises(ValueError, match=r"reach 4 x 16 = 64 neighbours, but the knn store holds 32: give "
+                                         r"-p knn.k=64 or more"):
+        shape_arrays(stores.__getitem__, 16, 8, reach=4)
+
+
+def test_a_scan_gets_the_patches_the_stages_build(monkeypatch):
+    """``cloud_normals`` (``normals estimate``) queries reach x K neighbours and keeps the same ranks."""
+    from stages.training import inference
+
+    points = np.random.default_rng(2).normal(size=(400, 3)).astype(np.float32)
+    seen = []
+    monkeypatch.setattr(inference, "network_from_parts", lambda *a: None)
+    monkeypatch.setattr(inference, "predict_normals",
+                        lambda model, arrays, branch: seen.append(arrays) or np.zeros((len(arrays.ids), 3), np.float32))
+
+    class File:
+        network = {"patch_points": 16, "global_points": 8, "patch_reach": 3, "global_branch": True}
+        weights, layout, r_prime = None, None, 32
+
+    inference.cloud_normals(points, File(), workers=1)
+    arrays = seen[0]
+    order = np.argsort(np.linalg.norm(points[None] - points[arrays.ids][:, None], axis=2), axis=1, kind="stable")
+    assert np.array_equal(arrays.knn, order[:, patch_ranks(16, 3)])
