@@ -42,13 +42,14 @@ def compute(ctx: Context, params: PredictParams) -> Result:
     trained = ctx.load("train")
     network = trained.attrs["config"]["network"]
     k, r, reach = network["patch_points"], network["global_points"], network.get("patch_reach", 1)
+    scale = network.get("patch_frame", "spread")
     frames = ctx.load("pca_frames")
-    # the plan sizes the frames by the model's train.profile: stores of another plan (a reaching patch computes its own)
-    if reach == 1 and frames.attrs["k"] != k:
+    # the plan sizes the frames by the model's train.profile: stores of another plan (a spread patch computes its own)
+    if (reach == 1 or scale == "nearest") and frames.attrs["k"] != k:
         raise InputError(f"{ctx.member}: the network ({trained.attrs['label']}) reads {k}-point patches, but this "
                          f"dataset's frames are for {frames.attrs['k']} points: give -p train.profile as the model "
                          f"was trained")
-    arrays = shape_arrays(ctx.load, k, r, draws=1, reach=reach)
+    arrays = shape_arrays(ctx.load, k, r, draws=1, reach=reach, scale=scale)
     normals = predict_normals(load_network(trained), arrays, network["global_branch"])
     return rows_result([Row("network", train=trained.attrs["label"])], normals[None], len(normals))
 

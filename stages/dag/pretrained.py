@@ -44,7 +44,7 @@ def compute(ctx: Context, params: PretrainedParams) -> Result:
     card = pretrained.card(params.model)
     model_file = load_model_file(card.verified_file())
     arrays = shape_arrays(ctx.load, card.patch_points, card.global_points, draws=1, frames="computed",
-                          reach=card.patch_reach)
+                          reach=card.patch_reach, scale=model_file.network.get("patch_frame", "spread"))
     network = network_from_parts(model_file.network, model_file.weights, model_file.layout)
     normals = predict_normals(network, arrays, model_file.network["global_branch"])
     return rows_result([Row("network", train=row_label(card))], normals[None], len(normals))

@@ -86,6 +86,9 @@ class TrainParams(Params):
     reach: int = added_field(
         1, ge=1, le=8, description="the local patch's K points span the reach x K nearest: the K - K // 2 nearest and "
                                    "K // 2 spread over the rest (1: the K nearest, the paper's patch)")
+    reach_frame: Literal["spread", "nearest"] = added_field(
+        "spread", description="with reach > 1, whose radius and PCA frame normalise a patch: 'spread', the K points "
+                              "it takes; 'nearest', the K nearest (the far points then lie beyond radius 1)")
     init: str | None = added_field(
         None, description="a model file (normals export-model) or a shipped network's name: training starts from its "
                           "weights (fine-tuning); its network must be the one this run trains")
@@ -128,7 +131,7 @@ def label(params: TrainParams) -> str:
     if params.qstn_start != "identity":
         notes.append("QSTN default start")
     if params.reach != 1:
-        notes.append(f"reach {params.reach}x")
+        notes.append(f"reach {params.reach}x" + (", nearest frame" if params.reach_frame == "nearest" else ""))
     if params.init is not None:
         notes.append(f"from {Path(params.init).stem}")
     return name + (f" [{', '.join(notes)}]" if notes else "")
@@ -141,7 +144,7 @@ def train_config(params: TrainParams) -> TrainConfig:
     ``milestones="profile"`` keeps the profile's epochs instead (a run shorter than them never steps down)."""
     base = PROFILES[params.profile]
     network = dataclasses.replace(base.network, global_branch=params.global_branch, qstn=params.qstn,
-                                  patch_reach=params.reach)
+                                  patch_reach=params.reach, patch_frame=params.reach_frame)
     loss = dataclasses.replace(base.loss, consistency=params.consistency,
                                **({} if params.lambda_z is None else {"lambda_z": params.lambda_z}))
     epochs = params.epochs or base.epochs
@@ -162,7 +165,8 @@ def load_training_shape(ctx: Context, shape: str, config: TrainConfig, params: T
     """One shape's arrays for the stream: patches of the first K neighbours, global samples of the first R draws (the
     plan made pca_frames.k = K and global_sampling.r, keep >= R, so the stores fit)."""
     arrays = shape_arrays(lambda stage: ctx.load(stage, shape), config.network.patch_points,
-                          config.network.global_points, targets=params.target, reach=config.network.patch_reach)
+                          config.network.global_points, targets=params.target, reach=config.network.patch_reach,
+                          scale=config.network.patch_frame)
     if params.weighting == "none":
         weight = np.ones(len(arrays.ids), np.float32)
     else:

@@ -30,7 +30,9 @@ class NetworkConfig:
     qstn_widths: ``QSTN`` widths, 5 ints >= 1. global_branch: False drops the global encoder (Table 4 "single
     branch"). qstn: False replaces the QSTN by the identity (Table 4 without "+ QSTN"). patch_reach: the local
     patch's K points span the query's patch_reach x K nearest (``stages.ops.patches.patch_ranks``; 1: the K nearest,
-    the paper's patch; docs/method.md §2.3).
+    the paper's patch; docs/method.md §2.3). patch_frame: with patch_reach > 1, whose radius and PCA frame normalise
+    the patch: ``spread``, the K points it takes, or ``nearest``, the K nearest (its far points then lie beyond
+    radius 1).
     Every width and count is an int >= 1 unless a larger minimum is given; a bad value raises ValueError
     (``pipeline.validation`` wording).
     """
@@ -51,6 +53,7 @@ class NetworkConfig:
     global_branch: bool = True
     qstn: bool = True
     patch_reach: Int = Field(1, ge=1, le=64)
+    patch_frame: Literal["spread", "nearest"] = "spread"
 
     @model_validator(mode="after")
     def _check_sizes(self) -> NetworkConfig:

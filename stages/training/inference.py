@@ -90,6 +90,7 @@ def cloud_normals(points: np.ndarray, model_file: ModelFile, *, seed: int | Sequ
     if len(points) < reach * k:
         raise ValueError(f"the model's patches span {reach * k} points; the cloud has only {len(points)}")
     ranks = patch_ranks(k, reach)
+    spread = reach == 1 or network.get("patch_frame", "spread") == "spread"
     model = network_from_parts(network, model_file.weights, model_file.layout)
     index = KnnIndex(points)
     order = index.locality_order(np.arange(len(points), dtype=np.int64))
@@ -99,9 +100,10 @@ def cloud_normals(points: np.ndarray, model_file: ModelFile, *, seed: int | Sequ
         ids = order[start:start + BLOCK]
         found = index.query(ids, reach * k, workers=1)
         knn = found.idx if reach == 1 else np.ascontiguousarray(found.idx[:, ranks])
-        radius = found.dist[:, -1]
+        framed, radius = (knn, found.dist[:, -1]) if spread else (np.ascontiguousarray(found.idx[:, :k]),
+                                                                   found.dist[:, k - 1])
         sample = global_sample(points, ids, model_file.r_prime, keep=r, draws=1, seed=seed, workers=1)
-        arrays = ShapeArrays(points, zeros, ids, knn, radius, pca_frames(points, knn, radius),
+        arrays = ShapeArrays(points, zeros, ids, knn, radius, pca_frames(points, framed, radius),
                              np.ascontiguousarray(sample.idx[:, :, :r]), sample.dmax)
         return ids, predict_normals(model, arrays, network["global_branch"])
 

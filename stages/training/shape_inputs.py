@@ -24,11 +24,14 @@ from stages.ops.pca import patch_radius, pca_frames
 
 def shape_arrays(load: Callable[[str], Any], k: int, r: int, *, draws: int | None = None,
                  frames: Literal["cached", "computed"] = "cached",
-                 targets: Literal["gt", "cnd"] = "gt", reach: int = 1) -> ShapeArrays:
+                 targets: Literal["gt", "cnd"] = "gt", reach: int = 1,
+                 scale: Literal["spread", "nearest"] = "spread") -> ShapeArrays:
     """The ``ShapeArrays`` of the shape whose stores ``load(stage name)`` returns (mappings name -> array): K = ``k``
     neighbours a patch, R = ``r`` ids a global sample, of every draw or the first ``draws``; ``frames``: the cached
     ``pca_frames`` or PCA frames computed here at K; ``targets``: GT normals or the CND-corrected ones; ``reach``: the
-    patch spans the reach x K nearest (``patch_ranks``; its frames are then computed, whatever ``frames`` says)."""
+    patch spans the reach x K nearest (``patch_ranks``); ``scale``: with reach > 1, the radius and frame of the K
+    points it takes (``spread``, computed here whatever ``frames`` says) or of the K nearest (``nearest``, as
+    ``frames`` says)."""
     source, sample = load("source"), load("global_sampling")
     points = source["points"]
     normals = load("twin_match")["cnd_normals"] if targets == "cnd" else source["normals"]
@@ -37,13 +40,16 @@ def shape_arrays(load: Callable[[str], Any], k: int, r: int, *, draws: int | Non
         # the plan derives knn.k >= reach x K for every reader, so only stores of another plan get here
         raise ValueError(f"the patches reach {reach} x {k} = {reach * k} neighbours, but the knn store holds "
                          f"{neighbours.shape[1]}: give -p knn.k={reach * k} or more")
-    if reach == 1 and frames == "cached":
-        cached = load("pca_frames")
-        knn = neighbours[:, :k]
-        kth, patch_frames = cached["radius"], cached["frames"]
-    else:
-        knn = np.ascontiguousarray(neighbours[:, patch_ranks(k, reach)])
+    knn = neighbours[:, :k] if reach == 1 else np.ascontiguousarray(neighbours[:, patch_ranks(k, reach)])
+    if reach > 1 and scale == "spread":
         kth = patch_radius(points, knn)
         patch_frames = pca_frames(points, knn, kth)
+    elif frames == "cached":
+        cached = load("pca_frames")
+        kth, patch_frames = cached["radius"], cached["frames"]
+    else:
+        nearest = np.ascontiguousarray(neighbours[:, :k])
+        kth = patch_radius(points, nearest)
+        patch_frames = pca_frames(points, nearest, kth)
     return ShapeArrays(points, normals, load("queries")["ids"], knn, kth, patch_frames,
                        np.ascontiguousarray(sample["idx"][:draws, :, :r]), sample["dmax"])

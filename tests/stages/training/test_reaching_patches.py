@@ -29,6 +29,21 @@ def test_a_reaching_patch_takes_its_ranks_with_their_radius_and_frame():
     assert np.array_equal(arrays.frames, pca_frames(points, expected, arrays.kth))
 
 
+def test_a_reaching_patch_framed_by_its_nearest_keeps_their_radius_and_frame():
+    points = np.random.default_rng(3).normal(size=(300, 3)).astype(np.float32)
+    ids = np.arange(0, 300, 30)
+    stores = _stores(points, ids, 64)
+    nearest = stores["knn"]["idx"][:, :16]
+    computed = shape_arrays(stores.__getitem__, 16, 8, reach=4, scale="nearest", frames="computed")
+    radius = np.linalg.norm(points[nearest[:, -1]] - points[ids], axis=1)
+    assert np.array_equal(computed.knn, stores["knn"]["idx"][:, patch_ranks(16, 4)])
+    assert np.allclose(computed.kth, radius, rtol=1e-6)
+    assert np.array_equal(computed.frames, pca_frames(points, nearest, computed.kth))
+    cached = {"radius": np.full(len(ids), 0.5, np.float32), "frames": np.tile(np.eye(3, dtype=np.float32), (10, 1, 1))}
+    arrays = shape_arrays({**stores, "pca_frames": cached}.__getitem__, 16, 8, reach=4, scale="nearest")
+    assert np.array_equal(arrays.kth, cached["radius"]) and np.array_equal(arrays.frames, cached["frames"])
+
+
 def test_a_knn_store_narrower_than_the_reach_is_refused_naming_the_fix():
     points = np.random.default_rng(0).normal(size=(100, 3)).astype(np.float32)
     stores = _stores(points, np.arange(5), 32)
@@ -52,6 +67,11 @@ def test_a_scan_gets_the_patches_the_stages_build(monkeypatch):
         weights, layout, r_prime = None, None, 32
 
     inference.cloud_normals(points, File(), workers=1)
-    arrays = seen[0]
-    order = np.argsort(np.linalg.norm(points[None] - points[arrays.ids][:, None], axis=2), axis=1, kind="stable")
-    assert np.array_equal(arrays.knn, order[:, patch_ranks(16, 3)])
+    File.network = {**File.network, "patch_frame": "nearest"}
+    inference.cloud_normals(points, File(), workers=1)
+    spread, nearest = seen[0], seen[-1]
+    order = np.argsort(np.linalg.norm(points[None] - points[spread.ids][:, None], axis=2), axis=1, kind="stable")
+    assert np.array_equal(spread.knn, order[:, patch_ranks(16, 3)]) and np.array_equal(nearest.knn, spread.knn)
+    distance = np.linalg.norm(points[order] - points[spread.ids][:, None], axis=2)
+    assert np.allclose(spread.kth, distance[:, 47], rtol=1e-5) and np.allclose(nearest.kth, distance[:, 15], rtol=1e-5)
+    assert np.allclose(nearest.frames, pca_frames(points, order[:, :16].astype(np.int32), nearest.kth), atol=1e-5)
