@@ -1,0 +1,73 @@
+"""Diagnostic: how well PCA over the points a K-point patch holds can do, by noise column, against PCA over more
+points: the bound a patch of K points, however far it reaches, puts on the noise it can average away.
+
+On a dataset's test clouds (synth-val by default: never synth's test clouds), per column, the mean per-shape
+unoriented RMSE (degrees, the evaluation stage's metric) of the normal of the PCA frame of each patch: the K
+nearest, the K ranks of ``patch_ranks(K, reach)`` for each reach, K ranks evenly spaced over the N nearest, and
+the N nearest whole. It reads the cached source and knn stores, computing them if missing.
+
+    python benchmarks/patch_pca_bound.py [--cache C] [--dataset synth-val] [--k 128] [--reach 2 4 5] [--wide 450]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from benchmarks._report import write_result  # noqa: E402
+from pipeline.api import Workspace  # noqa: E402
+from stages.app import PIPELINE, SHIPPED_MANIFEST  # noqa: E402
+from stages.datasets import table_columns  # noqa: E402
+from stages.ops.metrics import rmse, unoriented_angles  # noqa: E402
+from stages.ops.patches import patch_ranks  # noqa: E402
+from stages.ops.pca import patch_radius, pca_frames  # noqa: E402
+
+
+def patch_sets(k: int, reaches: list[int], wide: int) -> dict[str, np.ndarray]:
+    """name -> (K or N,) neighbour ranks of each patch kind compared."""
+    sets = {f"nearest {k}": np.arange(k)}
+    sets |= {f"reach {s}x ({k} of {s * k})": patch_ranks(k, s) for s in reaches}
+    sets[f"{k} spaced over {wide}"] = np.round(np.linspace(0, wide - 1, k)).astype(np.int64)
+    sets[f"nearest {wide}"] = np.arange(wide)
+    return sets
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cache", default=".normals-cache")
+    parser.add_argument("--dataset", default="synth-val")
+    parser.add_argument("--k", type=int, default=128)
+    parser.add_argument("--reach", type=int, nargs="+", default=[2, 4, 5])
+    parser.add_argument("--wide", type=int, default=450)
+    args = parser.parse_args()
+    ws = Workspace(PIPELINE, [SHIPPED_MANIFEST], args.cache)
+    params: dict = {}  # the cached kNN at its default k (700) holds every rank compared here
+    ws.run([args.dataset], only=["knn"], params=params)
+    view = ws.view(args.dataset)
+    sets = patch_sets(args.k, args.reach, args.wide)
+    table = {}
+    for column in table_columns(view):
+        per_shape = {name: [] for name in sets}
+        for shape in view.groups[f"test/{column}"]:
+            source = ws.open("source", args.dataset, shape, params=params)
+            points, truth = source["points"], source["normals"][source["pidx"]]
+            neighbours = ws.open("knn", args.dataset, shape, params=params)["idx"]
+            if neighbours.shape[1] < max(len(r) and int(r[-1]) + 1 for r in sets.values()):
+                raise SystemExit(f"{shape}: the knn store holds {neighbours.shape[1]} neighbours, fewer than compared")
+            for name, ranks in sets.items():
+                idx = np.ascontiguousarray(neighbours[:, ranks])
+                normal = pca_frames(points, idx, patch_radius(points, idx))[:, :, 2]
+                per_shape[name].append(rmse(unoriented_angles(normal, truth)))
+        table[column] = {name: round(float(np.mean(v)), 2) for name, v in per_shape.items()}
+        print(column, table[column], file=sys.stderr)
+    write_result("patch_pca_bound", {"command": "python benchmarks/patch_pca_bound.py " + " ".join(sys.argv[1:]),
+                                     "dataset": args.dataset, "rmse_degrees": table})
+
+
+if __name__ == "__main__":
+    main()
