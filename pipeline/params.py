@@ -125,9 +125,11 @@ def derive_params(stages: Sequence[Stage], params: dict[str, Any], given: Mappin
                 if value is None:
                     continue
                 ours = derived.get(stage.name, {})
+                # an unset optional setting (None) decides nothing, so it is not named
+                named = [(field, v, other) for field, v, other in zip(fields, values, there) if v is not None]
                 by = ", ".join(("" if other is None else f"dataset {other[0]!r} ") + f"{owner}.{f}={v}"
                                + (f" (from {ours[f]})" if owner == stage.name and f in ours else "")
-                               for (owner, f), v, other in zip(fields, values, there))
+                               for (owner, f), v, other in named)
                 asks.setdefault(dep.stage, {}).setdefault(rule.param, []).append(_Ask(value, rule.at_least, by))
     return derived
 

@@ -28,6 +28,8 @@ from stages.training.threads import torch_build
 from stages.training.trainer import global_points, patch_points, reached_neighbours
 
 NAME = "predict"
+# the trainer's settings that decide the network's R (the profile's, or its override)
+RESOLVED_R = ("train.profile", "train.global_points")
 # bumped whenever the same inputs would give other bytes, so no store of other code is reused (the git log of this
 # file says what each bump changed)
 VERSION = 3
@@ -79,11 +81,11 @@ declare_family("network")  # its rows carry no parameters: ``network`` selects t
 
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=PredictParams, key_extra=key_extra,
               deps=(Dep("source"), Dep("queries"),
-                    Dep("knn", derive=(Derived("k", ("train.profile", "train.reach"), reached_neighbours,
-                                               at_least=True),)),
-                    Dep("global_sampling", derive=(Derived("r", ("train.profile",), global_points, at_least=True),
-                                                   Derived("keep", ("train.profile",), global_points, at_least=True))),
-                    Dep("pca_frames", derive=(Derived("k", ("train.profile",), patch_points),)),
+                    Dep("knn", derive=(Derived("k", ("train.profile", "train.reach", "train.patch_points"),
+                                               reached_neighbours, at_least=True),)),
+                    Dep("global_sampling", derive=(Derived("r", RESOLVED_R, global_points, at_least=True),
+                                                   Derived("keep", RESOLVED_R, global_points, at_least=True))),
+                    Dep("pca_frames", derive=(Derived("k", ("train.profile", "train.patch_points"), patch_points),)),
                     Dep("train", dataset=model_dataset)),
               applies=is_test_shape, enabled=has_model, in_dataset=own_model, provides=(KIND,),
               description="the trained network's normals at the evaluation points")

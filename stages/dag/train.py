@@ -83,6 +83,11 @@ class TrainParams(Params):
     qstn_start: Literal["identity", "default"] = added_field(
         "identity", description="'default': the QSTN's last layer keeps PyTorch's default init (train version 2's "
                                 "start) instead of starting at no rotation")
+    patch_points: int | None = added_field(
+        None, ge=16, le=4096, description="K, points per local patch, instead of the profile's (unset: the profile's)")
+    global_points: int | None = added_field(
+        None, ge=8, le=4096, description="R, points per global sample, instead of the profile's (unset: the "
+                                        "profile's)")
     reach: int = added_field(
         1, ge=1, le=8, description="the local patch's K points span the reach x K nearest: the K - K // 2 nearest and "
                                    "K // 2 spread over the rest (1: the K nearest, the paper's patch)")
@@ -130,6 +135,8 @@ def label(params: TrainParams) -> str:
         notes.append("profile LR steps")
     if params.qstn_start != "identity":
         notes.append("QSTN default start")
+    notes += [f"{letter}={value}" for letter, value in (("K", params.patch_points), ("R", params.global_points))
+              if value is not None]
     if params.reach != 1:
         notes.append(f"reach {params.reach}x" + (", nearest frame" if params.reach_frame == "nearest" else ""))
     if params.init is not None:
@@ -144,7 +151,9 @@ def train_config(params: TrainParams) -> TrainConfig:
     ``milestones="profile"`` keeps the profile's epochs instead (a run shorter than them never steps down)."""
     base = PROFILES[params.profile]
     network = dataclasses.replace(base.network, global_branch=params.global_branch, qstn=params.qstn,
-                                  patch_reach=params.reach, patch_frame=params.reach_frame)
+                                  patch_reach=params.reach, patch_frame=params.reach_frame,
+                                  patch_points=patch_points(params.profile, params.patch_points),
+                                  global_points=global_points(params.profile, params.global_points))
     loss = dataclasses.replace(base.loss, consistency=params.consistency,
                                **({} if params.lambda_z is None else {"lambda_z": params.lambda_z}))
     epochs = params.epochs or base.epochs
@@ -192,12 +201,13 @@ def confidence_read(params: TrainParams) -> tuple[str, ...]:
 
 
 _DEPS = (*(Dep(name, select=training_shapes) for name in ("source", "queries", "twin_match")),
-         Dep("knn", select=training_shapes, derive=(Derived("k", ("profile", "reach"), reached_neighbours,
-                                                            at_least=True),)),
+         Dep("knn", select=training_shapes, derive=(Derived("k", ("profile", "reach", "patch_points"),
+                                                            reached_neighbours, at_least=True),)),
          Dep("global_sampling", select=training_shapes,
-             derive=(Derived("r", ("profile",), global_points, at_least=True),
-                     Derived("keep", ("profile",), global_points, at_least=True))),
-         Dep("pca_frames", select=training_shapes, derive=(Derived("k", ("profile",), patch_points),)),
+             derive=(Derived("r", ("profile", "global_points"), global_points, at_least=True),
+                     Derived("keep", ("profile", "global_points"), global_points, at_least=True))),
+         Dep("pca_frames", select=training_shapes,
+             derive=(Derived("k", ("profile", "patch_points"), patch_points),)),
          Dep("confidence", select=training_shapes, keyed_by=confidence_read))
 
 

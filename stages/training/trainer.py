@@ -88,20 +88,22 @@ PROFILES = {
 }
 
 
-def patch_points(profile: str) -> int:
-    """K of ``profile``'s network: pca_frames.k for every shape the model reads."""
-    return PROFILES[profile].network.patch_points
+def patch_points(profile: str, points: int | None = None) -> int:
+    """K of the network: ``points`` where given (``train.patch_points``), else ``profile``'s; pca_frames.k for every
+    shape the model reads."""
+    return PROFILES[profile].network.patch_points if points is None else points
 
 
-def reached_neighbours(profile: str, reach: int) -> int:
-    """The neighbours a patch of ``profile``'s K reaching ``reach`` x K reads (``patch_ranks``): knn.k's lower
+def reached_neighbours(profile: str, reach: int, points: int | None = None) -> int:
+    """The neighbours a patch of K (``patch_points``) reaching ``reach`` x K reads (``patch_ranks``): knn.k's lower
     bound."""
-    return reach * patch_points(profile)
+    return reach * patch_points(profile, points)
 
 
-def global_points(profile: str) -> int:
-    """R of ``profile``'s network: the fewest points per global sample (global_sampling.r) it can read."""
-    return PROFILES[profile].network.global_points
+def global_points(profile: str, points: int | None = None) -> int:
+    """R of the network: ``points`` where given (``train.global_points``), else ``profile``'s; the fewest points per
+    global sample (global_sampling.r) it can read."""
+    return PROFILES[profile].network.global_points if points is None else points
 
 
 def _device():

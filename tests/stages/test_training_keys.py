@@ -238,3 +238,20 @@ def test_a_reaching_patch_needs_its_neighbours_and_only_a_set_value_enters_the_k
     differs = {unit.split(":")[0] for unit in unset if changed[unit] != unset[unit]}
     assert {"train", "predict", "evaluate"} <= differs
     assert not differs & {"source", "knn", "global_sampling", "pca_frames", "confidence"}
+
+
+def test_a_patch_and_global_size_override_sets_what_the_plan_derives_and_only_then_enters_the_key(ws):
+    from stages.dag.train import TrainParams, label, train_config
+
+    config = train_config(TrainParams(profile="cpu", patch_points=256, global_points=96))
+    assert (config.network.patch_points, config.network.global_points) == (256, 96)
+    assert label(TrainParams(profile="cpu", patch_points=256, global_points=96)) == "Ours(N) [cpu, K=256, R=96]"
+    wide = _with(_with(BASE, "knn", k=256), "train", patch_points=256, global_points=96)
+    plan = ws.plan(["tiny"], params=wide)
+    assert {i.params.k for i in plan if i.unit.stage == "pca_frames"} == {256}
+    assert {i.params.keep for i in plan if i.unit.stage == "global_sampling"} == {96}
+    with pytest.raises(SetupError) as err:
+        ws.plan(["tiny"], params=_with(BASE, "train", patch_points=256))
+    assert str(err.value) == ("-p knn.k=128 conflicts with train.profile=quick, train.reach=1, "
+                              "train.patch_points=256, which needs knn.k >= 256")
+    assert _keys(ws, _with(BASE, "train", patch_points=None)) == _keys(ws, BASE)
