@@ -46,7 +46,7 @@ def ship(ws: Any, train: str, tests: list[str], params: dict, name: str, command
         figures[test] = _averages(ws, test, on, model.label)
     card = {"file": out.name, "sha256": hashlib.sha256(out.read_bytes()).hexdigest(), "label": model.label,
             "patch_points": model.network["patch_points"], "global_points": model.network["global_points"],
-            "patch_reach": model.network.get("patch_reach", 1),
+            "patch_reach": model.network.get("patch_reach", 1), "frame_points": model.network.get("frame_points"),
             "r_prime": model.r_prime, "weights": len(model.weights), "dtype": "float32",
             "trained": {"dataset": train, "command": command, "train_key": item.key,
                         "params": item.provenance["params"],

@@ -25,11 +25,13 @@ from stages.selectors import is_test_shape
 from stages.training.inference import load_network, predict_normals
 from stages.training.shape_inputs import shape_arrays
 from stages.training.threads import torch_build
-from stages.training.trainer import global_points, patch_points, reached_neighbours
+from stages.training.trainer import frame_points, global_points, neighbours_read
 
 NAME = "predict"
 # the trainer's settings that decide the network's R (the profile's, or its override)
 RESOLVED_R = ("train.profile", "train.global_points")
+RESOLVED_K = ("train.profile", "train.reach", "train.patch_points")
+FRAMED_BY = ("train.profile", "train.patch_points", "train.frame_points")
 # bumped whenever the same inputs would give other bytes, so no store of other code is reused (the git log of this
 # file says what each bump changed)
 VERSION = 3
@@ -44,14 +46,14 @@ def compute(ctx: Context, params: PredictParams) -> Result:
     trained = ctx.load("train")
     network = trained.attrs["config"]["network"]
     k, r, reach = network["patch_points"], network["global_points"], network.get("patch_reach", 1)
-    scale = network.get("patch_frame", "spread")
+    scale, frame_k = network.get("patch_frame", "spread"), network.get("frame_points")
     frames = ctx.load("pca_frames")
     # the plan sizes the frames by the model's train.profile: stores of another plan (a spread patch computes its own)
-    if (reach == 1 or scale == "nearest") and frames.attrs["k"] != k:
+    if (reach == 1 or scale == "nearest") and frames.attrs["k"] != (frame_k or k):
         raise InputError(f"{ctx.member}: the network ({trained.attrs['label']}) reads {k}-point patches, but this "
                          f"dataset's frames are for {frames.attrs['k']} points: give -p train.profile as the model "
                          f"was trained")
-    arrays = shape_arrays(ctx.load, k, r, draws=1, reach=reach, scale=scale)
+    arrays = shape_arrays(ctx.load, k, r, draws=1, reach=reach, scale=scale, frame_k=frame_k)
     normals = predict_normals(load_network(trained), arrays, network["global_branch"])
     return rows_result([Row("network", train=trained.attrs["label"])], normals[None], len(normals))
 
@@ -81,11 +83,11 @@ declare_family("network")  # its rows carry no parameters: ``network`` selects t
 
 STAGE = Stage(NAME, VERSION, compute, OUTPUTS, params=PredictParams, key_extra=key_extra,
               deps=(Dep("source"), Dep("queries"),
-                    Dep("knn", derive=(Derived("k", ("train.profile", "train.reach", "train.patch_points"),
-                                               reached_neighbours, at_least=True),)),
+                    Dep("knn", derive=(Derived("k", (*RESOLVED_K, "train.frame_points"), neighbours_read,
+                                               at_least=True),)),
                     Dep("global_sampling", derive=(Derived("r", RESOLVED_R, global_points, at_least=True),
                                                    Derived("keep", RESOLVED_R, global_points, at_least=True))),
-                    Dep("pca_frames", derive=(Derived("k", ("train.profile", "train.patch_points"), patch_points),)),
+                    Dep("pca_frames", derive=(Derived("k", FRAMED_BY, frame_points),)),
                     Dep("train", dataset=model_dataset)),
               applies=is_test_shape, enabled=has_model, in_dataset=own_model, provides=(KIND,),
               description="the trained network's normals at the evaluation points")

@@ -44,7 +44,8 @@ def compute(ctx: Context, params: PretrainedParams) -> Result:
     card = pretrained.card(params.model)
     model_file = load_model_file(card.verified_file())
     arrays = shape_arrays(ctx.load, card.patch_points, card.global_points, draws=1, frames="computed",
-                          reach=card.patch_reach, scale=model_file.network.get("patch_frame", "spread"))
+                          reach=card.patch_reach, scale=model_file.network.get("patch_frame", "spread"),
+                          frame_k=model_file.network.get("frame_points"))
     network = network_from_parts(model_file.network, model_file.weights, model_file.layout)
     normals = predict_normals(network, arrays, model_file.network["global_branch"])
     return rows_result([Row("network", train=row_label(card))], normals[None], len(normals))
@@ -63,7 +64,7 @@ def reached_neighbours(model: str | None) -> int | None:
     if model is None:
         return None
     card = pretrained.card(model)
-    return card.patch_points * card.patch_reach
+    return max(card.patch_points * card.patch_reach, card.frame_points or 0)
 
 
 def global_points(model: str | None) -> int | None:

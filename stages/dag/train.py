@@ -53,9 +53,10 @@ from stages.training.trainer import (
     TrainConfig,
     config_json,
     flatten_state,
+    frame_points,
     global_points,
+    neighbours_read,
     patch_points,
-    reached_neighbours,
     train,
 )
 
@@ -91,6 +92,9 @@ class TrainParams(Params):
     reach: int = added_field(
         1, ge=1, le=8, description="the local patch's K points span the reach x K nearest: the K - K // 2 nearest and "
                                    "K // 2 spread over the rest (1: the K nearest, the paper's patch)")
+    frame_points: int | None = added_field(
+        None, ge=3, le=4096, description="the PCA frame of each patch is fitted to this many nearest points instead "
+                                         "of the patch's own (the plan sets pca_frames.k to it)")
     reach_frame: Literal["spread", "nearest"] = added_field(
         "spread", description="with reach > 1, whose radius and PCA frame normalise a patch: 'spread', the K points "
                               "it takes; 'nearest', the K nearest (the far points then lie beyond radius 1)")
@@ -137,6 +141,8 @@ def label(params: TrainParams) -> str:
         notes.append("QSTN default start")
     notes += [f"{letter}={value}" for letter, value in (("K", params.patch_points), ("R", params.global_points))
               if value is not None]
+    if params.frame_points is not None:
+        notes.append(f"frame of {params.frame_points}")
     if params.reach != 1:
         notes.append(f"reach {params.reach}x" + (", nearest frame" if params.reach_frame == "nearest" else ""))
     if params.init is not None:
@@ -153,7 +159,8 @@ def train_config(params: TrainParams) -> TrainConfig:
     network = dataclasses.replace(base.network, global_branch=params.global_branch, qstn=params.qstn,
                                   patch_reach=params.reach, patch_frame=params.reach_frame,
                                   patch_points=patch_points(params.profile, params.patch_points),
-                                  global_points=global_points(params.profile, params.global_points))
+                                  global_points=global_points(params.profile, params.global_points),
+                                  frame_points=params.frame_points)
     loss = dataclasses.replace(base.loss, consistency=params.consistency,
                                **({} if params.lambda_z is None else {"lambda_z": params.lambda_z}))
     epochs = params.epochs or base.epochs
@@ -175,7 +182,7 @@ def load_training_shape(ctx: Context, shape: str, config: TrainConfig, params: T
     plan made pca_frames.k = K and global_sampling.r, keep >= R, so the stores fit)."""
     arrays = shape_arrays(lambda stage: ctx.load(stage, shape), config.network.patch_points,
                           config.network.global_points, targets=params.target, reach=config.network.patch_reach,
-                          scale=config.network.patch_frame)
+                          scale=config.network.patch_frame, frame_k=config.network.frame_points)
     if params.weighting == "none":
         weight = np.ones(len(arrays.ids), np.float32)
     else:
@@ -201,13 +208,13 @@ def confidence_read(params: TrainParams) -> tuple[str, ...]:
 
 
 _DEPS = (*(Dep(name, select=training_shapes) for name in ("source", "queries", "twin_match")),
-         Dep("knn", select=training_shapes, derive=(Derived("k", ("profile", "reach", "patch_points"),
-                                                            reached_neighbours, at_least=True),)),
+         Dep("knn", select=training_shapes, derive=(Derived("k", ("profile", "reach", "patch_points", "frame_points"),
+                                                            neighbours_read, at_least=True),)),
          Dep("global_sampling", select=training_shapes,
              derive=(Derived("r", ("profile", "global_points"), global_points, at_least=True),
                      Derived("keep", ("profile", "global_points"), global_points, at_least=True))),
          Dep("pca_frames", select=training_shapes,
-             derive=(Derived("k", ("profile", "patch_points"), patch_points),)),
+             derive=(Derived("k", ("profile", "patch_points", "frame_points"), frame_points),)),
          Dep("confidence", select=training_shapes, keyed_by=confidence_read))
 
 

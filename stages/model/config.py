@@ -32,7 +32,8 @@ class NetworkConfig:
     patch's K points span the query's patch_reach x K nearest (``stages.ops.patches.patch_ranks``; 1: the K nearest,
     the paper's patch; docs/method.md §2.3). patch_frame: with patch_reach > 1, whose radius and PCA frame normalise
     the patch: ``spread``, the K points it takes, or ``nearest``, the K nearest (its far points then lie beyond
-    radius 1).
+    radius 1). frame_points: the patch's PCA frame is that of the frame_points nearest (None: of the points the
+    radius is taken from), a wider plane fit to start from where noise needs it.
     Every width and count is an int >= 1 unless a larger minimum is given; a bad value raises ValueError
     (``pipeline.validation`` wording).
     """
@@ -54,6 +55,7 @@ class NetworkConfig:
     qstn: bool = True
     patch_reach: Int = Field(1, ge=1, le=64)
     patch_frame: Literal["spread", "nearest"] = "spread"
+    frame_points: Int | None = Field(None, ge=3)
 
     @model_validator(mode="after")
     def _check_sizes(self) -> NetworkConfig:

@@ -24,7 +24,8 @@ class Card:
     """name; file: the model file; sha256 of it; label: the table row name; patch_points K and global_points R of
     the network; r_prime: the global draws' size it was trained on; accuracy: {dataset: {column: RMSE}};
     trained: how it was made (dataset, command, keys); patch_reach: the patches span the patch_reach x K nearest
-    (``stages.ops.patches.patch_ranks``; 1 on a card that does not say)."""
+    (``stages.ops.patches.patch_ranks``; 1 on a card that does not say); frame_points: the neighbours its PCA frames
+    are fitted to (None: the patch's own)."""
 
     name: str
     file: Path
@@ -36,6 +37,7 @@ class Card:
     accuracy: dict[str, dict[str, float]]
     trained: dict[str, Any]
     patch_reach: int = 1
+    frame_points: int | None = None
 
     def verified_file(self) -> Path:
         """The model file, after checking it against the card's digest (InputError if it differs or is gone)."""
@@ -61,4 +63,4 @@ def card(name: str, folder: Path | None = None) -> Card:
     data = json.loads(path.read_text())
     return Card(name, path.with_name(data["file"]), data["sha256"], data["label"], data["patch_points"],
                 data["global_points"], data["r_prime"], data.get("accuracy", {}), data.get("trained", {}),
-                data.get("patch_reach", 1))
+                data.get("patch_reach", 1), data.get("frame_points"))

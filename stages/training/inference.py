@@ -86,9 +86,10 @@ def cloud_normals(points: np.ndarray, model_file: ModelFile, *, seed: int | Sequ
 
     network = model_file.network
     k, r = network["patch_points"], network["global_points"]
-    reach = network.get("patch_reach", 1)
-    if len(points) < reach * k:
-        raise ValueError(f"the model's patches span {reach * k} points; the cloud has only {len(points)}")
+    reach, frame_k = network.get("patch_reach", 1), network.get("frame_points")
+    widest = max(reach * k, frame_k or 0)
+    if len(points) < widest:
+        raise ValueError(f"the model's patches span {widest} points; the cloud has only {len(points)}")
     ranks = patch_ranks(k, reach)
     spread = reach == 1 or network.get("patch_frame", "spread") == "spread"
     model = network_from_parts(network, model_file.weights, model_file.layout)
@@ -98,12 +99,12 @@ def cloud_normals(points: np.ndarray, model_file: ModelFile, *, seed: int | Sequ
 
     def block(start: int) -> tuple[np.ndarray, np.ndarray]:
         ids = order[start:start + BLOCK]
-        found = index.query(ids, reach * k, workers=1)
-        knn = found.idx if reach == 1 else np.ascontiguousarray(found.idx[:, ranks])
-        framed, radius = (knn, found.dist[:, -1]) if spread else (np.ascontiguousarray(found.idx[:, :k]),
-                                                                   found.dist[:, k - 1])
+        found = index.query(ids, widest, workers=1)
+        knn = found.idx[:, :k] if reach == 1 else np.ascontiguousarray(found.idx[:, ranks])
+        framed, radius = (knn, found.dist[:, reach * k - 1]) if spread else (found.idx[:, :k], found.dist[:, k - 1])
+        framed, fitted = (framed, radius) if frame_k is None else (found.idx[:, :frame_k], found.dist[:, frame_k - 1])
         sample = global_sample(points, ids, model_file.r_prime, keep=r, draws=1, seed=seed, workers=1)
-        arrays = ShapeArrays(points, zeros, ids, knn, radius, pca_frames(points, framed, radius),
+        arrays = ShapeArrays(points, zeros, ids, knn, radius, pca_frames(points, np.ascontiguousarray(framed), fitted),
                              np.ascontiguousarray(sample.idx[:, :, :r]), sample.dmax)
         return ids, predict_normals(model, arrays, network["global_branch"])
 

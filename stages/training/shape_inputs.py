@@ -25,31 +25,32 @@ from stages.ops.pca import patch_radius, pca_frames
 def shape_arrays(load: Callable[[str], Any], k: int, r: int, *, draws: int | None = None,
                  frames: Literal["cached", "computed"] = "cached",
                  targets: Literal["gt", "cnd"] = "gt", reach: int = 1,
-                 scale: Literal["spread", "nearest"] = "spread") -> ShapeArrays:
+                 scale: Literal["spread", "nearest"] = "spread", frame_k: int | None = None) -> ShapeArrays:
     """The ``ShapeArrays`` of the shape whose stores ``load(stage name)`` returns (mappings name -> array): K = ``k``
     neighbours a patch, R = ``r`` ids a global sample, of every draw or the first ``draws``; ``frames``: the cached
-    ``pca_frames`` or PCA frames computed here at K; ``targets``: GT normals or the CND-corrected ones; ``reach``: the
+    ``pca_frames`` or PCA frames computed here; ``targets``: GT normals or the CND-corrected ones; ``reach``: the
     patch spans the reach x K nearest (``patch_ranks``); ``scale``: with reach > 1, the radius and frame of the K
-    points it takes (``spread``, computed here whatever ``frames`` says) or of the K nearest (``nearest``, as
-    ``frames`` says)."""
+    points it takes (``spread``, computed here) or of the K nearest (``nearest``); ``frame_k``: the frame is PCA's
+    over the frame_k nearest instead (cached at that k, or computed), the radius staying the patch's."""
     source, sample = load("source"), load("global_sampling")
     points = source["points"]
     normals = load("twin_match")["cnd_normals"] if targets == "cnd" else source["normals"]
     neighbours = load("knn")["idx"]
-    if neighbours.shape[1] < reach * k:
-        # the plan derives knn.k >= reach x K for every reader, so only stores of another plan get here
-        raise ValueError(f"the patches reach {reach} x {k} = {reach * k} neighbours, but the knn store holds "
-                         f"{neighbours.shape[1]}: give -p knn.k={reach * k} or more")
+    widest = max(reach * k, frame_k or 0)
+    if neighbours.shape[1] < widest:
+        # the plan derives knn.k for every reader, so only stores of another plan get here
+        raise ValueError(f"the patches read {widest} neighbours, but the knn store holds {neighbours.shape[1]}: "
+                         f"give -p knn.k={widest} or more")
     knn = neighbours[:, :k] if reach == 1 else np.ascontiguousarray(neighbours[:, patch_ranks(k, reach)])
-    if reach > 1 and scale == "spread":
-        kth = patch_radius(points, knn)
-        patch_frames = pca_frames(points, knn, kth)
-    elif frames == "cached":
-        cached = load("pca_frames")
-        kth, patch_frames = cached["radius"], cached["frames"]
+    scaled_by = knn if reach > 1 and scale == "spread" else neighbours[:, :k]
+    framed_by = scaled_by if frame_k is None else neighbours[:, :frame_k]
+    if frames == "cached" and scaled_by is not knn:
+        cached = load("pca_frames")  # made at frame_k, or K
+        patch_frames = cached["frames"]
+        kth = cached["radius"] if frame_k is None else patch_radius(points, np.ascontiguousarray(scaled_by))
     else:
-        nearest = np.ascontiguousarray(neighbours[:, :k])
-        kth = patch_radius(points, nearest)
-        patch_frames = pca_frames(points, nearest, kth)
+        kth = patch_radius(points, np.ascontiguousarray(scaled_by))
+        framed = np.ascontiguousarray(framed_by)
+        patch_frames = pca_frames(points, framed, kth if frame_k is None else patch_radius(points, framed))
     return ShapeArrays(points, normals, load("queries")["ids"], knn, kth, patch_frames,
                        np.ascontiguousarray(sample["idx"][:draws, :, :r]), sample["dmax"])

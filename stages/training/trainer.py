@@ -67,7 +67,7 @@ class TrainConfig:
 
 # fields added after stores were keyed by the config: left out of its JSON at their default, so those keys stand
 _ADDED_DEFAULTS = {"qstn_start": "identity"}
-_ADDED_NETWORK_DEFAULTS = {"patch_reach": 1, "patch_frame": "spread"}
+_ADDED_NETWORK_DEFAULTS = {"patch_reach": 1, "patch_frame": "spread", "frame_points": None}
 
 
 # Measured here (2 CPU cores): the cpu network takes 0.50 s per batch of 64 (127 patches/s), so 50 epochs of
@@ -98,6 +98,18 @@ def reached_neighbours(profile: str, reach: int, points: int | None = None) -> i
     """The neighbours a patch of K (``patch_points``) reaching ``reach`` x K reads (``patch_ranks``): knn.k's lower
     bound."""
     return reach * patch_points(profile, points)
+
+
+def frame_points(profile: str, points: int | None = None, frame: int | None = None) -> int:
+    """The neighbours a network's PCA frames are fitted to: ``frame`` (``train.frame_points``) where given, else its
+    K (``patch_points``); pca_frames.k for every shape the model reads."""
+    return patch_points(profile, points) if frame is None else frame
+
+
+def neighbours_read(profile: str, reach: int, points: int | None = None, frame: int | None = None) -> int:
+    """The most neighbours a network's patches read: reach x K (``patch_ranks``) or its frame's; knn.k's lower
+    bound."""
+    return max(reached_neighbours(profile, reach, points), frame or 0)
 
 
 def global_points(profile: str, points: int | None = None) -> int:

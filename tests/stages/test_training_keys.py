@@ -255,3 +255,19 @@ def test_a_patch_and_global_size_override_sets_what_the_plan_derives_and_only_th
     assert str(err.value) == ("-p knn.k=128 conflicts with train.profile=quick, train.reach=1, "
                               "train.patch_points=256, which needs knn.k >= 256")
     assert _keys(ws, _with(BASE, "train", patch_points=None)) == _keys(ws, BASE)
+
+
+def test_a_wider_frame_sizes_the_frames_plan_wide_and_only_then_enters_the_key(ws):
+    from stages.dag.train import TrainParams, label
+
+    assert label(TrainParams(profile="cpu", frame_points=512)) == "Ours(N) [cpu, frame of 512]"
+    wide = _with(_with(BASE, "knn", k=256), "train", frame_points=256)
+    plan = ws.plan(["tiny"], params=wide)
+    frames = [i for i in plan if i.unit.stage == "pca_frames"]
+    assert {i.params.k for i in frames} == {256} and {i.unit.member for i in frames} >= {"torus2k", "d202k"}
+    with pytest.raises(SetupError, match="train.frame_points=256, which needs knn.k >= 256"):
+        ws.plan(["tiny"], params=_with(BASE, "train", frame_points=256))
+    unset, changed = _keys(ws, _with(BASE, "knn", k=256)), _keys(ws, wide)
+    differs = {unit.split(":")[0] for unit in unset if changed[unit] != unset[unit]}
+    assert {"pca_frames", "train", "predict", "evaluate"} <= differs
+    assert not differs & {"source", "queries", "knn", "global_sampling", "confidence"}

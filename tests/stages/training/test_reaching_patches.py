@@ -44,10 +44,25 @@ def test_a_reaching_patch_framed_by_its_nearest_keeps_their_radius_and_frame():
     assert np.array_equal(arrays.kth, cached["radius"]) and np.array_equal(arrays.frames, cached["frames"])
 
 
+def test_a_wider_frame_is_fitted_to_its_nearest_while_the_patch_keeps_its_radius():
+    points = np.random.default_rng(4).normal(size=(300, 3)).astype(np.float32)
+    ids = np.arange(0, 300, 30)
+    stores = _stores(points, ids, 64)
+    wide = stores["knn"]["idx"][:, :48]
+    arrays = shape_arrays(stores.__getitem__, 16, 8, frames="computed", frame_k=48)
+    assert np.array_equal(arrays.knn, stores["knn"]["idx"][:, :16])
+    assert np.allclose(arrays.kth, np.linalg.norm(points[arrays.knn[:, -1]] - points[ids], axis=1), rtol=1e-6)
+    fitted = np.linalg.norm(points[wide[:, -1]] - points[ids], axis=1).astype(np.float32)
+    assert np.allclose(arrays.frames, pca_frames(points, np.ascontiguousarray(wide), fitted), atol=1e-6)
+    cached = {"radius": np.full(len(ids), 9.0, np.float32), "frames": np.tile(np.eye(3, dtype=np.float32), (10, 1, 1))}
+    from_store = shape_arrays({**stores, "pca_frames": cached}.__getitem__, 16, 8, frame_k=48)
+    assert np.array_equal(from_store.frames, cached["frames"]) and np.allclose(from_store.kth, arrays.kth)
+
+
 def test_a_knn_store_narrower_than_the_reach_is_refused_naming_the_fix():
     points = np.random.default_rng(0).normal(size=(100, 3)).astype(np.float32)
     stores = _stores(points, np.arange(5), 32)
-    with pytest.raises(ValueError, match=r"reach 4 x 16 = 64 neighbours, but the knn store holds 32: give "
+    with pytest.raises(ValueError, match=r"the patches read 64 neighbours, but the knn store holds 32: give "
                                          r"-p knn.k=64 or more"):
         shape_arrays(stores.__getitem__, 16, 8, reach=4)
 
