@@ -4,13 +4,17 @@ points: the bound a patch of K points, however far it reaches, puts on the noise
 On a dataset's test clouds (synth-val by default: never synth's test clouds), per column, the mean per-shape
 unoriented RMSE (degrees, the evaluation stage's metric) of the normal of the PCA frame of each patch: the K
 nearest, the K ranks of ``patch_ranks(K, reach)`` for each reach, K ranks evenly spaced over the N nearest, and
-the N nearest whole. It reads the cached source and knn stores, computing them if missing.
+the N nearest whole; with ``--smooth S``, each also over the cloud's points each replaced by the mean of its S
+nearest (a pre-averaging the patch could be given). It reads the cached source and knn stores, computing them if
+missing.
 
     python benchmarks/patch_pca_bound.py [--cache C] [--dataset synth-val] [--k 128] [--reach 2 4 5] [--wide 450]
+        [--smooth 8]
 """
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 from pathlib import Path
 
@@ -23,6 +27,7 @@ from benchmarks._report import write_result  # noqa: E402
 from pipeline.api import Workspace  # noqa: E402
 from stages.app import PIPELINE, SHIPPED_MANIFEST  # noqa: E402
 from stages.datasets import table_columns  # noqa: E402
+from stages.ops.knn import KnnIndex  # noqa: E402
 from stages.ops.metrics import rmse, unoriented_angles  # noqa: E402
 from stages.ops.patches import patch_ranks  # noqa: E402
 from stages.ops.pca import patch_radius, pca_frames  # noqa: E402
@@ -37,6 +42,12 @@ def patch_sets(k: int, reaches: list[int], wide: int) -> dict[str, np.ndarray]:
     return sets
 
 
+def smoothed(points: np.ndarray, s: int) -> np.ndarray:
+    """(N, 3) float32: [i] the mean of point i's ``s`` nearest points (itself included)."""
+    nearest = KnnIndex(points).query(np.arange(len(points), dtype=np.int64), s).idx
+    return points[nearest].mean(axis=1).astype(np.float32)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cache", default=".normals-cache")
@@ -44,6 +55,7 @@ def main() -> None:
     parser.add_argument("--k", type=int, default=128)
     parser.add_argument("--reach", type=int, nargs="+", default=[2, 4, 5])
     parser.add_argument("--wide", type=int, default=450)
+    parser.add_argument("--smooth", type=int, default=None)
     args = parser.parse_args()
     ws = Workspace(PIPELINE, [SHIPPED_MANIFEST], args.cache)
     params: dict = {}  # the cached kNN at its default k (700) holds every rank compared here
@@ -52,21 +64,24 @@ def main() -> None:
     sets = patch_sets(args.k, args.reach, args.wide)
     table = {}
     for column in table_columns(view):
-        per_shape = {name: [] for name in sets}
+        per_shape: dict[str, list[float]] = {}
         for shape in view.groups[f"test/{column}"]:
             source = ws.open("source", args.dataset, shape, params=params)
             points, truth = source["points"], source["normals"][source["pidx"]]
+            clouds = {"": points} | ({} if args.smooth is None else {f" of {args.smooth}-means": smoothed(points,
+                                                                                                  args.smooth)})
             neighbours = ws.open("knn", args.dataset, shape, params=params)["idx"]
             if neighbours.shape[1] < max(len(r) and int(r[-1]) + 1 for r in sets.values()):
                 raise SystemExit(f"{shape}: the knn store holds {neighbours.shape[1]} neighbours, fewer than compared")
-            for name, ranks in sets.items():
+            for (name, ranks), (suffix, cloud) in itertools.product(sets.items(), clouds.items()):
                 idx = np.ascontiguousarray(neighbours[:, ranks])
-                normal = pca_frames(points, idx, patch_radius(points, idx))[:, :, 2]
-                per_shape[name].append(rmse(unoriented_angles(normal, truth)))
+                normal = pca_frames(cloud, idx, patch_radius(cloud, idx))[:, :, 2]
+                per_shape.setdefault(name + suffix, []).append(rmse(unoriented_angles(normal, truth)))
         table[column] = {name: round(float(np.mean(v)), 2) for name, v in per_shape.items()}
         print(column, table[column], file=sys.stderr)
-    write_result("patch_pca_bound", {"command": "python benchmarks/patch_pca_bound.py " + " ".join(sys.argv[1:]),
-                                     "dataset": args.dataset, "rmse_degrees": table})
+    name = "patch_pca_bound" if args.smooth is None else "patch_pca_bound_smoothed"
+    write_result(name, {"command": "python benchmarks/patch_pca_bound.py " + " ".join(sys.argv[1:]),
+                        "dataset": args.dataset, "rmse_degrees": table})
 
 
 if __name__ == "__main__":
