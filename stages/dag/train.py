@@ -20,6 +20,13 @@ unset: every training cloud): the Deps read those clouds only (``select``), so n
 it. Unset, it is no part of the key (``added_field``), so the stores of every run that does not set it keep their
 keys.
 
+Beyond the paper, each keyed only when set: ``reach`` / ``reach_frame`` (patches spanning reach x K neighbours),
+``frame_points`` (PCA frames fitted to more neighbours than a patch holds), ``patch_points`` / ``global_points`` (K and
+R instead of the profile's); the Deps derive the knn, pca_frames and global-sampling sizes from them, and the network
+config, so the model file, records them (docs/method.md §2.3). ``init`` starts from a model file's weights
+(fine-tuning): the file is an input file of the unit (its sha256 in the key), checked against the network when the
+plan is made.
+
 The bytes depend on torch's intra-op thread count, so the stage fixes it (``threads``, default 1: one thread per
 training degrades gracefully on a shared machine, reports/benchmarks/threads.md) instead of taking the
 environment's; what cannot be fixed (torch version, device, CPU kernels) is part of the key (``key_extra``), as is
