@@ -23,6 +23,7 @@ from stages import pretrained
 from stages.commands.model import export_model
 from stages.commands.report_tables import paper_table, per_shape_frame
 from stages.datasets import table_columns
+from stages.training.trainer import patch_setting
 
 PCA = "PCA (k=112)"
 
@@ -44,9 +45,10 @@ def ship(ws: Any, train: str, tests: list[str], params: dict, name: str, command
     for test in tests:
         on = params if test == train else {**params, "predict": {**params.get("predict", {}), "model": train}}
         figures[test] = _averages(ws, test, on, model.label)
+    setting = patch_setting(model.network)
     card = {"file": out.name, "sha256": hashlib.sha256(out.read_bytes()).hexdigest(), "label": model.label,
             "patch_points": model.network["patch_points"], "global_points": model.network["global_points"],
-            "patch_reach": model.network.get("patch_reach", 1), "frame_points": model.network.get("frame_points"),
+            "patch_reach": setting["reach"], "frame_points": setting["frame_k"],
             "r_prime": model.r_prime, "weights": len(model.weights), "dtype": "float32",
             "trained": {"dataset": train, "command": command, "train_key": item.key,
                         "params": item.provenance["params"],

@@ -25,7 +25,7 @@ from stages.selectors import is_test_shape
 from stages.training.inference import load_network, predict_normals
 from stages.training.shape_inputs import shape_arrays
 from stages.training.threads import torch_build
-from stages.training.trainer import frame_points, global_points, neighbours_read
+from stages.training.trainer import frame_points, global_points, neighbours_read, patch_setting
 
 NAME = "predict"
 # the trainer's settings that decide the network's R (the profile's, or its override)
@@ -45,15 +45,14 @@ class PredictParams(Params):
 def compute(ctx: Context, params: PredictParams) -> Result:
     trained = ctx.load("train")
     network = trained.attrs["config"]["network"]
-    k, r, reach = network["patch_points"], network["global_points"], network.get("patch_reach", 1)
-    scale, frame_k = network.get("patch_frame", "spread"), network.get("frame_points")
+    k, r, setting = network["patch_points"], network["global_points"], patch_setting(network)
     frames = ctx.load("pca_frames")
     # the plan sizes the frames by the model's train.profile: stores of another plan (a spread patch computes its own)
-    if (reach == 1 or scale == "nearest") and frames.attrs["k"] != (frame_k or k):
+    if (setting["reach"] == 1 or setting["scale"] == "nearest") and frames.attrs["k"] != (setting["frame_k"] or k):
         raise InputError(f"{ctx.member}: the network ({trained.attrs['label']}) reads {k}-point patches, but this "
                          f"dataset's frames are for {frames.attrs['k']} points: give -p train.profile as the model "
                          f"was trained")
-    arrays = shape_arrays(ctx.load, k, r, draws=1, reach=reach, scale=scale, frame_k=frame_k)
+    arrays = shape_arrays(ctx.load, k, r, draws=1, **setting)
     normals = predict_normals(load_network(trained), arrays, network["global_branch"])
     return rows_result([Row("network", train=trained.attrs["label"])], normals[None], len(normals))
 

@@ -23,6 +23,7 @@ from stages.selectors import is_test_shape
 from stages.training.inference import network_from_parts, predict_normals
 from stages.training.shape_inputs import shape_arrays
 from stages.training.threads import torch_build
+from stages.training.trainer import patch_setting
 
 NAME = "pretrained"
 # bumped whenever the same inputs would give other bytes, so no store of other code is reused (the git log of this
@@ -44,8 +45,7 @@ def compute(ctx: Context, params: PretrainedParams) -> Result:
     card = pretrained.card(params.model)
     model_file = load_model_file(card.verified_file())
     arrays = shape_arrays(ctx.load, card.patch_points, card.global_points, draws=1, frames="computed",
-                          reach=card.patch_reach, scale=model_file.network.get("patch_frame", "spread"),
-                          frame_k=model_file.network.get("frame_points"))
+                          **patch_setting(model_file.network))
     network = network_from_parts(model_file.network, model_file.weights, model_file.layout)
     normals = predict_normals(network, arrays, model_file.network["global_branch"])
     return rows_result([Row("network", train=row_label(card))], normals[None], len(normals))

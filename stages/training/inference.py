@@ -28,6 +28,7 @@ from stages.ops.knn import KnnIndex
 from stages.ops.patches import PatchSource, ShapeArrays, patch_ranks
 from stages.ops.pca import pca_frames
 from stages.training.threads import fixed_threads
+from stages.training.trainer import patch_setting
 
 # Patches per forward pass: on one thread 64 is the fastest of 16-128 for the cpu-profile network (375 patches/s
 # against 343 at 32 and 282 at 128, bigger activations falling out of cache); it decides the bits of the last,
@@ -86,12 +87,13 @@ def cloud_normals(points: np.ndarray, model_file: ModelFile, *, seed: int | Sequ
 
     network = model_file.network
     k, r = network["patch_points"], network["global_points"]
-    reach, frame_k = network.get("patch_reach", 1), network.get("frame_points")
+    setting = patch_setting(network)
+    reach, frame_k = setting["reach"], setting["frame_k"]
     widest = max(reach * k, frame_k or 0)
     if len(points) < widest:
         raise ValueError(f"the model's patches span {widest} points; the cloud has only {len(points)}")
     ranks = patch_ranks(k, reach)
-    spread = reach == 1 or network.get("patch_frame", "spread") == "spread"
+    spread = reach == 1 or setting["scale"] == "spread"
     model = network_from_parts(network, model_file.weights, model_file.layout)
     index = KnnIndex(points)
     order = index.locality_order(np.arange(len(points), dtype=np.int64))

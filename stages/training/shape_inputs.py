@@ -42,9 +42,10 @@ def shape_arrays(load: Callable[[str], Any], k: int, r: int, *, draws: int | Non
         raise ValueError(f"the patches read {widest} neighbours, but the knn store holds {neighbours.shape[1]}: "
                          f"give -p knn.k={widest} or more")
     knn = neighbours[:, :k] if reach == 1 else np.ascontiguousarray(neighbours[:, patch_ranks(k, reach)])
-    scaled_by = knn if reach > 1 and scale == "spread" else neighbours[:, :k]
+    spread = reach > 1 and scale == "spread"
+    scaled_by = knn if spread else neighbours[:, :k]
     framed_by = scaled_by if frame_k is None else neighbours[:, :frame_k]
-    if frames == "cached" and scaled_by is not knn:
+    if frames == "cached" and not spread:
         cached = load("pca_frames")  # made at frame_k, or K
         patch_frames = cached["frames"]
         kth = cached["radius"] if frame_k is None else patch_radius(points, np.ascontiguousarray(scaled_by))

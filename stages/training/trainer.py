@@ -94,12 +94,6 @@ def patch_points(profile: str, points: int | None = None) -> int:
     return PROFILES[profile].network.patch_points if points is None else points
 
 
-def reached_neighbours(profile: str, reach: int, points: int | None = None) -> int:
-    """The neighbours a patch of K (``patch_points``) reaching ``reach`` x K reads (``patch_ranks``): knn.k's lower
-    bound."""
-    return reach * patch_points(profile, points)
-
-
 def frame_points(profile: str, points: int | None = None, frame: int | None = None) -> int:
     """The neighbours a network's PCA frames are fitted to: ``frame`` (``train.frame_points``) where given, else its
     K (``patch_points``); pca_frames.k for every shape the model reads."""
@@ -109,7 +103,14 @@ def frame_points(profile: str, points: int | None = None, frame: int | None = No
 def neighbours_read(profile: str, reach: int, points: int | None = None, frame: int | None = None) -> int:
     """The most neighbours a network's patches read: reach x K (``patch_ranks``) or its frame's; knn.k's lower
     bound."""
-    return max(reached_neighbours(profile, reach, points), frame or 0)
+    return max(reach * patch_points(profile, points), frame or 0)
+
+
+def patch_setting(network: dict) -> dict:
+    """How the patches of a network (TrainConfig.network as JSON, its added fields absent at their defaults) are
+    built: ``shape_arrays``' keywords reach, scale and frame_k."""
+    full = {**_ADDED_NETWORK_DEFAULTS, **network}
+    return {"reach": full["patch_reach"], "scale": full["patch_frame"], "frame_k": full["frame_points"]}
 
 
 def global_points(profile: str, points: int | None = None) -> int:
