@@ -1,12 +1,13 @@
 """Benchmark: what the per-chunk crc32c costs on the kNN and global-sampling stores, written and read back.
 
-One process, a generated 100k-point torus as the stages cache it (benchmarks/_clouds.py): its kNN store (idx
-(Q, K) int32, kth (Q,)) and global-sampling store (idx (D, Q, R) int32, dmax (Q,)) are published ``--repeats``
-times each way, interleaved (the side written first alternating, so neither always follows the other's fsync):
-with the store's chunk codecs (blosc lz4, then crc32c) and with blosc alone (the store before the checksum). Each write is ``pipeline.store.publish`` (write, read back, fsync, seal); each read is
-a ``StoreReader`` loading every array as a stage does: a checksummed store's chunks are checked as they are
-decoded (with its files' sizes and its seal), a plain store's arrays by their sha256. ``decode`` times zarr's read
-of every array alone (the codec's own cost, no check of ours).
+One process, a generated 100k-point torus as the stages cache it (benchmarks/_clouds.py): its kNN store (idx (Q, K)
+int32, kth (Q,)) and global-sampling store (idx (D, Q, R) int32, dmax (Q,)) are published ``--repeats`` times each
+way, interleaved (the side written first alternating, so neither always follows the other's fsync): with the store's
+chunk codecs (blosc lz4, then crc32c) and with blosc alone (the store before the checksum). Each write is
+``pipeline.store.publish`` (write, read back, fsync, seal); each read is a ``StoreReader`` loading every array as a
+stage does: a checksummed store's chunks are checked as they are decoded (with its files' sizes and its seal), a
+plain store's arrays by their sha256. ``decode`` times zarr's read of every array alone (the codec's own cost, no
+check of ours).
 
 A whole write is fsync-bound and its time varies between repeats by more than the crc costs, so each side is
 summarised by its minimum over the repeats (the run least disturbed by the rest of the machine, as ``timeit``

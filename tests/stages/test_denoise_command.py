@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from stages import pretrained
 from stages.app import main
 
 
@@ -57,7 +58,8 @@ def test_the_shipped_network_gives_the_normals_with_model(tmp_path, capsys):
     points = directions * (1 + rng.normal(0, 0.01, (600, 1)))
     np.savetxt(tmp_path / "sphere.xyz", points)
     assert main(["denoise", str(tmp_path / "sphere.xyz"), "--method", "model", "--out", str(tmp_path / "o.ply")]) == 0
-    assert "600 points denoised (Ours(N) [cpu] normals" in capsys.readouterr().out
+    label = pretrained.card(pretrained.DEFAULT).label
+    assert f"600 points denoised ({label} normals" in capsys.readouterr().out
 
     out = trimesh.load(tmp_path / "o.ply")
     assert out.vertices.shape == points.shape and np.isfinite(out.vertices).all()

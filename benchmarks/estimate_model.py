@@ -1,0 +1,77 @@
+"""Benchmark: ``normals estimate --method model`` (the shipped network, no checkpoint) against ``--method pca --k
+112`` on one cloud with ground-truth normals, as a user runs them: each command's wall time (start-up and writing
+included) and the unoriented RMSE at the cloud's evaluation points.
+
+The cloud is a PCPNet-style triple: ``X.xyz``, ``X.normals`` (one unit normal per point) and ``X.pidx`` (the rows
+evaluated; every row when there is none). The default is ../shared/data/pcpnet/armadillo100k.xyz; any other such
+cloud (a real noisy scan, say) is measured the same way by naming it. The two commands take turns in each of
+``--repeats`` rounds; each time is the best round. Prints the RMSE ratio (model over PCA) and the time ratio.
+
+    python benchmarks/estimate_model.py [CLOUD.xyz] [--repeats 1]
+
+Writes reports/benchmarks/estimate_model.json (``--name`` for another file).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from benchmarks._report import write_result  # noqa: E402
+from stages import pretrained  # noqa: E402
+from stages.ops.metrics import rmse, unoriented_angles  # noqa: E402
+
+SHARED = REPO.parent / "shared" / "data" / "pcpnet" / "armadillo100k.xyz"
+WAYS = {"model": ["--method", "model"], "pca_k112": ["--method", "pca", "--k", "112"]}
+
+
+def _estimate(cloud: Path, way: list[str], out: Path) -> tuple[float, np.ndarray]:
+    """(wall seconds, (N, 3) normals) of one ``normals estimate`` of ``cloud``."""
+    command = [sys.executable, "-c", "from stages.command import main; main()", "estimate", str(cloud), *way,
+               "--out", str(out)]
+    started = time.perf_counter()
+    subprocess.run(command, check=True, cwd=REPO, stdout=subprocess.DEVNULL)
+    return time.perf_counter() - started, np.loadtxt(out, dtype=np.float64, ndmin=2)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("cloud", nargs="?", type=Path, default=SHARED)
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--name", default="estimate_model")
+    args = parser.parse_args()
+    if not args.cloud.is_file():
+        raise SystemExit(f"{args.cloud}: no such cloud (the default needs ../shared/data)")
+    truth = np.loadtxt(args.cloud.with_suffix(".normals"), dtype=np.float64, ndmin=2)
+    pidx = args.cloud.with_suffix(".pidx")
+    rows = np.loadtxt(pidx, dtype=np.int64, ndmin=1) if pidx.is_file() else np.arange(len(truth))
+    seconds = {name: float("inf") for name in WAYS}
+    errors = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(args.repeats):
+            for name, way in WAYS.items():
+                wall, normals = _estimate(args.cloud, way, Path(tmp) / f"{name}.normals")
+                seconds[name] = min(seconds[name], wall)
+                errors[name] = rmse(unoriented_angles(normals[rows], truth[rows]))
+    result = {"command": "python benchmarks/estimate_model.py " + " ".join(sys.argv[1:]), "cloud": args.cloud.name,
+              "points": len(truth), "evaluated": len(rows), "cores": os.cpu_count(), "model": pretrained.DEFAULT,
+              "rmse_deg": {n: round(float(e), 2) for n, e in errors.items()},
+              "wall_s": {n: round(s, 1) for n, s in seconds.items()},
+              "rmse_ratio": round(float(errors["model"] / errors["pca_k112"]), 3),
+              "time_ratio": round(seconds["model"] / seconds["pca_k112"], 1)}
+    print(f"{args.cloud.name}: model RMSE {errors['model']:.2f} against PCA (k=112) {errors['pca_k112']:.2f} "
+          f"({result['rmse_ratio']}x), {result['time_ratio']}x the time", file=sys.stderr)
+    write_result(args.name, result)
+
+
+if __name__ == "__main__":
+    main()
