@@ -4,7 +4,8 @@ One process, a generated 100k-point torus as the stages cache it (benchmarks/_cl
 int32, kth (Q,)) and global-sampling store (idx (D, Q, R) int32, dmax (Q,)) are published ``--repeats`` times each
 way, interleaved (the side written first alternating, so neither always follows the other's fsync): with the store's
 chunk codecs (blosc lz4, then crc32c) and with blosc alone (the store before the checksum). Each write is
-``pipeline.store.publish`` (write, read back, fsync, seal); each read is a ``StoreReader`` loading every array as a
+``pipeline.store.publish`` (write; read back: a checksummed store's chunk files against their crc32c with one chunk
+in eight decoded, a plain store decoded whole; fsync; seal); each read is a ``StoreReader`` loading every array as a
 stage does: a checksummed store's chunks are checked as they are decoded (with its files' sizes and its seal), a
 plain store's arrays by their sha256. ``decode`` times zarr's read of every array alone (the codec's own cost, no
 check of ours).

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 from filelock import Timeout
 
+from pipeline.chunk_check import checksummed_chunk_problem, has_chunk_checksums, same_bytes
 from pipeline.errors import ENVIRONMENT_ERRNOS, EnvironmentFault, SetAside, StoreError, refused_because
 from pipeline.keys import array_digest, canonical_json
 from pipeline.layout import cache_root, store_path, unit_lock
@@ -308,22 +309,30 @@ def set_aside(path: Path, key: str, seal: tuple[dict | None, int]) -> Path | Non
     return target
 
 
-def _same_bytes(a: np.ndarray, b: np.ndarray) -> bool:
-    """True if two arrays of one dtype and shape hold the same bytes (NaNs compare by their bits)."""
-    return np.array_equal(np.ascontiguousarray(a).reshape(-1).view(np.uint8),
-                          np.ascontiguousarray(b).reshape(-1).view(np.uint8))
-
-
 def _check_read_back(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
-    """Re-read a just-written store and require the same dtype, shape and bytes as the arrays it was given (a byte
-    comparison: cheaper than hashing the read-back, and equal bytes mean equal recorded checksums)."""
+    """Re-read a just-written store against the arrays it was given; StoreError naming the array if it differs.
+
+    Where the chunks carry a crc32c, every chunk file is checked against its checksum without decoding it (what
+    reached the file is what the codecs produced), a chunk zarr left unwritten must hold only the fill value in the
+    source, and one chunk in eight and the last are decoded and compared byte for byte (the codecs round-trip):
+    about an eighth of a whole decode. What that gives up against decoding everything: a chunk written whole but
+    under another chunk's key is caught only where the sample decodes it (a fault of the writing library, not of the
+    disk). A store without the checksums is decoded whole and compared byte for byte (equal bytes mean equal
+    recorded sha256s).
+    """
     import zarr
 
     group = zarr.open_group(store=str(path), mode="r")
     for name, expected in arrays.items():
-        data = group[name][...]
-        if data.dtype != expected.dtype or data.shape != expected.shape or not _same_bytes(data, expected):
-            raise StoreError(f"{path}: array {name!r} reads back different from what was written")
+        array = group[name]
+        if array.dtype != expected.dtype or array.shape != expected.shape:
+            problem = f"is {array.dtype} {array.shape}"
+        elif not has_chunk_checksums(array):
+            problem = None if same_bytes(array[...], expected) else "differs"
+        else:
+            problem = checksummed_chunk_problem(path / name, array, expected)
+        if problem is not None:
+            raise StoreError(f"{path}: array {name!r} reads back different from what was written ({problem})")
 
 
 def verify_arrays(path: Path, record: dict) -> None:
@@ -406,7 +415,6 @@ class StoreReader:
     def _load(self, name: str) -> str | None:
         """Read ``name`` into the reader's cache; the problem in one line if it is unreadable or mismatched."""
         import zarr
-        from zarr.codecs import Crc32cCodec
 
         recorded = self.record["arrays"][name]
         try:
@@ -414,7 +422,7 @@ class StoreReader:
             data = array[...]
         except Exception as exc:  # any decode failure of a damaged chunk or metadata file means damaged
             return f"{self.path}: array {name!r} unreadable ({type(exc).__name__}: {exc})"
-        if not any(isinstance(codec, Crc32cCodec) for codec in array.compressors):
+        if not has_chunk_checksums(array):
             if array_digest(data) != recorded["sha256"]:
                 return f"{self.path}: array {name!r} does not match its recorded checksum"
         else:
