@@ -55,3 +55,37 @@ def test_a_committed_report_regenerates_from_its_remote(folder, dataset, params,
     computed = {p.parent.name for p in (cache / "stores").glob("*/*.zarr")}
     assert computed == {"train", "tables"}  # the report computed nothing
     assert len(complete_store_dirs(cache, "tables")) == 1
+
+
+# folder under reports/, dataset, the base -p of its seed study, the seeds, the weightings its experiments train
+SEED_STUDIES = [("synth-cpu12/seeds_frame_512", "synth",
+                 ["-p", "train.profile=cpu", "-p", "train.epochs=12", "-p", "train.frame_points=512"],
+                 (2022, 2023, 2024), ("c_n", "none"), "avx2")]
+
+
+@pytest.mark.parametrize("folder, dataset, params, seeds, weightings, capability", SEED_STUDIES,
+                         ids=[s[0] for s in SEED_STUDIES])
+def test_a_committed_seed_study_regenerates_from_its_remote(folder, dataset, params, seeds, weightings, capability,
+                                                           tmp_path):
+    if not _cpu_has(capability):
+        pytest.skip(f"reports/{folder} was made with torch's {capability} kernels, which this CPU lacks")
+    committed, remote = REPO / "reports" / folder, REPO / "reports" / folder / "remote"
+    cache, out = tmp_path / "cache", tmp_path / "out"
+    common = ["--dataset", dataset, *params, "--cache", str(cache)]
+    for seed in seeds:
+        for weighting in weightings:
+            pulled = _normals(["pull", str(remote), *common, "-p", f"train.seed={seed}", "-p",
+                               f"train.weighting={weighting}", "--stage", "train", "--stage", "tables", "--quiet"],
+                              capability)
+            assert pulled.returncode == 0, pulled.stderr
+    if len(complete_store_dirs(cache, "tables")) != len(seeds) * len(weightings):
+        pytest.skip(f"reports/{folder}/remote holds no tables stores for this code's keys: rerun and push the study "
+                    f"as reports/{folder}/README.md says")
+    report = _normals(["experiments", *common, "--seeds", str(len(seeds)), "--report", "--out", str(out),
+                       "--no-remote"], capability)
+    assert report.returncode == 0, report.stderr
+    written = sorted(p.name for p in out.iterdir())
+    assert written == sorted(p.name for p in committed.iterdir() if p.is_file() and p.name != "README.md")
+    assert {name: (out / name).read_bytes() for name in written} == \
+        {name: (committed / name).read_bytes() for name in written}
+    assert {p.parent.name for p in (cache / "stores").glob("*/*.zarr")} == {"train", "tables"}  # nothing computed
