@@ -36,8 +36,7 @@ WAYS = {"model": ["--method", "model"], "pca_k112": ["--method", "pca", "--k", "
 
 def _estimate(cloud: Path, way: list[str], out: Path) -> tuple[float, np.ndarray]:
     """(wall seconds, (N, 3) normals) of one ``normals estimate`` of ``cloud``."""
-    command = [sys.executable, "-c", "from stages.command import main; main()", "estimate", str(cloud), *way,
-               "--out", str(out)]
+    command = [sys.executable, "-m", "stages.command", "estimate", str(cloud), *way, "--out", str(out)]
     started = time.perf_counter()
     subprocess.run(command, check=True, cwd=REPO, stdout=subprocess.DEVNULL)
     return time.perf_counter() - started, np.loadtxt(out, dtype=np.float64, ndmin=2)

@@ -50,11 +50,19 @@ def test_a_committed_report_regenerates_from_its_remote(folder, dataset, params,
     assert report.returncode == 0, report.stderr
     written = sorted(p.name for p in out.iterdir())
     assert written and all((committed / name).is_file() for name in written)
-    assert {name: (out / name).read_bytes() for name in written} == \
-        {name: (committed / name).read_bytes() for name in written}
-    computed = {p.parent.name for p in (cache / "stores").glob("*/*.zarr")}
-    assert computed == {"train", "tables"}  # the report computed nothing
+    _assert_same_bytes(out, committed, written)
+    _assert_computed_nothing(cache)
     assert len(complete_store_dirs(cache, "tables")) == 1
+
+
+def _assert_same_bytes(out: Path, committed: Path, names: list[str]) -> None:
+    assert {name: (out / name).read_bytes() for name in names} == \
+        {name: (committed / name).read_bytes() for name in names}
+
+
+def _assert_computed_nothing(cache: Path) -> None:
+    """Only the pulled stores are in the cache: the command that wrote the files computed no store."""
+    assert {p.parent.name for p in (cache / "stores").glob("*/*.zarr")} == {"train", "tables"}
 
 
 # folder under reports/, dataset, the base -p of its seed study, the seeds, the weightings its experiments train
@@ -86,6 +94,5 @@ def test_a_committed_seed_study_regenerates_from_its_remote(folder, dataset, par
     assert report.returncode == 0, report.stderr
     written = sorted(p.name for p in out.iterdir())
     assert written == sorted(p.name for p in committed.iterdir() if p.is_file() and p.name != "README.md")
-    assert {name: (out / name).read_bytes() for name in written} == \
-        {name: (committed / name).read_bytes() for name in written}
-    assert {p.parent.name for p in (cache / "stores").glob("*/*.zarr")} == {"train", "tables"}  # nothing computed
+    _assert_same_bytes(out, committed, written)
+    _assert_computed_nothing(cache)
