@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import field
@@ -134,16 +135,28 @@ def _save_atomic(state: dict, path: Path) -> None:
 
 
 def build_model(config: TrainConfig):
+    """The network of ``config``, its weights initialised from ``config.seed`` alone.
+
+    torch's layers draw their initial weights from its one process-wide generator, which every thread shares. Under
+    the threads scheduler a pretrained or predict unit builds its network (and so seeds and draws) while a train
+    unit builds its own, and an interleaving gave the train unit other initial weights (one main job in four trained
+    another Ours(N) [quick]). So every build holds ``_GENERATOR_LOCK`` and runs in ``torch.random.fork_rng``, which
+    also hands the generator back as it was."""
     import torch
 
     from stages.model.network import Network
 
-    torch.manual_seed(config.seed)
-    model = Network(config.network)
-    if config.qstn_start == "default" and model.qstn is not None:
-        # drawn after the whole network, so every other layer starts as under the identity start
-        model.qstn.head[-1].reset_parameters()
+    with _GENERATOR_LOCK, torch.random.fork_rng(devices=[]):
+        torch.manual_seed(config.seed)
+        model = Network(config.network)
+        if config.qstn_start == "default" and model.qstn is not None:
+            # drawn after the whole network, so every other layer starts as under the identity start
+            model.qstn.head[-1].reset_parameters()
     return model
+
+
+# held by each build_model: the only code here that draws from torch's process-wide generator
+_GENERATOR_LOCK = threading.Lock()
 
 
 def _append_csv(path: Path, rows: list[list[float]]) -> None:
@@ -198,8 +211,10 @@ def _train(shapes: Sequence[TrainingShape], config: TrainConfig, workdir: Path, 
         model.train()
         plan = sampler.epoch()
         if config.workers and device.type == "cpu":
+            # its own generator for the workers' base seed: the process-wide one belongs to build_model
             loader = torch.utils.data.DataLoader(PlannedBatches(batches, plan), batch_size=None,
-                                                 num_workers=config.workers, persistent_workers=False)
+                                                 num_workers=config.workers, persistent_workers=False,
+                                                 generator=torch.Generator().manual_seed(config.seed + epoch))
         else:
             loader = (batches(*planned) for planned in plan)
         waited = time.perf_counter()

@@ -82,3 +82,28 @@ def test_an_interrupted_run_stops_before_its_next_step_and_keeps_the_last_checkp
     finally:
         interrupts.CANCELLED.clear()
     assert (tmp_path / "checkpoint.pt").read_bytes() == checkpoint
+
+
+def test_a_network_built_beside_other_builds_gets_its_seeds_weights():
+    """Networks built in two threads at once (the threads scheduler's train unit beside pretrained units) each get
+    the weights of their seed alone, and the process's generator is left as it was."""
+    import threading
+
+    configs = [dataclasses.replace(PROFILES["quick"], seed=s) for s in (7, 2022)]
+    alone = [flatten_state(build_model(c))[0] for c in configs]
+    before = torch.get_rng_state()
+    built: list[list[np.ndarray]] = [[], []]
+
+    def build(i):
+        for _ in range(15):
+            built[i].append(flatten_state(build_model(configs[i]))[0])
+
+    threads = [threading.Thread(target=build, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not np.array_equal(*alone)
+    for i in range(2):
+        assert len(built[i]) == 15 and all(np.array_equal(w, alone[i]) for w in built[i])
+    assert torch.equal(torch.get_rng_state(), before)
