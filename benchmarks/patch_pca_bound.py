@@ -4,12 +4,13 @@ points: the bound a patch of K points, however far it reaches, puts on the noise
 On a dataset's test clouds (synth-val by default: never synth's test clouds), per column, the mean per-shape
 unoriented RMSE (degrees, the evaluation stage's metric) of the normal of the PCA frame of each patch: the K
 nearest, the K ranks of ``patch_ranks(K, reach)`` for each reach, K ranks evenly spaced over the N nearest, and
-the N nearest whole; with ``--smooth S``, each also over the cloud's points each replaced by the mean of its S
-nearest (a pre-averaging the patch could be given). It reads the cached source and knn stores, computing them if
-missing.
+the N nearest whole, the F nearest (``--frame``) and, per patch, whichever of the K and the F nearest
+``residual_frames`` chooses (the ``residual`` frame rule, docs/method.md §2.3); with ``--smooth S``, each also over
+the cloud's points each replaced by the mean of its S nearest (a pre-averaging the patch could be given). It reads
+the cached source and knn stores, computing them if missing.
 
     python benchmarks/patch_pca_bound.py [--cache C] [--dataset synth-val] [--k 128] [--reach 2 4 5] [--wide 450]
-        [--smooth 8]
+        [--frame 512] [--smooth 8]
 """
 from __future__ import annotations
 
@@ -30,16 +31,23 @@ from stages.datasets import table_columns  # noqa: E402
 from stages.ops.knn import KnnIndex  # noqa: E402
 from stages.ops.metrics import rmse, unoriented_angles  # noqa: E402
 from stages.ops.patches import patch_ranks  # noqa: E402
-from stages.ops.pca import patch_radius, pca_frames  # noqa: E402
+from stages.ops.pca import patch_radius, pca_frames, residual_frames  # noqa: E402
 
 
-def patch_sets(k: int, reaches: list[int], wide: int) -> dict[str, np.ndarray]:
+def patch_sets(k: int, reaches: list[int], wide: int, frame: int) -> dict[str, np.ndarray]:
     """name -> (K or N,) neighbour ranks of each patch kind compared."""
     sets = {f"nearest {k}": np.arange(k)}
     sets |= {f"reach {s}x ({k} of {s * k})": patch_ranks(k, s) for s in reaches}
     sets[f"{k} spaced over {wide}"] = np.round(np.linspace(0, wide - 1, k)).astype(np.int64)
     sets[f"nearest {wide}"] = np.arange(wide)
+    sets[f"nearest {frame}"] = np.arange(frame)
     return sets
+
+
+def normals_of(cloud: np.ndarray, neighbours: np.ndarray, ranks: np.ndarray) -> np.ndarray:
+    """(Q, 3) the PCA normal of each query's neighbours of those ranks."""
+    idx = np.ascontiguousarray(neighbours[:, ranks])
+    return pca_frames(cloud, idx, patch_radius(cloud, idx))[:, :, 2]
 
 
 def smoothed(points: np.ndarray, s: int) -> np.ndarray:
@@ -55,13 +63,15 @@ def main() -> None:
     parser.add_argument("--k", type=int, default=128)
     parser.add_argument("--reach", type=int, nargs="+", default=[2, 4, 5])
     parser.add_argument("--wide", type=int, default=450)
+    parser.add_argument("--frame", type=int, default=512)
     parser.add_argument("--smooth", type=int, default=None)
     args = parser.parse_args()
     ws = Workspace(PIPELINE, [SHIPPED_MANIFEST], args.cache)
     params: dict = {}  # the cached kNN at its default k (700) holds every rank compared here
     ws.run([args.dataset], only=["knn"], params=params)
     view = ws.view(args.dataset)
-    sets = patch_sets(args.k, args.reach, args.wide)
+    sets = patch_sets(args.k, args.reach, args.wide, args.frame)
+    rule = f"{args.k} or {args.frame} nearest by residual"
     table = {}
     for column in table_columns(view):
         per_shape: dict[str, list[float]] = {}
@@ -74,9 +84,12 @@ def main() -> None:
             if neighbours.shape[1] < max(len(r) and int(r[-1]) + 1 for r in sets.values()):
                 raise SystemExit(f"{shape}: the knn store holds {neighbours.shape[1]} neighbours, fewer than compared")
             for (name, ranks), (suffix, cloud) in itertools.product(sets.items(), clouds.items()):
-                idx = np.ascontiguousarray(neighbours[:, ranks])
-                normal = pca_frames(cloud, idx, patch_radius(cloud, idx))[:, :, 2]
+                normal = normals_of(cloud, neighbours, ranks)
                 per_shape.setdefault(name + suffix, []).append(rmse(unoriented_angles(normal, truth)))
+            for suffix, cloud in clouds.items():
+                frames, _ = residual_frames(cloud, np.ascontiguousarray(neighbours[:, :args.k]),
+                                            np.ascontiguousarray(neighbours[:, :args.frame]))
+                per_shape.setdefault(rule + suffix, []).append(rmse(unoriented_angles(frames[:, :, 2], truth)))
         table[column] = {name: round(float(np.mean(v)), 2) for name, v in per_shape.items()}
         print(column, table[column], file=sys.stderr)
     name = "patch_pca_bound" if args.smooth is None else "patch_pca_bound_smoothed"

@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from pipeline.context import Context
 from pipeline.datasets import DatasetView
@@ -102,6 +102,10 @@ class TrainParams(Params):
     frame_points: int | None = added_field(
         None, ge=3, le=4096, description="the PCA frame of each patch is fitted to this many nearest points instead "
                                          "of the patch's own (the plan sets pca_frames.k to it)")
+    frame_rule: Literal["wide", "residual"] = added_field(
+        "wide", description="with frame_points, 'wide': every patch's frame is that of the frame_points nearest; "
+                            "'residual': only where the wide plane fit's residual looks like noise, else the patch's "
+                            "own (docs/method.md §2.3)")
     reach_frame: Literal["spread", "nearest"] = added_field(
         "spread", description="with reach > 1, whose radius and PCA frame normalise a patch: 'spread', the K points "
                               "it takes; 'nearest', the K nearest (the far points then lie beyond radius 1)")
@@ -111,6 +115,14 @@ class TrainParams(Params):
     milestones: Literal["scaled", "profile"] = added_field(
         "scaled", description="with epochs set, 'scaled' moves the profile's learning-rate steps to the same "
                               "fractions of the run; 'profile' keeps them at the profile's epochs")
+
+    @model_validator(mode="after")
+    def _residual_rule_has_a_wider_frame(self) -> TrainParams:
+        k = patch_points(self.profile, self.patch_points)
+        if self.frame_rule == "residual" and (self.frame_points or 0) <= k:
+            raise ValueError(f"frame_rule = 'residual' needs frame_points > K = {k}; got frame_points = "
+                             f"{self.frame_points}")
+        return self
 
 
 OUTPUTS = (Output("weights", ("W",), "float32"), Output("log", ("S", len(REPRODUCIBLE_COLUMNS)), "float64"))
@@ -149,7 +161,7 @@ def label(params: TrainParams) -> str:
     notes += [f"{letter}={value}" for letter, value in (("K", params.patch_points), ("R", params.global_points))
               if value is not None]
     if params.frame_points is not None:
-        notes.append(f"frame of {params.frame_points}")
+        notes.append(f"frame of {params.frame_points}" + (" where noisy" if params.frame_rule == "residual" else ""))
     if params.reach != 1:
         notes.append(f"reach {params.reach}x" + (", nearest frame" if params.reach_frame == "nearest" else ""))
     if params.init is not None:
@@ -167,7 +179,7 @@ def train_config(params: TrainParams) -> TrainConfig:
                                   patch_reach=params.reach, patch_frame=params.reach_frame,
                                   patch_points=patch_points(params.profile, params.patch_points),
                                   global_points=global_points(params.profile, params.global_points),
-                                  frame_points=params.frame_points)
+                                  frame_points=params.frame_points, frame_rule=params.frame_rule)
     loss = dataclasses.replace(base.loss, consistency=params.consistency,
                                **({} if params.lambda_z is None else {"lambda_z": params.lambda_z}))
     epochs = params.epochs or base.epochs
@@ -189,7 +201,8 @@ def load_training_shape(ctx: Context, shape: str, config: TrainConfig, params: T
     plan made pca_frames.k = K and global_sampling.r, keep >= R, so the stores fit)."""
     arrays = shape_arrays(lambda stage: ctx.load(stage, shape), config.network.patch_points,
                           config.network.global_points, targets=params.target, reach=config.network.patch_reach,
-                          scale=config.network.patch_frame, frame_k=config.network.frame_points)
+                          scale=config.network.patch_frame, frame_k=config.network.frame_points,
+                          frame_rule=config.network.frame_rule)
     if params.weighting == "none":
         weight = np.ones(len(arrays.ids), np.float32)
     else:

@@ -33,7 +33,10 @@ class NetworkConfig:
     the paper's patch; docs/method.md §2.3). patch_frame: with patch_reach > 1, whose radius and PCA frame normalise
     the patch: ``spread``, the K points it takes, or ``nearest``, the K nearest (its far points then lie beyond
     radius 1). frame_points: the patch's PCA frame is that of the frame_points nearest (None: of the points the
-    radius is taken from), a wider plane fit to start from where noise needs it.
+    radius is taken from), a wider plane fit to start from where noise needs it. frame_rule: with frame_points,
+    ``wide``: every patch's frame is that of the frame_points nearest; ``residual``: only where its plane fit's
+    residual looks like noise, else that of the points the radius is taken from (``stages.ops.pca.residual_frames``;
+    needs frame_points > patch_points).
     Every width and count is an int >= 1 unless a larger minimum is given; a bad value raises ValueError
     (``pipeline.validation`` wording).
     """
@@ -56,6 +59,7 @@ class NetworkConfig:
     patch_reach: Int = Field(1, ge=1, le=64)
     patch_frame: Literal["spread", "nearest"] = "spread"
     frame_points: Int | None = Field(None, ge=3)
+    frame_rule: Literal["wide", "residual"] = "wide"
 
     @model_validator(mode="after")
     def _check_sizes(self) -> NetworkConfig:
@@ -64,6 +68,9 @@ class NetworkConfig:
         if self.fusion_width <= self.position_width + self.code_channels:
             bound = self.position_width + self.code_channels
             raise Invalid("fusion_width", f"> position_width + code channels = {bound}", self.fusion_width)
+        if self.frame_rule == "residual" and (self.frame_points or 0) <= self.patch_points:
+            raise Invalid("frame_rule", f"'wide' unless frame_points > patch_points = {self.patch_points}",
+                          self.frame_rule)
         return self
 
     @classmethod

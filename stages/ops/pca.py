@@ -71,18 +71,56 @@ def pca_frames(points: np.ndarray, idx: np.ndarray, radius: np.ndarray, *, block
         (Q, 3, 3) float32: frames[q] = U, whose columns are the principal directions of patch q in decreasing
         variance: column 2, the least-variance direction, is roughly the surface normal.
     """
-    points, idx, radius = _check_patches(points, idx, radius, block)
+    return _frames_and_least_variance(*_check_patches(points, idx, radius, block), block)[0]
+
+
+def residual_frames(points: np.ndarray, narrow: np.ndarray, wide: np.ndarray, *,
+                    block: int = DEFAULT_BLOCK) -> tuple[np.ndarray, np.ndarray]:
+    """Each patch's PCA frame over its ``wide`` neighbours where the residual of the plane fit looks like noise, and
+    over its ``narrow`` ones where it looks like the surface's own bending (docs/method.md §2.3, frame rule).
+
+    The least variance of a plane fit (per point, in the cloud's units) is about the noise's variance at any scale,
+    while a surface's bending adds a term that grows as r^4, so as k^2 for a surface sampled at even density. The
+    ratio wide / narrow is therefore about 1 where noise dominates and about (F / k)^2 where bending does; the wide
+    frame is taken where it is below their geometric middle, F / k.
+
+    Args:
+        points: (N, 3) float, finite.
+        narrow: (Q, k) int32 ids, rows sorted by distance, [q, 0] the query (``pca_frames``'s idx).
+        wide: (Q, F) int32 ids, the same queries' F > k nearest, sorted by distance.
+        block: int >= 1, patches per block (bounds memory, never changes the result).
+
+    Returns:
+        frames: (Q, 3, 3) float32, [q] the frame ``pca_frames`` gives over the chosen set of patch q.
+        took_wide: (Q,) bool, [q] True where the frame is that of the wide set.
+    """
+    narrow, wide = np.asarray(narrow), np.asarray(wide)
+    if wide.ndim != 2 or narrow.ndim != 2 or len(wide) != len(narrow) or wide.shape[1] <= narrow.shape[1]:
+        raise ValueError(f"wide must be (Q, F) with F > k for narrow (Q, k) = {narrow.shape}; got {wide.shape}")
+    fits = [_frames_and_least_variance(*_check_patches(points, ids, patch_radius(points, ids), block), block)
+            for ids in (narrow, wide)]
+    (narrow_frames, narrow_least), (wide_frames, wide_least) = fits
+    took_wide = wide_least < narrow_least * (wide.shape[1] / narrow.shape[1])
+    return np.where(took_wide[:, None, None], wide_frames, narrow_frames), took_wide
+
+
+def _frames_and_least_variance(points: np.ndarray, idx: np.ndarray, radius: np.ndarray,
+                               block: int) -> tuple[np.ndarray, np.ndarray]:
+    """``pca_frames`` of checked inputs, and (Q,) float64 [q] the least variance per point of patch q's plane fit in
+    the cloud's units (the covariance's smallest eigenvalue / k x radius^2)."""
     frames = np.empty((len(idx), 3, 3), dtype=np.float32)
+    least = np.empty(len(idx), dtype=np.float64)
     for start in range(0, len(idx), block):
         rows = slice(start, start + block)
         patch = _normalised(points, idx[rows], radius[rows])
         centred = patch - patch.mean(axis=1, keepdims=True)
-        _, vectors = np.linalg.eigh(centred.transpose(0, 2, 1) @ centred)
+        values, vectors = np.linalg.eigh(centred.transpose(0, 2, 1) @ centred)
+        least[rows] = values[:, 0] / idx.shape[1] * radius[rows].astype(np.float64) ** 2
         # eigh sorts eigenvalues up; the frame lists directions by decreasing variance.
         vectors = vectors[:, :, ::-1]
         largest = np.take_along_axis(vectors, np.abs(vectors).argmax(axis=1)[:, None, :], axis=1)
         frames[rows] = vectors * np.where(largest < 0, -1.0, 1.0)
-    return frames
+    return frames, least
 
 
 def normalise_patch(

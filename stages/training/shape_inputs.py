@@ -7,7 +7,7 @@ which store each input comes from, for the stages that train on patches and pred
 - kth, frames: ``pca_frames``, made at K (the plan derives pca_frames.k from the network's profile), or computed here
   from those K neighbours (a shipped network, whose K the dataset's pca_frames need not share); a patch that reaches
   farther than its K nearest (``reach`` > 1) takes the ranks ``patch_ranks`` names, and its radius and frame are
-  computed from them;
+  computed from them; the ``residual`` frame rule computes each frame here, from K and from frame_k neighbours;
 - global_idx, dmax: the first R ids of ``global_sampling``'s draws, all draws or the first ``draws`` (the draw order
   is sequential, so a prefix is itself a weighted draw without replacement).
 """
@@ -19,19 +19,22 @@ from typing import Any, Literal
 import numpy as np
 
 from stages.ops.patches import ShapeArrays, patch_ranks
-from stages.ops.pca import patch_radius, pca_frames
+from stages.ops.pca import patch_radius, pca_frames, residual_frames
 
 
 def shape_arrays(load: Callable[[str], Any], k: int, r: int, *, draws: int | None = None,
                  frames: Literal["cached", "computed"] = "cached",
                  targets: Literal["gt", "cnd"] = "gt", reach: int = 1,
-                 scale: Literal["spread", "nearest"] = "spread", frame_k: int | None = None) -> ShapeArrays:
+                 scale: Literal["spread", "nearest"] = "spread", frame_k: int | None = None,
+                 frame_rule: Literal["wide", "residual"] = "wide") -> ShapeArrays:
     """The ``ShapeArrays`` of the shape whose stores ``load(stage name)`` returns (mappings name -> array): K = ``k``
     neighbours a patch, R = ``r`` ids a global sample, of every draw or the first ``draws``; ``frames``: the cached
     ``pca_frames`` or PCA frames computed here; ``targets``: GT normals or the CND-corrected ones; ``reach``: the
     patch spans the reach x K nearest (``patch_ranks``); ``scale``: with reach > 1, the radius and frame of the K
     points it takes (``spread``, computed here) or of the K nearest (``nearest``); ``frame_k``: the frame is PCA's
-    over the frame_k nearest instead (cached at that k, or computed), the radius staying the patch's."""
+    over the frame_k nearest instead (cached at that k, or computed), the radius staying the patch's; ``frame_rule``
+    ``residual``: that wide frame only where the plane fit's residual looks like noise, else the frame of the points
+    the radius is taken from (``residual_frames``, computed here)."""
     source, sample = load("source"), load("global_sampling")
     points = source["points"]
     normals = load("twin_match")["cnd_normals"] if targets == "cnd" else source["normals"]
@@ -45,7 +48,10 @@ def shape_arrays(load: Callable[[str], Any], k: int, r: int, *, draws: int | Non
     spread = reach > 1 and scale == "spread"
     scaled_by = knn if spread else neighbours[:, :k]
     framed_by = scaled_by if frame_k is None else neighbours[:, :frame_k]
-    if frames == "cached" and not spread:
+    if frame_rule == "residual":
+        kth = patch_radius(points, np.ascontiguousarray(scaled_by))
+        patch_frames, _ = residual_frames(points, np.ascontiguousarray(scaled_by), np.ascontiguousarray(framed_by))
+    elif frames == "cached" and not spread:
         cached = load("pca_frames")  # made at frame_k, or K
         patch_frames = cached["frames"]
         kth = cached["radius"] if frame_k is None else patch_radius(points, np.ascontiguousarray(scaled_by))

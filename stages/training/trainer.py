@@ -68,7 +68,7 @@ class TrainConfig:
 
 # fields added after stores were keyed by the config: left out of its JSON at their default, so those keys stand
 _ADDED_DEFAULTS = {"qstn_start": "identity"}
-_ADDED_NETWORK_DEFAULTS = {"patch_reach": 1, "patch_frame": "spread", "frame_points": None}
+_ADDED_NETWORK_DEFAULTS = {"patch_reach": 1, "patch_frame": "spread", "frame_points": None, "frame_rule": "wide"}
 
 
 # Measured here (2 CPU cores): the cpu network takes 0.50 s per batch of 64 (127 patches/s), so 50 epochs of
@@ -109,9 +109,10 @@ def neighbours_read(profile: str, reach: int, points: int | None = None, frame: 
 
 def patch_setting(network: dict) -> dict:
     """How the patches of a network (TrainConfig.network as JSON, its added fields absent at their defaults) are
-    built: ``shape_arrays``' keywords reach, scale and frame_k."""
+    built: ``shape_arrays``' keywords reach, scale, frame_k and frame_rule."""
     full = {**_ADDED_NETWORK_DEFAULTS, **network}
-    return {"reach": full["patch_reach"], "scale": full["patch_frame"], "frame_k": full["frame_points"]}
+    return {"reach": full["patch_reach"], "scale": full["patch_frame"], "frame_k": full["frame_points"],
+            "frame_rule": full["frame_rule"]}
 
 
 def global_points(profile: str, points: int | None = None) -> int:

@@ -271,3 +271,17 @@ def test_a_wider_frame_sizes_the_frames_plan_wide_and_only_then_enters_the_key(w
     differs = {unit.split(":")[0] for unit in unset if changed[unit] != unset[unit]}
     assert {"pca_frames", "train", "predict", "evaluate"} <= differs
     assert not differs & {"source", "queries", "knn", "global_sampling", "confidence"}
+
+
+def test_the_residual_frame_rule_enters_the_key_only_when_set_and_needs_a_wider_frame(ws):
+    from stages.dag.train import TrainParams, label
+
+    assert label(TrainParams(profile="cpu", frame_points=512, frame_rule="residual")) == \
+        "Ours(N) [cpu, frame of 512 where noisy]"
+    wide = _with(_with(BASE, "knn", k=256), "train", frame_points=256)
+    plain, residual = _keys(ws, wide), _keys(ws, _with(wide, "train", frame_points=256, frame_rule="residual"))
+    differs = {unit.split(":")[0] for unit in plain if residual[unit] != plain[unit]}
+    assert {"train", "predict", "evaluate"} <= differs and not differs & {"source", "knn", "pca_frames"}
+    assert _keys(ws, _with(wide, "train", frame_points=256, frame_rule="wide")) == plain
+    with pytest.raises(SetupError, match=r"frame_rule = .residual. needs frame_points > K = 128; got frame_points"):
+        ws.plan(["tiny"], params=_with(BASE, "train", frame_rule="residual"))

@@ -5,7 +5,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from stages.ops.knn import knn
-from stages.ops.pca import normalise_patch, pca_frames
+from stages.ops.pca import normalise_patch, patch_radius, pca_frames, residual_frames
 
 
 def _patches(points: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -149,3 +149,45 @@ def test_bad_patches_are_refused(op, bad, match):
 def test_bad_frames_are_refused(frames, match):
     with pytest.raises(ValueError, match=match):
         normalise_patch(**GOOD, frames=frames)
+
+
+def _surfaces(n: int = 20000, seed: int = 0) -> dict[str, np.ndarray]:
+    """A plane under noise (its residual the noise's) and a noise-free unit sphere (its residual the bending's)."""
+    rng = np.random.default_rng(seed)
+    plane = np.column_stack([rng.uniform(-1, 1, (n, 2)), rng.normal(0, 0.01, n)])
+    v = rng.normal(size=(n, 3))
+    return {"noisy plane": plane.astype(np.float32),
+            "sphere": (v / np.linalg.norm(v, axis=1, keepdims=True)).astype(np.float32)}
+
+
+@pytest.mark.parametrize(("surface", "wide"), [("noisy plane", True), ("sphere", False)])
+def test_residual_frames_take_the_wide_fit_under_noise_and_the_narrow_one_on_a_bent_surface(surface, wide):
+    points = _surfaces()[surface]
+    idx = knn(points, np.arange(0, len(points), 97), 512).idx
+    frames, took_wide = residual_frames(points, idx[:, :128], idx)
+    assert took_wide.shape == (len(idx),) and (took_wide == wide).all()
+    chosen = idx if wide else idx[:, :128]
+    np.testing.assert_array_equal(frames, pca_frames(points, chosen, patch_radius(points, chosen)))
+
+
+def test_residual_frames_compare_the_per_point_least_variances_against_the_ratio_of_the_counts():
+    # a plane whose noise grows away from the origin: between the two cases, so both choices occur
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-1, 1, (30000, 2))
+    z = rng.normal(0, 1, 30000) * 0.02 * np.abs(xy[:, 0]) + 2 * (xy ** 2).sum(axis=1)
+    points = np.column_stack([xy, z]).astype(np.float32)
+    idx = knn(points, np.arange(0, 30000, 61), 300).idx
+    _, took_wide = residual_frames(points, idx[:, :60], idx)
+
+    def least(ids):  # independent: numpy's biased covariance of each patch, its smallest eigenvalue
+        return np.array([np.linalg.eigvalsh(np.cov(points[row].astype(np.float64).T, bias=True))[0] for row in ids])
+
+    expected = least(idx) < least(idx[:, :60]) * (300 / 60)
+    assert 0.1 < expected.mean() < 0.9 and np.array_equal(took_wide, expected)
+
+
+def test_residual_frames_refuse_a_wide_set_no_wider_than_the_narrow_one():
+    points = _surfaces()["sphere"]
+    idx = knn(points, np.arange(10), 64).idx
+    with pytest.raises(ValueError, match="F > k"):
+        residual_frames(points, idx, idx[:, :32])

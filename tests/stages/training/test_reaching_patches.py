@@ -90,3 +90,40 @@ def test_a_scan_gets_the_patches_the_stages_build(monkeypatch):
     distance = np.linalg.norm(points[order] - points[spread.ids][:, None], axis=2)
     assert np.allclose(spread.kth, distance[:, 47], rtol=1e-5) and np.allclose(nearest.kth, distance[:, 15], rtol=1e-5)
     assert np.allclose(nearest.frames, pca_frames(points, order[:, :16].astype(np.int32), nearest.kth), atol=1e-5)
+
+
+def test_the_residual_rule_frames_each_patch_as_residual_frames_chooses_in_the_stages_and_a_scan(monkeypatch):
+    """``frame_rule="residual"``: the stage inputs (cached frames or not) and ``cloud_normals`` take, per patch, the
+    frame ``residual_frames`` chooses between its K nearest and its frame_k nearest."""
+    from stages.ops.pca import residual_frames
+    from stages.training import inference
+
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(-1, 1, (400, 2))
+    points = np.column_stack([xy, 0.5 * (xy ** 2).sum(axis=1) + rng.normal(0, 0.02, 400) * (xy[:, 0] > 0)])
+    points = points.astype(np.float32)
+    ids = np.arange(0, 400, 4)
+    stores = _stores(points, ids, 64)
+    expected, took_wide = residual_frames(points, stores["knn"]["idx"][:, :16], stores["knn"]["idx"][:, :64])
+    assert 0 < took_wide.mean() < 1
+    cached = {"radius": np.full(len(ids), 9.0, np.float32), "frames": np.tile(np.eye(3, dtype=np.float32), (100, 1, 1))}
+    for frames in ("cached", "computed"):
+        arrays = shape_arrays({**stores, "pca_frames": cached}.__getitem__, 16, 8, frames=frames, frame_k=64,
+                              frame_rule="residual")
+        assert np.array_equal(arrays.frames, expected)
+        assert np.allclose(arrays.kth, np.linalg.norm(points[arrays.knn[:, -1]] - points[ids], axis=1), rtol=1e-6)
+    seen = []
+    monkeypatch.setattr(inference, "network_from_parts", lambda *a: None)
+    monkeypatch.setattr(inference, "predict_normals",
+                        lambda model, arrays, branch: seen.append(arrays) or np.zeros((len(arrays.ids), 3), np.float32))
+
+    class File:
+        network = {"patch_points": 16, "global_points": 8, "frame_points": 64, "frame_rule": "residual",
+                   "global_branch": True}
+        weights, layout, r_prime = None, None, 32
+
+    inference.cloud_normals(points, File(), workers=1)
+    (scan,) = seen
+    order = np.argsort(np.linalg.norm(points[None] - points[scan.ids][:, None], axis=2), axis=1, kind="stable")
+    assert np.allclose(scan.frames, residual_frames(points, order[:, :16].astype(np.int32),
+                                                    order[:, :64].astype(np.int32))[0], atol=1e-5)
