@@ -35,13 +35,11 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from benchmarks._clouds import cached_arrays  # noqa: E402
+from benchmarks._clouds import shipped_model_batches  # noqa: E402
 from benchmarks._report import write_result  # noqa: E402
 from stages import pretrained  # noqa: E402
-from stages.formats.model_file import load_model_file  # noqa: E402
 from stages.model.network import to_world  # noqa: E402
 from stages.ops.metrics import rmse, unoriented_angles  # noqa: E402
-from stages.ops.patches import PatchSource  # noqa: E402
 from stages.training.inference import BATCH, network_from_parts  # noqa: E402
 
 
@@ -55,15 +53,6 @@ class _Outputs(torch.nn.Module):
     def forward(self, patch: torch.Tensor, global_sample: torch.Tensor):
         result = self.model(patch, global_sample)
         return result.normal, result.rotation
-
-
-def _batches(arrays, queries: int) -> list:
-    source = PatchSource([arrays])
-    out = []
-    for start in range(0, queries, BATCH):
-        rows = np.arange(start, min(start + BATCH, queries))
-        out.append(source.batch(np.zeros_like(rows), rows, np.zeros_like(rows), 1))
-    return out
 
 
 def _run(forward, batches: list) -> np.ndarray:
@@ -98,12 +87,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    model_file = load_model_file(pretrained.card(pretrained.DEFAULT).verified_file())
-    network = model_file.network
-    arrays, _ = cached_arrays("torus100k_noise_white_5.00e-02", queries=args.queries, k=network["patch_points"],
-                              r_prime=model_file.r_prime, r=network["global_points"])
-    wrapped = _Outputs(network_from_parts(network, model_file.weights, model_file.layout)).eval()
-    batches = _batches(arrays, args.queries)
+    model_file, arrays, batches = shipped_model_batches("torus100k_noise_white_5.00e-02", args.queries)
+    wrapped = _Outputs(network_from_parts(model_file.network, model_file.weights, model_file.layout)).eval()
     truth = arrays.normals[arrays.ids]
 
     def bf16(patch, global_sample):

@@ -24,23 +24,19 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from benchmarks._clouds import cached_arrays  # noqa: E402
+from benchmarks._clouds import shipped_model_batches  # noqa: E402
 from benchmarks._report import write_result  # noqa: E402
 from stages import pretrained  # noqa: E402
-from stages.formats.model_file import load_model_file  # noqa: E402
 from stages.ops.estimate import estimate_normals  # noqa: E402
-from stages.ops.patches import PatchSource  # noqa: E402
 from stages.training.inference import BATCH, network_from_parts  # noqa: E402
 
 CLOUD = "torus100k_noise_white_5.00e-02"
-POINTS = 100_000
 
 
 def best_seconds(run, repeats: int) -> float:
@@ -61,17 +57,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    model_file = load_model_file(pretrained.card(pretrained.DEFAULT).verified_file())
-    network = model_file.network
-    model = network_from_parts(network, model_file.weights, model_file.layout)
-    arrays, _ = cached_arrays(CLOUD, queries=args.queries, k=network["patch_points"], r_prime=model_file.r_prime,
-                              r=network["global_points"], n=POINTS)
-    source = PatchSource([arrays])
-    batches = []
-    for start in range(0, args.queries, BATCH):
-        rows = np.arange(start, min(start + BATCH, args.queries))
-        batch = source.batch(np.zeros_like(rows), rows, np.zeros_like(rows), 1)
-        batches.append((batch.patch, batch.global_sample))
+    model_file, arrays, patch_batches = shipped_model_batches(CLOUD, args.queries)
+    model = network_from_parts(model_file.network, model_file.weights, model_file.layout)
+    batches = [(batch.patch, batch.global_sample) for batch in patch_batches]
 
     with torch.inference_mode():
         with FlopCounterMode(display=False) as counter:
@@ -91,7 +79,7 @@ def main() -> None:
     points = arrays.points
     cores = os.cpu_count() or 1
     pca_s = best_seconds(lambda: estimate_normals(points, "pca", 112), args.repeats)
-    network_bound_s = flops_per_patch * POINTS / (cores * gemm_rate)
+    network_bound_s = flops_per_patch * len(points) / (cores * gemm_rate)
     result = {
         "command": "python benchmarks/forward_roofline.py " + " ".join(sys.argv[1:]),
         "cores": cores, "torch": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
@@ -101,7 +89,7 @@ def main() -> None:
         "reference_gemm": {"size": n, "gflop_per_s": round(gemm_rate / 1e9, 2)},
         "forward_share_of_gemm_rate": round(forward_rate / gemm_rate, 3),
         "most_speedup_at_gemm_rate": round(gemm_rate / forward_rate, 2),
-        "estimate_100k": {"pca_k112_s": round(pca_s, 2), "eager_forward_s": round(POINTS / args.queries * forward_s
+        "estimate_100k": {"pca_k112_s": round(pca_s, 2), "eager_forward_s": round(len(points) / args.queries * forward_s
                                                                                     / cores, 1),
                           "forward_at_gemm_rate_s": round(network_bound_s, 1),
                           "least_ratio_to_pca": round(network_bound_s / pca_s, 1)},
