@@ -106,6 +106,10 @@ class TrainParams(Params):
         "wide", description="with frame_points, 'wide': every patch's frame is that of the frame_points nearest; "
                             "'residual': only where the wide plane fit's residual looks like noise, else the patch's "
                             "own (docs/method.md §2.3)")
+    fine_points: int | None = added_field(
+        None, ge=16, le=4096, description="a second, finer scale: the patch's this many nearest points, rescaled to "
+                                          "their own unit ball, through an encoder of their own (docs/method.md "
+                                          "§3.1; unset: none, the paper's network)")
     reach_frame: Literal["spread", "nearest"] = added_field(
         "spread", description="with reach > 1, whose radius and PCA frame normalise a patch: 'spread', the K points "
                               "it takes; 'nearest', the K nearest (the far points then lie beyond radius 1)")
@@ -117,11 +121,18 @@ class TrainParams(Params):
                               "fractions of the run; 'profile' keeps them at the profile's epochs")
 
     @model_validator(mode="after")
-    def _residual_rule_has_a_wider_frame(self) -> TrainParams:
+    def _frames_and_scales_fit_the_patch(self) -> TrainParams:
         k = patch_points(self.profile, self.patch_points)
         if self.frame_rule == "residual" and (self.frame_points or 0) <= k:
             raise ValueError(f"frame_rule = 'residual' needs frame_points > K = {k}; got frame_points = "
                              f"{self.frame_points}")
+        knn = PROFILES[self.profile].network.encode_knn
+        if self.fine_points is not None and not knn < self.fine_points < k:
+            raise ValueError(f"fine_points must lie between the profile's encode_knn = {knn} and K = {k}; got "
+                             f"{self.fine_points}")
+        if self.fine_points is not None and self.reach != 1:
+            raise ValueError(f"fine_points needs reach = 1 (its points are the patch's nearest); got reach = "
+                             f"{self.reach}")
         return self
 
 
@@ -162,6 +173,8 @@ def label(params: TrainParams) -> str:
               if value is not None]
     if params.frame_points is not None:
         notes.append(f"frame of {params.frame_points}" + (" where noisy" if params.frame_rule == "residual" else ""))
+    if params.fine_points is not None:
+        notes.append(f"fine scale of {params.fine_points}")
     if params.reach != 1:
         notes.append(f"reach {params.reach}x" + (", nearest frame" if params.reach_frame == "nearest" else ""))
     if params.init is not None:
@@ -179,7 +192,8 @@ def train_config(params: TrainParams) -> TrainConfig:
                                   patch_reach=params.reach, patch_frame=params.reach_frame,
                                   patch_points=patch_points(params.profile, params.patch_points),
                                   global_points=global_points(params.profile, params.global_points),
-                                  frame_points=params.frame_points, frame_rule=params.frame_rule)
+                                  frame_points=params.frame_points, frame_rule=params.frame_rule,
+                                  fine_points=params.fine_points)
     loss = dataclasses.replace(base.loss, consistency=params.consistency,
                                **({} if params.lambda_z is None else {"lambda_z": params.lambda_z}))
     epochs = params.epochs or base.epochs

@@ -14,6 +14,8 @@ its outputs live in the QSTN frame. To the PCA frame: n' = n'' @ R.T (``to_pca_f
 to the world: n = n'' @ R.T @ U.T (``to_world``). Normals are unoriented; SHS's sign logit is omitted (§9.13).
 Point counts: n = K // 4; the local encoder keeps the nearest 2n, n, n, n // 2, n // 2 points, the decoder
 n // 2, M, M with M = n // 4 (43 at K = 700); the global encoder does the same with R // 4 and is max-pooled.
+With ``fine_points`` F set, a third encoder does the same on the patch's first F rows rescaled to their own unit
+ball (``_fine_patch``), max-pooled like the global one; the join takes both codes after the local features.
 Layout: features are channels-last, (B, N, C), or (B, N, K, C) on kNN edges, and every 1x1 conv is ``F.linear``
 (stages/model/qstn.py ``folded_weights``); the modules, so the state_dict, are those of the channels-first SHS
 layers. A conv over channels that are constant along the points (a pooled summary, a point's own features on its K
@@ -56,8 +58,10 @@ class Network(nn.Module):
         self.qstn = QSTN(config.qstn_widths) if config.qstn else None
         self.local_encoder = _PointEncoder(config, config.encode_knn, config.patch_points)
         self.global_encoder = _PointEncoder(config, 1, config.global_points) if config.global_branch else None
+        fine = config.fine_points
+        self.fine_encoder = None if fine is None else _PointEncoder(config, config.encode_knn, fine)
         e, d, a = config.encoder_width, config.decoder_width, config.attention_width
-        self.join = _unit(2 * e if config.global_branch else e, d)
+        self.join = _unit(e * (1 + config.global_branch + (fine is not None)), d)
         self.piles = nn.ModuleList(_PileConv(d, d) for _ in range(3))
         self.refine = _unit(d, d)
         self.weight_head = nn.Conv1d(d, 1, 1)
@@ -88,10 +92,13 @@ class Network(nn.Module):
         kept, m = config.patch_points // 4 // 2, config.neighbours
         rows = _knn(patch, config.encode_knn) if config.encode_knn > 1 else None
         local, distance_weights = self.local_encoder(patch, rows)
-        code = None
+        codes = []
         if self.global_encoder is not None:
-            code = self.global_encoder(global_sample, None)[0].amax(dim=1, keepdim=True)
-        y0 = _run(self.join, local, code)
+            codes.append(self.global_encoder(global_sample, None)[0].amax(dim=1, keepdim=True))
+        if self.fine_encoder is not None:
+            fine = _fine_patch(patch, config.fine_points)
+            codes.append(self.fine_encoder(fine, _knn(fine, config.encode_knn))[0].amax(dim=1, keepdim=True))
+        y0 = _run(self.join, local, torch.cat(codes, dim=2) if codes else None)
         y1 = self.piles[0](y0, kept, distance_weights)
         y2 = self.piles[1](y1, m, distance_weights) + y1[:, :m] + y0[:, :m]
         feat = _run(self.refine, self.piles[2](y2, m, distance_weights))
@@ -144,6 +151,15 @@ def to_world(vectors: torch.Tensor, rotation: torch.Tensor, frames: torch.Tensor
 def _untransform(vectors: torch.Tensor, matrices: torch.Tensor) -> torch.Tensor:
     """Row vectors times each batch item's matrix transposed: out[b, ..., i] = sum_j v[b, ..., j] A[b, i, j]."""
     return torch.einsum("b...j,bij->b...i", vectors, matrices)
+
+
+def _fine_patch(patch: torch.Tensor, points: int) -> torch.Tensor:
+    """patch (B, K, 3), rows sorted by distance from the query at the origin -> (B, points, 3): its first ``points``
+    rows divided by the largest of their norms, so that they fill their own unit ball (rows all at the query stay
+    zeros). Rotations keep norms, so this commutes with the QSTN's turn."""
+    fine = patch[:, :points]
+    radius = fine.detach().norm(dim=2).amax(dim=1)
+    return fine / torch.where(radius > 0, radius, torch.ones_like(radius)).view(-1, 1, 1)
 
 
 def _knn(points: torch.Tensor, k: int) -> torch.Tensor:

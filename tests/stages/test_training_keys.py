@@ -285,3 +285,21 @@ def test_the_residual_frame_rule_enters_the_key_only_when_set_and_needs_a_wider_
     assert _keys(ws, _with(wide, "train", frame_points=256, frame_rule="wide")) == plain
     with pytest.raises(SetupError, match=r"frame_rule = .residual. needs frame_points > K = 128; got frame_points"):
         ws.plan(["tiny"], params=_with(BASE, "train", frame_rule="residual"))
+
+
+def test_the_fine_scale_enters_the_model_keys_only_when_set_and_must_fit_inside_the_patch(ws):
+    from stages.dag.train import TrainParams, label
+
+    assert label(TrainParams(profile="cpu", fine_points=32)) == "Ours(N) [cpu, fine scale of 32]"
+    plain, fine = _keys(ws, CPU), _keys(ws, _with(CPU, "train", fine_points=32))
+    differs = {unit.split(":")[0] for unit in plain if fine[unit] != plain[unit]}
+    assert {"train", "predict", "evaluate"} <= differs
+    assert not differs & {"source", "queries", "knn", "global_sampling", "pca_frames", "confidence"}
+    assert _keys(ws, _with(CPU, "train", fine_points=None)) == plain
+    for value, message in ((128, r"fine_points must lie between the profile's encode_knn = 8 and K = 128; got 128"),
+                           (8, r"-p train.fine_points=8: train.fine_points must be >= 16; got 8")):
+        with pytest.raises(SetupError, match=message):
+            ws.plan(["tiny"], params=_with(CPU, "train", fine_points=value))
+    with pytest.raises(SetupError, match=r"fine_points needs reach = 1 \(its points are the patch's nearest\); got "
+                                         r"reach = 2"):
+        ws.plan(["tiny"], params=_with(_with(CPU, "knn", k=256), "train", fine_points=32, reach=2))

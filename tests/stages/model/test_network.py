@@ -54,7 +54,8 @@ def _check_output(out, batch: int, m: int) -> None:
 
 
 @pytest.mark.parametrize("changes", [{}, {"global_branch": False}, {"qstn": False},
-                                     {"global_branch": False, "qstn": False}, {"encode_knn": 1}])
+                                     {"global_branch": False, "qstn": False}, {"encode_knn": 1},
+                                     {"fine_points": 32}, {"fine_points": 16, "global_branch": False}])
 @pytest.mark.parametrize("train", [True, False])
 def test_tiny_config_output_shapes(changes, train):
     config = NetworkConfig.tiny(**changes)
@@ -130,6 +131,45 @@ def test_qstn_rotation_comes_from_the_patch_and_turns_both_inputs():
     torch.testing.assert_close(out.neighbour_normals, neighbour_normals)
 
 
+def test_the_fine_scale_is_the_nearest_rows_in_their_own_unit_ball():
+    # _fine_patch is the F nearest rows over their largest norm: norms of at most 1 with one equal to 1, the same
+    # for any scale of the patch, turned with it by any rotation, and zeros where every row is the query.
+    from stages.model.network import _fine_patch
+
+    config = NetworkConfig.tiny(fine_points=16)
+    patch, _ = _inputs(config, 4)
+    fine = _fine_patch(patch, 16)
+    radius = patch[:, 15].norm(dim=1)
+    torch.testing.assert_close(fine, patch[:, :16] / radius[:, None, None])
+    torch.testing.assert_close(fine.norm(dim=2).amax(dim=1), torch.ones(4))
+    torch.testing.assert_close(_fine_patch(patch * 0.01, 16), fine)
+    turn = _orthonormal(4, seed=5).float()
+    torch.testing.assert_close(_fine_patch(patch @ turn, 16), fine @ turn, atol=1e-6, rtol=0)
+    assert torch.equal(_fine_patch(torch.zeros(2, 64, 3), 16), torch.zeros(2, 16, 3))
+
+
+def test_the_fine_code_reaches_the_normal_and_leaves_the_plain_network_as_it_was():
+    # The fine encoder's output is joined in: its weights get gradients and zeroing its last layer changes the
+    # normal; a network without the fine scale keeps its parameters' names (so its model files load as before).
+    plain, fine = NetworkConfig.tiny(), NetworkConfig.tiny(fine_points=32)
+    torch.manual_seed(0)
+    net = Network(fine).train()
+    patch, global_sample = _inputs(fine, 3)
+    out = net(patch, global_sample)
+    out.normal.sum().backward()
+    grads = [p.grad for name, p in net.named_parameters() if name.startswith("fine_encoder.")]
+    assert grads and all(g is not None for g in grads) and any(g.abs().sum() > 0 for g in grads)
+    names = {name for name, _ in Network(plain).named_parameters()}
+    assert names == {name for name, _ in net.named_parameters() if not name.startswith("fine_encoder.")}
+    net.eval()
+    with torch.no_grad():
+        before = net(patch, global_sample).normal
+        net.fine_encoder.head[-1][0].weight.zero_()
+        net.fine_encoder.head[-1][0].bias.zero_()
+        after = net(patch, global_sample).normal
+    assert not torch.allclose(before, after)
+
+
 @pytest.mark.parametrize("changes, message", [
     ({"patch_points": 15}, r"NetworkConfig\.patch_points must be >= 16; got 15"),
     ({"global_points": 7}, r"NetworkConfig\.global_points must be >= 8; got 7"),
@@ -139,6 +179,9 @@ def test_qstn_rotation_comes_from_the_patch_and_turns_both_inputs():
     ({"fusion_width": 28}, r"NetworkConfig\.fusion_width must be > position_width \+ code channels = 28; got 28"),
     ({"qstn_widths": (8, 16)}, r"NetworkConfig\.qstn_widths must be a tuple of at least 5 items; got \(8, 16\)"),
     ({"qstn": 1}, r"NetworkConfig.qstn must be a bool; got 1"),
+    ({"fine_points": 64}, r"NetworkConfig\.fine_points must be > encode_knn = 4 and < patch_points = 64; got 64"),
+    ({"fine_points": 16, "encode_knn": 16}, r"NetworkConfig\.fine_points must be > encode_knn = 16 and < "),
+    ({"fine_points": 32, "patch_reach": 2}, r"NetworkConfig\.fine_points must be None unless patch_reach = 1"),
 ])
 def test_bad_configs_are_refused(changes, message):
     with pytest.raises(ValueError, match=message):

@@ -25,3 +25,22 @@ def test_cloud_normals_do_not_depend_on_the_blocks_in_flight():
     assert one.tobytes() == two.tobytes()
     assert calls == [1024, 1024, 452] and np.isfinite(one).all()
     assert np.allclose(np.linalg.norm(one, axis=1), 1, atol=1e-5)
+
+
+def test_a_fine_scale_network_comes_back_from_its_model_file_parts_and_a_plain_one_keeps_its_header():
+    import torch
+
+    from stages.training.inference import network_from_parts
+
+    fine = TrainConfig(network=NetworkConfig.tiny(fine_points=32))
+    assert "fine_points" not in config_json(TrainConfig(network=NetworkConfig.tiny()))["network"]
+    assert config_json(fine)["network"]["fine_points"] == 32
+    model = build_model(fine).eval()
+    weights, layout = flatten_state(model)
+    again = network_from_parts(config_json(fine)["network"], weights, layout)
+    assert again.fine_encoder is not None
+    patch = torch.rand(3, 64, 3) - 0.5
+    patch = patch[:, patch[0].norm(dim=1).argsort()]
+    sample = torch.rand(3, 64, 3) - 0.5
+    with torch.no_grad():
+        assert torch.equal(model(patch, sample).normal, again(patch, sample).normal)

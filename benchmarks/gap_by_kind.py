@@ -1,0 +1,119 @@
+"""Diagnostic: where a trained model's error lies, per test block, shape kind and column, against the PCA rows of
+the same report and against the best of them per cloud (the k a plane fit would need, chosen by an oracle).
+
+It reads committed ``per_shape.csv`` files (``normals report`` writes them), nothing else: the PCA rows (k = 18,
+112, 450) come from the first model's file. A shape's kind is its registry category for synth (``smooth``,
+``sharp``, ``thin``; stages/synth/shapes.py, stages/synth/analytic.py) and, for the public meshes block,
+``MESH_KINDS``. For each block it also gives the model's Average and the Average it would have if no cloud were worse
+than its oracle PCA, and which (kind, column) cells hold that excess.
+
+    python benchmarks/gap_by_kind.py [--model CSV METHOD ...]     # reports/benchmarks/gap_by_kind.json
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from benchmarks._report import write_result  # noqa: E402
+from stages.naming import parse_shape_name  # noqa: E402
+from stages.synth.analytic import ANALYTIC_SHAPES  # noqa: E402
+from stages.synth.shapes import SHAPES  # noqa: E402
+
+PCA_ROWS = ("PCA (k=18)", "PCA (k=112)", "PCA (k=450)")
+# The public meshes (../shared/data/meshes): CAD primitives, a CAD part with creases, and scans or models with
+# detail finer than a 128-point patch at 100k points (the teapot's spout, handle and lid knob among them).
+MESH_KINDS = {"sphere": "primitive", "cylinder": "primitive", "fandisk": "sharp", "armadillo": "detailed",
+              "stanford-bunny": "detailed", "horse": "detailed", "teapot": "detailed"}
+SYNTH_KINDS = {name: spec.category for name, spec in {**SHAPES, **ANALYTIC_SHAPES}.items()}
+DEFAULT_MODELS = [("reports/synth-model-f512/per_shape.csv", "Ours(N) [cpu, frame of 512]"),
+                  ("reports/synth-model/per_shape.csv", "Ours(N) [cpu]")]
+
+
+def kind_of(block: str, shape: str) -> str:
+    """The kind of test cloud ``shape`` (``armadillo100k_noise_white_1.00e-02``, say) of block ``block``; a
+    ValueError names a shape no table knows."""
+    base = parse_shape_name(shape).base.removesuffix("100k")
+    kinds = SYNTH_KINDS if block.startswith("synth") else MESH_KINDS
+    if base not in kinds:
+        raise ValueError(f"{block}/{shape}: no kind for shape {base!r}")
+    return kinds[base]
+
+
+def per_cloud(models: list[tuple[str, pd.DataFrame, str]]) -> pd.DataFrame:
+    """One row per (block, shape, column): each model's RMSE under its label, the PCA rows of the first model's
+    file, ``oracle`` (the least of them) and ``kind``. models: (label, per_shape table, method row)."""
+    first = models[0][1]
+    pca = first[first.method.isin(PCA_ROWS)].pivot_table(index=["dataset", "shape", "column"], columns="method",
+                                                         values="rmse")
+    frame = pca.assign(oracle=pca[list(PCA_ROWS)].min(axis=1))
+    for label, table, method in models:
+        rows = table[table.method == method].set_index(["dataset", "shape", "column"]).rmse
+        if rows.empty:
+            raise ValueError(f"no row {method!r} in the table of {label}")
+        frame[label] = rows
+    frame = frame.dropna(subset=[label for label, _, _ in models]).reset_index()
+    frame["kind"] = [kind_of(block, shape) for block, shape in zip(frame.dataset, frame["shape"])]
+    return frame
+
+
+def gap_table(frame: pd.DataFrame, labels: list[str]) -> pd.DataFrame:
+    """Means per (block, kind, column) of each model, the PCA rows and the oracle; ``gap`` the first model's mean
+    minus the oracle's, ``n`` the clouds."""
+    values = list(labels) + list(PCA_ROWS) + ["oracle"]
+    means = frame.groupby(["dataset", "kind", "column"])[values].mean()
+    means["gap"] = means[labels[0]] - means["oracle"]
+    means["n"] = frame.groupby(["dataset", "kind", "column"]).size()
+    return means.round(2)
+
+
+def excess(frame: pd.DataFrame, label: str) -> dict:
+    """Per block: ``label``'s Average (mean over columns of the per-column means), the Average with every cloud at
+    most its oracle PCA, each (kind, column)'s share of the difference in degrees of Average (those of 0.05 or
+    more) and ``by_shape``."""
+    out = {}
+    for block, rows in frame.groupby("dataset"):
+        columns = rows.column.nunique()
+        over = (rows[label] - rows.oracle).clip(lower=0)
+        per_cloud_share = over / rows.groupby("column")[label].transform("size") / columns
+        cells = per_cloud_share.groupby([rows.kind, rows.column]).sum().round(2)
+        out[block] = {"average": round(float(rows.groupby("column")[label].mean().mean()), 2),
+                      "average_at_most_oracle": round(float((rows[label] - over).groupby(rows.column).mean().mean()),
+                                                      2),
+                      "share_by_kind_and_column": {f"{k}/{c}": float(v) for (k, c), v in cells.items() if v >= 0.05},
+                      "by_shape": by_shape(rows, label)}
+    return out
+
+
+def by_shape(rows: pd.DataFrame, label: str) -> dict:
+    """Per base shape (its clouds of every column): the mean of ``label``'s RMSE and of the oracle PCA's."""
+    base = rows["shape"].map(lambda shape: parse_shape_name(shape).base.removesuffix("100k"))
+    means = rows.groupby(base)[[label, "oracle"]].mean().round(2)
+    return {shape: {"model": float(row[label]), "oracle": float(row["oracle"])} for shape, row in means.iterrows()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", nargs=2, action="append", metavar=("CSV", "METHOD"),
+                        help="a per_shape.csv and the method row of it to compare (first: also the PCA rows)")
+    args = parser.parse_args()
+    chosen = args.model or DEFAULT_MODELS
+    models = [(method, pd.read_csv(REPO / path, keep_default_na=False), method) for path, method in chosen]
+    labels = [label for label, _, _ in models]
+    frame = per_cloud(models)
+    table = gap_table(frame, labels)
+    print(table.to_string(), file=sys.stderr)
+    cells = {"/".join(index): {name: (int(v) if name == "n" else float(v)) for name, v in row.items()}
+             for index, row in table.iterrows()}
+    write_result("gap_by_kind", {"command": "python benchmarks/gap_by_kind.py " + " ".join(sys.argv[1:]),
+                                 "files": {method: path for path, method in chosen},
+                                 "rmse_degrees": cells, "excess_over_oracle_pca": excess(frame, labels[0])})
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,65 @@
+"""benchmarks/gap_by_kind.py: its committed result comes back from the committed per-shape tables, its oracle and
+excess follow their definitions on a hand-sized table, and a shape without a kind is refused."""
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from benchmarks.gap_by_kind import DEFAULT_MODELS, PCA_ROWS, excess, gap_table, kind_of, per_cloud
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _models(chosen):
+    return [(method, pd.read_csv(REPO / path, keep_default_na=False), method) for path, method in chosen]
+
+
+def test_the_committed_result_regenerates_from_the_committed_tables():
+    committed = json.loads((REPO / "reports/benchmarks/gap_by_kind.json").read_text())
+    chosen = [(path, method) for method, path in committed["files"].items()]
+    assert chosen == DEFAULT_MODELS
+    frame = per_cloud(_models(chosen))
+    table = gap_table(frame, [method for _, method in chosen])
+    cells = {"/".join(index): {name: (int(v) if name == "n" else float(v)) for name, v in row.items()}
+             for index, row in table.iterrows()}
+    assert cells == committed["rmse_degrees"]
+    assert excess(frame, chosen[0][1]) == committed["excess_over_oracle_pca"]
+    # every block's clouds are counted once per column: synth 108, meshes 42
+    assert frame.groupby("dataset").size().to_dict() == {"meshes": 42, "synth": 108}
+
+
+def _table(model: list[float]) -> pd.DataFrame:
+    """Two sphere clouds in two columns: PCA k=18 / 112 / 450 rows 1, 2, 3 apart from one cloud's k=450 of 0.5."""
+    rows = []
+    for i, (shape, column) in enumerate([("sphere100k", "None"), ("cylinder100k", "None"),
+                                         ("sphere100k_ddist_minmax", "Gradient"),
+                                         ("cylinder100k_ddist_minmax", "Gradient")]):
+        for k, method in enumerate(PCA_ROWS):
+            rows.append(("meshes", method, shape, column, 0.5 if (i, k) == (0, 2) else float(k + 1)))
+        rows.append(("meshes", "net", shape, column, model[i]))
+    return pd.DataFrame(rows, columns=["dataset", "method", "shape", "column", "rmse"])
+
+
+def test_oracle_and_excess_follow_their_definitions():
+    table = _table([0.25, 3.0, 1.0, 5.0])
+    frame = per_cloud([("net", table, "net")])
+    assert frame.set_index("shape").oracle.to_dict() == {"sphere100k": 0.5, "cylinder100k": 1.0,
+                                                         "sphere100k_ddist_minmax": 1.0,
+                                                         "cylinder100k_ddist_minmax": 1.0}
+    assert set(frame.kind) == {"primitive"}
+    # Average (0.25 + 3) / 2 and (1 + 5) / 2 -> 2.31; at most the oracle: (0.25 + 1) / 2 and (1 + 1) / 2 -> 0.81;
+    # the excess 2 of None's cylinder and 4 of Gradient's, each over 2 clouds and 2 columns: 0.5 and 1.0
+    assert excess(frame, "net") == {"meshes": {"average": 2.31, "average_at_most_oracle": 0.81,
+                                               "share_by_kind_and_column": {"primitive/Gradient": 1.0,
+                                                                            "primitive/None": 0.5},
+                                               "by_shape": {"cylinder": {"model": 4.0, "oracle": 1.0},
+                                                            "sphere": {"model": 0.62, "oracle": 0.75}}}}
+    gaps = gap_table(frame, ["net"])
+    assert gaps.loc[("meshes", "primitive", "None"), "gap"] == pytest.approx(1.625 - 0.75, abs=0.01)
+
+
+def test_a_shape_without_a_kind_is_refused():
+    assert kind_of("synth", "d20100k_noise_white_1.00e-02") == "sharp"
+    with pytest.raises(ValueError, match=r"meshes/dragon100k: no kind for shape 'dragon'"):
+        kind_of("meshes", "dragon100k")
