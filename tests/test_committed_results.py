@@ -68,7 +68,7 @@ def _assert_computed_nothing(cache: Path) -> None:
 # folder under reports/, dataset, the base -p of its seed study, the seeds, the weightings its experiments train
 SEED_STUDIES = [("synth-cpu12/seeds_frame_512", "synth",
                  ["-p", "train.profile=cpu", "-p", "train.epochs=12", "-p", "train.frame_points=512"],
-                 (2022, 2023, 2024), ("c_n", "none"), "avx2")]
+                 (2022, 2023, 2024), ("c_n", "none", "c_s"), "avx2")]
 
 
 @pytest.mark.parametrize("folder, dataset, params, seeds, weightings, capability", SEED_STUDIES,
