@@ -5,9 +5,10 @@ It reads committed ``per_shape.csv`` files (``normals report`` writes them), not
 112, 450) come from the first model's file. A shape's kind is its registry category for synth (``smooth``,
 ``sharp``, ``thin``; stages/synth/shapes.py, stages/synth/analytic.py) and, for the public meshes block,
 ``MESH_KINDS``. For each block it also gives the model's Average and the Average it would have if no cloud were worse
-than its oracle PCA, and which (kind, column) cells hold that excess.
+than its oracle PCA, and which (kind, column) cells hold that excess; given two models or more, the first's
+difference from the second per block with its paired bootstrap interval over the clouds.
 
-    python benchmarks/gap_by_kind.py [--model CSV METHOD ...]     # reports/benchmarks/gap_by_kind.json
+    python benchmarks/gap_by_kind.py [--model CSV METHOD ...] [--block B] [--name N]   # reports/benchmarks/N.json
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ sys.path.insert(0, str(REPO))
 
 from benchmarks._report import write_result  # noqa: E402
 from stages.naming import parse_shape_name  # noqa: E402
+from stages.ops.intervals import paired_bootstrap  # noqa: E402
 from stages.synth.analytic import ANALYTIC_SHAPES  # noqa: E402
 from stages.synth.shapes import SHAPES  # noqa: E402
 
@@ -33,6 +35,17 @@ MESH_KINDS = {"sphere": "primitive", "cylinder": "primitive", "fandisk": "sharp"
 SYNTH_KINDS = {name: spec.category for name, spec in {**SHAPES, **ANALYTIC_SHAPES}.items()}
 DEFAULT_MODELS = [("reports/synth-model-f512/per_shape.csv", "Ours(N) [cpu, frame of 512]"),
                   ("reports/synth-model/per_shape.csv", "Ours(N) [cpu]")]
+
+
+def load_table(path: Path, block: str | None) -> pd.DataFrame:
+    """A per_shape.csv; a one-dataset report's table, which has no ``dataset`` column, gets ``block`` as it (a
+    ValueError without one)."""
+    table = pd.read_csv(path, keep_default_na=False)
+    if "dataset" not in table:
+        if block is None:
+            raise ValueError(f"{path}: no dataset column; name its block with --block")
+        table.insert(0, "dataset", block)
+    return table
 
 
 def kind_of(block: str, shape: str) -> str:
@@ -97,22 +110,38 @@ def by_shape(rows: pd.DataFrame, label: str) -> dict:
     return {shape: {"model": float(row[label]), "oracle": float(row["oracle"])} for shape, row in means.iterrows()}
 
 
+def paired(frame: pd.DataFrame, first: str, second: str) -> dict:
+    """Per block: the mean over its clouds of ``first`` minus ``second`` with its 95% paired bootstrap interval
+    (stages/ops/intervals.py, one seed)."""
+    out = {}
+    for block, rows in frame.groupby("dataset"):
+        result = paired_bootstrap(rows[first].to_numpy()[None], rows[second].to_numpy()[None])
+        out[block] = {"difference": round(result.difference, 2), "interval": [round(result.low, 2),
+                                                                              round(result.high, 2)],
+                      "shown": bool(result.shown), "clouds": len(rows)}
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", nargs=2, action="append", metavar=("CSV", "METHOD"),
                         help="a per_shape.csv and the method row of it to compare (first: also the PCA rows)")
+    parser.add_argument("--block", help="the block of tables without a dataset column (one-dataset reports)")
+    parser.add_argument("--name", default="gap_by_kind", help="the result's name: reports/benchmarks/NAME.json")
     args = parser.parse_args()
     chosen = args.model or DEFAULT_MODELS
-    models = [(method, pd.read_csv(REPO / path, keep_default_na=False), method) for path, method in chosen]
+    models = [(method, load_table(REPO / path, args.block), method) for path, method in chosen]
     labels = [label for label, _, _ in models]
     frame = per_cloud(models)
     table = gap_table(frame, labels)
     print(table.to_string(), file=sys.stderr)
     cells = {"/".join(index): {name: (int(v) if name == "n" else float(v)) for name, v in row.items()}
              for index, row in table.iterrows()}
-    write_result("gap_by_kind", {"command": "python benchmarks/gap_by_kind.py " + " ".join(sys.argv[1:]),
+    write_result(args.name, {"command": "python benchmarks/gap_by_kind.py " + " ".join(sys.argv[1:]),
                                  "files": {method: path for path, method in chosen},
-                                 "rmse_degrees": cells, "excess_over_oracle_pca": excess(frame, labels[0])})
+                                 "rmse_degrees": cells, "excess_over_oracle_pca": excess(frame, labels[0]),
+                                 **({"paired_first_minus_second": paired(frame, *labels[:2])} if len(labels) > 1
+                                    else {})})
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from benchmarks.gap_by_kind import DEFAULT_MODELS, PCA_ROWS, excess, gap_table, kind_of, per_cloud
+from benchmarks.gap_by_kind import DEFAULT_MODELS, PCA_ROWS, excess, gap_table, kind_of, paired, per_cloud
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -25,6 +25,7 @@ def test_the_committed_result_regenerates_from_the_committed_tables():
              for index, row in table.iterrows()}
     assert cells == committed["rmse_degrees"]
     assert excess(frame, chosen[0][1]) == committed["excess_over_oracle_pca"]
+    assert paired(frame, chosen[0][1], chosen[1][1]) == committed["paired_first_minus_second"]
     # every block's clouds are counted once per column: synth 108, meshes 42
     assert frame.groupby("dataset").size().to_dict() == {"meshes": 42, "synth": 108}
 
@@ -63,3 +64,13 @@ def test_a_shape_without_a_kind_is_refused():
     assert kind_of("synth", "d20100k_noise_white_1.00e-02") == "sharp"
     with pytest.raises(ValueError, match=r"meshes/dragon100k: no kind for shape 'dragon'"):
         kind_of("meshes", "dragon100k")
+
+
+def test_a_one_dataset_table_needs_its_block_named(tmp_path):
+    from benchmarks.gap_by_kind import load_table
+
+    path = tmp_path / "per_shape.csv"
+    _table([1.0] * 4).drop(columns="dataset").to_csv(path, index=False)
+    with pytest.raises(ValueError, match=r"per_shape.csv: no dataset column; name its block with --block"):
+        load_table(path, None)
+    assert set(load_table(path, "meshes").dataset) == {"meshes"}
