@@ -18,7 +18,10 @@ from tests.pipeline.helpers import complete_store_dirs
 
 REPO = Path(__file__).resolve().parents[1]
 # folder under reports/, dataset, the -p of its command, the report's other flags, the CPU kernels of its network
-COMMITTED = [("synth-cpu12", "synth", ["-p", "train.profile=cpu", "-p", "train.epochs=12"], ["--maps", "0"], "avx2")]
+COMMITTED = [("synth-cpu12", "synth", ["-p", "train.profile=cpu", "-p", "train.epochs=12"], ["--maps", "0"], "avx2"),
+             ("synth-cpu12/fine_32", "synth", ["-p", "train.profile=cpu", "-p", "train.epochs=12", "-p",
+                                               "train.frame_points=512", "-p", "train.fine_points=32"],
+              ["--maps", "0"], "avx2")]
 
 
 def _cpu_has(capability: str) -> bool:
