@@ -13,6 +13,7 @@ difference from the second per block with its paired bootstrap interval over the
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 from pathlib import Path
 
@@ -48,10 +49,16 @@ def load_table(path: Path, block: str | None) -> pd.DataFrame:
     return table
 
 
+def shape_base(shape: str) -> str:
+    """The shape a test cloud is of: ``armadillo`` for ``armadillo100k_noise_white_1.00e-02`` (the PCPNet protocol's
+    100k points, which both blocks use)."""
+    return parse_shape_name(shape).base.removesuffix("100k")
+
+
 def kind_of(block: str, shape: str) -> str:
     """The kind of test cloud ``shape`` (``armadillo100k_noise_white_1.00e-02``, say) of block ``block``; a
     ValueError names a shape no table knows."""
-    base = parse_shape_name(shape).base.removesuffix("100k")
+    base = shape_base(shape)
     kinds = SYNTH_KINDS if block.startswith("synth") else MESH_KINDS
     if base not in kinds:
         raise ValueError(f"{block}/{shape}: no kind for shape {base!r}")
@@ -85,6 +92,12 @@ def gap_table(frame: pd.DataFrame, labels: list[str]) -> pd.DataFrame:
     return means.round(2)
 
 
+def table_cells(table: pd.DataFrame) -> dict:
+    """``gap_table``'s rows as the result's JSON: "block/kind/column" -> {value name: number}."""
+    return {"/".join(index): {name: (int(v) if name == "n" else float(v)) for name, v in row.items()}
+            for index, row in table.iterrows()}
+
+
 def excess(frame: pd.DataFrame, label: str) -> dict:
     """Per block: ``label``'s Average (mean over columns of the per-column means), the Average with every cloud at
     most its oracle PCA, each (kind, column)'s share of the difference in degrees of Average (those of 0.05 or
@@ -105,8 +118,7 @@ def excess(frame: pd.DataFrame, label: str) -> dict:
 
 def by_shape(rows: pd.DataFrame, label: str) -> dict:
     """Per base shape (its clouds of every column): the mean of ``label``'s RMSE and of the oracle PCA's."""
-    base = rows["shape"].map(lambda shape: parse_shape_name(shape).base.removesuffix("100k"))
-    means = rows.groupby(base)[[label, "oracle"]].mean().round(2)
+    means = rows.groupby(rows["shape"].map(shape_base))[[label, "oracle"]].mean().round(2)
     return {shape: {"model": float(row[label]), "oracle": float(row["oracle"])} for shape, row in means.iterrows()}
 
 
@@ -135,13 +147,12 @@ def main() -> None:
     frame = per_cloud(models)
     table = gap_table(frame, labels)
     print(table.to_string(), file=sys.stderr)
-    cells = {"/".join(index): {name: (int(v) if name == "n" else float(v)) for name, v in row.items()}
-             for index, row in table.iterrows()}
-    write_result(args.name, {"command": "python benchmarks/gap_by_kind.py " + " ".join(sys.argv[1:]),
-                                 "files": {method: path for path, method in chosen},
-                                 "rmse_degrees": cells, "excess_over_oracle_pca": excess(frame, labels[0]),
-                                 **({"paired_first_minus_second": paired(frame, *labels[:2])} if len(labels) > 1
-                                    else {})})
+    result = {"command": "python benchmarks/gap_by_kind.py " + shlex.join(sys.argv[1:]),
+              "files": {method: path for path, method in chosen}, "rmse_degrees": table_cells(table),
+              "excess_over_oracle_pca": excess(frame, labels[0])}
+    if len(labels) > 1:
+        result["paired_first_minus_second"] = paired(frame, *labels[:2])
+    write_result(args.name, result)
 
 
 if __name__ == "__main__":

@@ -6,13 +6,23 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from benchmarks.gap_by_kind import DEFAULT_MODELS, PCA_ROWS, excess, gap_table, kind_of, paired, per_cloud
+from benchmarks.gap_by_kind import (
+    DEFAULT_MODELS,
+    PCA_ROWS,
+    excess,
+    gap_table,
+    kind_of,
+    load_table,
+    paired,
+    per_cloud,
+    table_cells,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _models(chosen):
-    return [(method, pd.read_csv(REPO / path, keep_default_na=False), method) for path, method in chosen]
+    return [(method, load_table(REPO / path, None), method) for path, method in chosen]
 
 
 def test_the_committed_result_regenerates_from_the_committed_tables():
@@ -20,10 +30,7 @@ def test_the_committed_result_regenerates_from_the_committed_tables():
     chosen = [(path, method) for method, path in committed["files"].items()]
     assert chosen == DEFAULT_MODELS
     frame = per_cloud(_models(chosen))
-    table = gap_table(frame, [method for _, method in chosen])
-    cells = {"/".join(index): {name: (int(v) if name == "n" else float(v)) for name, v in row.items()}
-             for index, row in table.iterrows()}
-    assert cells == committed["rmse_degrees"]
+    assert table_cells(gap_table(frame, [method for _, method in chosen])) == committed["rmse_degrees"]
     assert excess(frame, chosen[0][1]) == committed["excess_over_oracle_pca"]
     assert paired(frame, chosen[0][1], chosen[1][1]) == committed["paired_first_minus_second"]
     # every block's clouds are counted once per column: synth 108, meshes 42
@@ -67,8 +74,6 @@ def test_a_shape_without_a_kind_is_refused():
 
 
 def test_a_one_dataset_table_needs_its_block_named(tmp_path):
-    from benchmarks.gap_by_kind import load_table
-
     path = tmp_path / "per_shape.csv"
     _table([1.0] * 4).drop(columns="dataset").to_csv(path, index=False)
     with pytest.raises(ValueError, match=r"per_shape.csv: no dataset column; name its block with --block"):
