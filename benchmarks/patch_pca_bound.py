@@ -4,13 +4,14 @@ points: the bound a patch of K points, however far it reaches, puts on the noise
 On a dataset's test clouds (synth-val by default: never synth's test clouds), per column, the mean per-shape
 unoriented RMSE (degrees, the evaluation stage's metric) of the normal of the PCA frame of each patch: the K
 nearest, the K ranks of ``patch_ranks(K, reach)`` for each reach, K ranks evenly spaced over the N nearest, and
-the N nearest whole, the F nearest (``--frame``) and, per patch, whichever of the K and the F nearest
-``residual_frames`` chooses (the ``residual`` frame rule, docs/method.md §2.3); with ``--smooth S``, each also over
-the cloud's points each replaced by the mean of its S nearest (a pre-averaging the patch could be given). It reads
-the cached source and knn stores, computing them if missing.
+the N nearest whole, the F nearest (``--frame``), per patch, whichever of the K and the F nearest
+``residual_frames`` chooses (the ``residual`` frame rule, docs/method.md §2.3) and, for each ``--band`` width W,
+those of the F nearest within W deviations of the K nearest's plane (``band_frames``, the ``band`` rule); with
+``--smooth S``, each also over the cloud's points each replaced by the mean of its S nearest (a pre-averaging the
+patch could be given). It reads the cached source and knn stores, computing them if missing.
 
     python benchmarks/patch_pca_bound.py [--cache C] [--dataset synth-val] [--k 128] [--reach 2 4 5] [--wide 450]
-        [--frame 512] [--smooth 8]
+        [--frame 512] [--band 2 3 4 5 6 8] [--smooth 8]
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ from stages.datasets import table_columns  # noqa: E402
 from stages.ops.knn import KnnIndex  # noqa: E402
 from stages.ops.metrics import rmse, unoriented_angles  # noqa: E402
 from stages.ops.patches import patch_ranks  # noqa: E402
-from stages.ops.pca import patch_radius, pca_frames, residual_frames  # noqa: E402
+from stages.ops.pca import band_frames, patch_radius, pca_frames, residual_frames  # noqa: E402
 
 
 def patch_sets(k: int, reaches: list[int], wide: int, frame: int) -> dict[str, np.ndarray]:
@@ -64,6 +65,7 @@ def main() -> None:
     parser.add_argument("--reach", type=int, nargs="+", default=[2, 4, 5])
     parser.add_argument("--wide", type=int, default=450)
     parser.add_argument("--frame", type=int, default=512)
+    parser.add_argument("--band", type=float, nargs="+", default=[2.0, 3.0, 4.0, 5.0, 6.0, 8.0])
     parser.add_argument("--smooth", type=int, default=None)
     args = parser.parse_args()
     ws = Workspace(PIPELINE, [SHIPPED_MANIFEST], args.cache)
@@ -90,6 +92,11 @@ def main() -> None:
                 frames, _ = residual_frames(cloud, np.ascontiguousarray(neighbours[:, :args.k]),
                                             np.ascontiguousarray(neighbours[:, :args.frame]))
                 per_shape.setdefault(rule + suffix, []).append(rmse(unoriented_angles(frames[:, :, 2], truth)))
+                for width in args.band:
+                    frames, _ = band_frames(cloud, np.ascontiguousarray(neighbours[:, :args.frame]), args.k,
+                                            width=width)
+                    per_shape.setdefault(f"{args.frame} nearest in a band of {width:g} about the {args.k} nearest's "
+                                         f"plane{suffix}", []).append(rmse(unoriented_angles(frames[:, :, 2], truth)))
         table[column] = {name: round(float(np.mean(v)), 2) for name, v in per_shape.items()}
         print(column, table[column], file=sys.stderr)
     name = "patch_pca_bound" if args.smooth is None else "patch_pca_bound_smoothed"

@@ -102,10 +102,11 @@ class TrainParams(Params):
     frame_points: int | None = added_field(
         None, ge=3, le=4096, description="the PCA frame of each patch is fitted to this many nearest points instead "
                                          "of the patch's own (the plan sets pca_frames.k to it)")
-    frame_rule: Literal["wide", "residual"] = added_field(
+    frame_rule: Literal["wide", "residual", "band"] = added_field(
         "wide", description="with frame_points, 'wide': every patch's frame is that of the frame_points nearest; "
                             "'residual': only where the wide plane fit's residual looks like noise, else the patch's "
-                            "own (docs/method.md §2.3)")
+                            "own; 'band': that of those of the frame_points nearest that lie near the patch's own "
+                            "plane (docs/method.md §2.3)")
     fine_points: int | None = added_field(
         None, ge=16, le=4096, description="a second, finer scale: the patch's this many nearest points, rescaled to "
                                           "their own unit ball, through an encoder of their own (docs/method.md "
@@ -123,9 +124,12 @@ class TrainParams(Params):
     @model_validator(mode="after")
     def _frames_and_scales_fit_the_patch(self) -> TrainParams:
         k = patch_points(self.profile, self.patch_points)
-        if self.frame_rule == "residual" and (self.frame_points or 0) <= k:
-            raise ValueError(f"frame_rule = 'residual' needs frame_points > K = {k}; got frame_points = "
+        if self.frame_rule != "wide" and (self.frame_points or 0) <= k:
+            raise ValueError(f"frame_rule = '{self.frame_rule}' needs frame_points > K = {k}; got frame_points = "
                              f"{self.frame_points}")
+        if self.frame_rule == "band" and self.reach != 1:
+            raise ValueError(f"frame_rule = 'band' needs reach = 1 (its narrow plane is the K nearest's); got reach = "
+                             f"{self.reach}")
         knn = PROFILES[self.profile].network.encode_knn
         if self.fine_points is not None and not knn < self.fine_points < k:
             raise ValueError(f"fine_points must lie between the profile's encode_knn = {knn} and K = {k}; got "
@@ -172,7 +176,8 @@ def label(params: TrainParams) -> str:
     notes += [f"{letter}={value}" for letter, value in (("K", params.patch_points), ("R", params.global_points))
               if value is not None]
     if params.frame_points is not None:
-        notes.append(f"frame of {params.frame_points}" + (" where noisy" if params.frame_rule == "residual" else ""))
+        rule = {"wide": "", "residual": " where noisy", "band": " in a band"}[params.frame_rule]
+        notes.append(f"frame of {params.frame_points}{rule}")
     if params.fine_points is not None:
         notes.append(f"fine scale of {params.fine_points}")
     if params.reach != 1:

@@ -35,11 +35,13 @@ class NetworkConfig:
     radius 1). frame_points: the patch's PCA frame is that of the frame_points nearest (None: of the points the
     radius is taken from), a wider plane fit to start from where noise needs it. frame_rule: with frame_points,
     ``wide``: every patch's frame is that of the frame_points nearest; ``residual``: only where its plane fit's
-    residual looks like noise, else that of the points the radius is taken from (``stages.ops.pca.residual_frames``;
-    needs frame_points > patch_points). fine_points: a second, finer scale beside the patch: its first fine_points
-    rows (with patch_reach 1, the query's fine_points nearest), rescaled to their own unit ball and max-pooled by an
-    encoder of their own into a code the fusion joins to each patch point (None: no fine scale, the paper's network;
-    docs/method.md §3.1); needs encode_knn < fine_points < patch_points.
+    residual looks like noise, else that of the points the radius is taken from (``stages.ops.pca.residual_frames``);
+    ``band``: that of those of the frame_points nearest within a band about the K nearest's plane
+    (``stages.ops.pca.band_frames``; needs patch_reach 1); both need frame_points > patch_points. fine_points: a
+    second, finer scale beside the patch: its first fine_points rows (with patch_reach 1, the query's fine_points
+    nearest), rescaled to their own unit ball and max-pooled by an encoder of their own into a code the fusion joins
+    to each patch point (None: no fine scale, the paper's network; docs/method.md §3.1); needs encode_knn <
+    fine_points < patch_points.
     Every width and count is an int >= 1 unless a larger minimum is given; a bad value raises ValueError
     (``pipeline.validation`` wording).
     """
@@ -62,7 +64,7 @@ class NetworkConfig:
     patch_reach: Int = Field(1, ge=1, le=64)
     patch_frame: Literal["spread", "nearest"] = "spread"
     frame_points: Int | None = Field(None, ge=3)
-    frame_rule: Literal["wide", "residual"] = "wide"
+    frame_rule: Literal["wide", "residual", "band"] = "wide"
     fine_points: Int | None = Field(None, ge=16)
 
     @model_validator(mode="after")
@@ -72,8 +74,12 @@ class NetworkConfig:
         if self.fusion_width <= self.position_width + self.code_channels:
             bound = self.position_width + self.code_channels
             raise Invalid("fusion_width", f"> position_width + code channels = {bound}", self.fusion_width)
-        if self.frame_rule == "residual" and (self.frame_points or 0) <= self.patch_points:
+        if self.frame_rule != "wide" and (self.frame_points or 0) <= self.patch_points:
             raise Invalid("frame_rule", f"'wide' unless frame_points > patch_points = {self.patch_points}",
+                          self.frame_rule)
+        if self.frame_rule == "band" and self.patch_reach != 1:
+            raise Invalid("frame_rule", f"'wide' or 'residual' with patch_reach = {self.patch_reach} (the band's "
+                          "plane is the K nearest's)",
                           self.frame_rule)
         if self.fine_points is not None and not self.encode_knn < self.fine_points < self.patch_points:
             raise Invalid("fine_points", f"> encode_knn = {self.encode_knn} and < patch_points = "

@@ -22,6 +22,9 @@ DEFAULT_BLOCK = 2048
 # A cloud whose second principal spread (standard deviation) is below this fraction of its first lies on one line to
 # float32 precision: a unit line written with 6 decimals strays about 3e-7 from it. No plane fits it anywhere.
 LINE_SPREAD = 1e-5
+# The band frame's half-width in deviations of the narrow fit's residual: chosen on synth-val over 2-8 by the
+# frame's own normal error (reports/synth-val/README.md, band frame); it keeps all but 1 in 16,000 of Gaussian noise.
+BAND_WIDTH = 4.0
 
 
 def cloud_degeneracy(points: np.ndarray) -> str | None:
@@ -74,6 +77,28 @@ def pca_frames(points: np.ndarray, idx: np.ndarray, radius: np.ndarray, *, block
     return _frames_and_least_variance(*_check_patches(points, idx, radius, block), block)[0]
 
 
+def ruled_frames(rule: str, points: np.ndarray, narrow: np.ndarray, wide: np.ndarray) -> np.ndarray:
+    """The frames of a frame rule that is computed from two neighbour sets (docs/method.md §2.3): ``residual``
+    (``residual_frames``) or ``band`` (``band_frames``, whose narrow patch is the first k = narrow's width of
+    ``wide``).
+
+    Args:
+        rule: ``residual`` or ``band``.
+        points: (N, 3) float, finite.
+        narrow: (Q, k) int32 ids, rows sorted by distance, [q, 0] the query.
+        wide: (Q, F) int32 ids, the same queries' F > k nearest, sorted by distance.
+
+    Returns:
+        (Q, 3, 3) float32 frames, as ``pca_frames``.
+    """
+    narrow, wide = np.ascontiguousarray(narrow), np.ascontiguousarray(wide)
+    if rule == "residual":
+        return residual_frames(points, narrow, wide)[0]
+    if rule == "band":
+        return band_frames(points, wide, narrow.shape[1])[0]
+    raise ValueError(f"rule must be 'residual' or 'band'; got {rule!r}")
+
+
 def residual_frames(points: np.ndarray, narrow: np.ndarray, wide: np.ndarray, *,
                     block: int = DEFAULT_BLOCK) -> tuple[np.ndarray, np.ndarray]:
     """Each patch's PCA frame over its ``wide`` neighbours where the residual of the plane fit looks like noise, and
@@ -114,13 +139,66 @@ def _frames_and_least_variance(points: np.ndarray, idx: np.ndarray, radius: np.n
         rows = slice(start, start + block)
         patch = _normalised(points, idx[rows], radius[rows])
         centred = patch - patch.mean(axis=1, keepdims=True)
-        values, vectors = np.linalg.eigh(centred.transpose(0, 2, 1) @ centred)
+        values, frames[rows] = _principal_axes(centred.transpose(0, 2, 1) @ centred)
         least[rows] = values[:, 0] / idx.shape[1] * radius[rows].astype(np.float64) ** 2
-        # eigh sorts eigenvalues up; the frame lists directions by decreasing variance.
-        vectors = vectors[:, :, ::-1]
-        largest = np.take_along_axis(vectors, np.abs(vectors).argmax(axis=1)[:, None, :], axis=1)
-        frames[rows] = vectors * np.where(largest < 0, -1.0, 1.0)
     return frames, least
+
+
+def band_frames(points: np.ndarray, wide: np.ndarray, k: int, *, width: float = BAND_WIDTH,
+                block: int = DEFAULT_BLOCK) -> tuple[np.ndarray, np.ndarray]:
+    """Each patch's PCA frame over those of its F nearest points that lie within ``width`` standard deviations of
+    the plane fitted to its k nearest (docs/method.md §2.3, frame rule ``band``).
+
+    Noise scatters the points about the surface by its own deviation at every scale, so the narrow fit's residual
+    deviation spans the noise and the band keeps nearly all F points: the wide fit, which averages the noise. On a
+    clean surface the deviation is the narrow patch's own bending, and the band drops what lies farther from its
+    plane: the far side of a thin wall, the faces beyond an edge, a surface curving away. The narrow points
+    themselves are kept but for at most k / width^2 of them (Chebyshev's bound on their own mean square distance).
+
+    Args:
+        points: (N, 3) float, finite.
+        wide: (Q, F) int32 ids, rows sorted by distance, [q, 0] query q: its first k the narrow patch.
+        k: int, 3 <= k < F.
+        width: float > 0, the band's half-width in deviations of the narrow fit's residual.
+        block: int >= 1, patches per block (bounds memory, never changes the result).
+
+    Returns:
+        frames: (Q, 3, 3) float32, [q] the frame ``pca_frames`` gives over patch q's kept points.
+        kept: (Q,) int32, [q] how many of the F points patch q's fit kept.
+    """
+    points, wide, radius = _check_patches(points, wide, patch_radius(points, np.asarray(wide)), block)
+    if not 3 <= k < wide.shape[1]:
+        raise ValueError(f"k must lie in [3, F) for wide (Q, F) = {wide.shape}; got {k}")
+    if not width > 0:
+        raise ValueError(f"width must be > 0; got {width}")
+    frames = np.empty((len(wide), 3, 3), dtype=np.float32)
+    kept = np.empty(len(wide), dtype=np.int32)
+    for start in range(0, len(wide), block):
+        rows = slice(start, start + block)
+        patch = _normalised(points, wide[rows], radius[rows])
+        centre = patch[:, :k].mean(axis=1, keepdims=True)
+        narrow = patch[:, :k] - centre
+        _, axes = _principal_axes(narrow.transpose(0, 2, 1) @ narrow)
+        distance = np.abs((patch - centre) @ axes[:, :, 2:])[:, :, 0]
+        # the deviation from the same distances the band compares, so that Chebyshev's bound holds as computed
+        deviation = np.sqrt(np.mean(distance[:, :k] ** 2, axis=1))
+        inside = (distance <= width * deviation[:, None]).astype(np.float64)
+        count = inside.sum(axis=1)
+        mean = (patch * inside[:, :, None]).sum(axis=1, keepdims=True) / count[:, None, None]
+        centred = (patch - mean) * inside[:, :, None]
+        _, frames[rows] = _principal_axes(centred.transpose(0, 2, 1) @ centred)
+        kept[rows] = count
+    return frames, kept
+
+
+def _principal_axes(covariance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues (B, 3) ascending and the frames (B, 3, 3), columns by decreasing variance, each column's entry
+    of largest magnitude positive, of (B, 3, 3) symmetric covariances."""
+    values, vectors = np.linalg.eigh(covariance)
+    # eigh sorts eigenvalues up; the frame lists directions by decreasing variance.
+    vectors = vectors[:, :, ::-1]
+    largest = np.take_along_axis(vectors, np.abs(vectors).argmax(axis=1)[:, None, :], axis=1)
+    return values, vectors * np.where(largest < 0, -1.0, 1.0)
 
 
 def normalise_patch(

@@ -26,7 +26,7 @@ from stages.formats.model_file import ModelFile
 from stages.ops.global_sampling import global_sample
 from stages.ops.knn import KnnIndex
 from stages.ops.patches import PatchSource, ShapeArrays, patch_ranks
-from stages.ops.pca import pca_frames, residual_frames
+from stages.ops.pca import pca_frames, ruled_frames
 from stages.training.threads import fixed_threads
 from stages.training.trainer import patch_setting
 
@@ -104,8 +104,8 @@ def cloud_normals(points: np.ndarray, model_file: ModelFile, *, seed: int | Sequ
         found = index.query(ids, widest, workers=1)
         knn = found.idx[:, :k] if reach == 1 else np.ascontiguousarray(found.idx[:, ranks])
         framed, radius = (knn, found.dist[:, reach * k - 1]) if spread else (found.idx[:, :k], found.dist[:, k - 1])
-        if setting["frame_rule"] == "residual":
-            frames, _ = residual_frames(points, np.ascontiguousarray(framed), found.idx[:, :frame_k])
+        if setting["frame_rule"] in ("residual", "band"):
+            frames = ruled_frames(setting["frame_rule"], points, framed, found.idx[:, :frame_k])
         else:
             framed, fitted = (framed, radius) if frame_k is None else (found.idx[:, :frame_k],
                                                                         found.dist[:, frame_k - 1])

@@ -19,14 +19,14 @@ from typing import Any, Literal
 import numpy as np
 
 from stages.ops.patches import ShapeArrays, patch_ranks
-from stages.ops.pca import patch_radius, pca_frames, residual_frames
+from stages.ops.pca import patch_radius, pca_frames, ruled_frames
 
 
 def shape_arrays(load: Callable[[str], Any], k: int, r: int, *, draws: int | None = None,
                  frames: Literal["cached", "computed"] = "cached",
                  targets: Literal["gt", "cnd"] = "gt", reach: int = 1,
                  scale: Literal["spread", "nearest"] = "spread", frame_k: int | None = None,
-                 frame_rule: Literal["wide", "residual"] = "wide") -> ShapeArrays:
+                 frame_rule: Literal["wide", "residual", "band"] = "wide") -> ShapeArrays:
     """The ``ShapeArrays`` of the shape whose stores ``load(stage name)`` returns (mappings name -> array): K = ``k``
     neighbours a patch, R = ``r`` ids a global sample, of every draw or the first ``draws``; ``frames``: the cached
     ``pca_frames`` or PCA frames computed here; ``targets``: GT normals or the CND-corrected ones; ``reach``: the
@@ -34,7 +34,8 @@ def shape_arrays(load: Callable[[str], Any], k: int, r: int, *, draws: int | Non
     points it takes (``spread``, computed here) or of the K nearest (``nearest``); ``frame_k``: the frame is PCA's
     over the frame_k nearest instead (cached at that k, or computed), the radius staying the patch's; ``frame_rule``
     ``residual``: that wide frame only where the plane fit's residual looks like noise, else the frame of the points
-    the radius is taken from (``residual_frames``, computed here)."""
+    the radius is taken from (``residual_frames``, computed here); ``band``: the frame of those of the frame_k nearest
+    that lie near the K nearest's plane (``band_frames``, computed here; needs reach 1)."""
     source, sample = load("source"), load("global_sampling")
     points = source["points"]
     normals = load("twin_match")["cnd_normals"] if targets == "cnd" else source["normals"]
@@ -48,9 +49,9 @@ def shape_arrays(load: Callable[[str], Any], k: int, r: int, *, draws: int | Non
     spread = reach > 1 and scale == "spread"
     scaled_by = knn if spread else neighbours[:, :k]
     framed_by = scaled_by if frame_k is None else neighbours[:, :frame_k]
-    if frame_rule == "residual":
+    if frame_rule in ("residual", "band"):
         kth = patch_radius(points, np.ascontiguousarray(scaled_by))
-        patch_frames, _ = residual_frames(points, np.ascontiguousarray(scaled_by), np.ascontiguousarray(framed_by))
+        patch_frames = ruled_frames(frame_rule, points, scaled_by, framed_by)
     elif frames == "cached" and not spread:
         cached = load("pca_frames")  # made at frame_k, or K
         patch_frames = cached["frames"]

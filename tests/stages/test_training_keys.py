@@ -273,18 +273,25 @@ def test_a_wider_frame_sizes_the_frames_plan_wide_and_only_then_enters_the_key(w
     assert not differs & {"source", "queries", "knn", "global_sampling", "confidence"}
 
 
-def test_the_residual_frame_rule_enters_the_key_only_when_set_and_needs_a_wider_frame(ws):
+@pytest.mark.parametrize(("rule", "named"), [("residual", "where noisy"), ("band", "in a band")])
+def test_a_frame_rule_enters_the_key_only_when_set_and_needs_a_wider_frame(ws, rule, named):
     from stages.dag.train import TrainParams, label
 
-    assert label(TrainParams(profile="cpu", frame_points=512, frame_rule="residual")) == \
-        "Ours(N) [cpu, frame of 512 where noisy]"
+    assert label(TrainParams(profile="cpu", frame_points=512, frame_rule=rule)) == \
+        f"Ours(N) [cpu, frame of 512 {named}]"
     wide = _with(_with(BASE, "knn", k=256), "train", frame_points=256)
-    plain, residual = _keys(ws, wide), _keys(ws, _with(wide, "train", frame_points=256, frame_rule="residual"))
-    differs = {unit.split(":")[0] for unit in plain if residual[unit] != plain[unit]}
+    plain, ruled = _keys(ws, wide), _keys(ws, _with(wide, "train", frame_points=256, frame_rule=rule))
+    differs = {unit.split(":")[0] for unit in plain if ruled[unit] != plain[unit]}
     assert {"train", "predict", "evaluate"} <= differs and not differs & {"source", "knn", "pca_frames"}
     assert _keys(ws, _with(wide, "train", frame_points=256, frame_rule="wide")) == plain
-    with pytest.raises(SetupError, match=r"frame_rule = .residual. needs frame_points > K = 128; got frame_points"):
-        ws.plan(["tiny"], params=_with(BASE, "train", frame_rule="residual"))
+    with pytest.raises(SetupError, match=rf"frame_rule = .{rule}. needs frame_points > K = 128; got frame_points"):
+        ws.plan(["tiny"], params=_with(BASE, "train", frame_rule=rule))
+
+
+def test_the_band_frame_rule_is_refused_with_a_patch_that_reaches_farther(ws):
+    params = _with(_with(BASE, "knn", k=512), "train", frame_points=300, frame_rule="band", reach=2)
+    with pytest.raises(SetupError, match=r"frame_rule = .band. needs reach = 1 .*; got reach = 2"):
+        ws.plan(["tiny"], params=params)
 
 
 def test_the_fine_scale_enters_the_model_keys_only_when_set_and_must_fit_inside_the_patch(ws):

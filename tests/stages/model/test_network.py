@@ -182,6 +182,9 @@ def test_the_fine_code_reaches_the_normal_and_leaves_the_plain_network_as_it_was
     ({"fine_points": 64}, r"NetworkConfig\.fine_points must be > encode_knn = 4 and < patch_points = 64; got 64"),
     ({"fine_points": 16, "encode_knn": 16}, r"NetworkConfig\.fine_points must be > encode_knn = 16 and < "),
     ({"fine_points": 32, "patch_reach": 2}, r"NetworkConfig\.fine_points must be None unless patch_reach = 1"),
+    ({"frame_rule": "band"}, r"NetworkConfig\.frame_rule must be 'wide' unless frame_points > patch_points = 64"),
+    ({"frame_rule": "band", "frame_points": 128, "patch_reach": 2},
+     r"NetworkConfig\.frame_rule must be 'wide' or 'residual' with patch_reach = 2 \(the band's plane is the K "),
 ])
 def test_bad_configs_are_refused(changes, message):
     with pytest.raises(ValueError, match=message):

@@ -5,7 +5,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from stages.ops.knn import knn
-from stages.ops.pca import normalise_patch, patch_radius, pca_frames, residual_frames
+from stages.ops.pca import band_frames, normalise_patch, patch_radius, pca_frames, residual_frames, ruled_frames
 
 
 def _patches(points: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -191,3 +191,88 @@ def test_residual_frames_refuse_a_wide_set_no_wider_than_the_narrow_one():
     idx = knn(points, np.arange(10), 64).idx
     with pytest.raises(ValueError, match="F > k"):
         residual_frames(points, idx, idx[:, :32])
+
+
+def _thin_wall(seed: int = 0, noise: float = 0.0) -> np.ndarray:
+    """(N, 3) float32: a sheet z = 0 (scattered by ``noise``) and, 0.12-0.45 above it, a sheet of slope 0.3 over
+    x in [-0.1, 1], the far side of a thin wall: in the 512 nearest of some queries, never in their 64 nearest."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-1, 1, (20000, 2))
+    near = np.column_stack([xy, rng.normal(0, noise, 20000) if noise else np.zeros(20000)])
+    x, y = rng.uniform(-0.1, 1, 11000), rng.uniform(-1, 1, 11000)
+    far = np.column_stack([x, y, 0.15 + 0.3 * x])
+    return np.concatenate([near, far]).astype(np.float32)
+
+
+def _band_by_hand(points: np.ndarray, row: np.ndarray, k: int, width: float) -> np.ndarray:
+    """Independent: the ids of ``row`` (one query's F nearest) within ``width`` RMS distances of its first k's
+    plane, the plane from numpy's covariance."""
+    patch = points[row].astype(np.float64)
+    centre = patch[:k].mean(axis=0)
+    normal = np.linalg.eigh(np.cov(patch[:k].T, bias=True))[1][:, 0]
+    distance = np.abs((patch - centre) @ normal)
+    return row[distance <= width * np.sqrt(np.mean(distance[:k] ** 2))]
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.002])
+def test_band_frames_fit_the_points_near_the_narrow_plane_and_leave_the_far_side_of_a_thin_wall(noise):
+    points = _thin_wall(noise=noise)
+    idx = knn(points, np.arange(0, 20000, 401), 512).idx
+    idx = idx[np.linalg.norm(points[idx[:, 0], :2], axis=1) < 0.5]  # queries whose 64 nearest are all on z = 0
+    frames, kept = band_frames(points, idx, 64)
+    for q, row in enumerate(idx):
+        inside = _band_by_hand(points, row, 64, 4.0)
+        assert kept[q] == len(inside) and (inside < 20000).all()  # the tilted sheet is left out
+        assert abs(frames[q, :, 2] @ pca_frames(points, inside[None], patch_radius(points, inside[None]))[0, :, 2]) \
+            > 1 - 1e-5
+        assert abs(frames[q, 2, 2]) > np.cos(np.radians(0.5))  # the near sheet's normal, z
+    walled = (idx >= 20000).any(axis=1)  # queries whose 512 nearest reach the far side
+    on_sheet = (idx[walled] < 20000).sum(axis=1)  # the band keeps (nearly) all of the near sheet, alone
+    assert walled.any() and (kept[walled] >= (on_sheet if noise == 0 else 0.95 * on_sheet)).all()
+    wide = pca_frames(points, idx[walled], patch_radius(points, idx[walled]))
+    assert (np.abs(wide[:, 2, 2]) < np.cos(np.radians(3))).any()  # where the wide fit is tilted
+
+
+def test_band_frames_keep_every_point_of_a_noisy_plane_and_give_its_wide_frame():
+    points = _surfaces()["noisy plane"]
+    idx = knn(points, np.arange(0, len(points), 97), 512).idx
+    frames, kept = band_frames(points, idx, 128)
+    every = kept == 512
+    assert every.mean() > 0.9 and (kept > 500).all()
+    np.testing.assert_allclose(frames[every], pca_frames(points, idx[every], patch_radius(points, idx[every])),
+                               atol=1e-5)
+
+
+@pytest.mark.parametrize("width", [1.5, 2.0, 4.0])
+def test_band_frames_keep_the_narrow_points_but_for_chebyshevs_share_and_rotate_with_the_cloud(width):
+    rng = np.random.default_rng(8)
+    points = (rng.normal(size=(5000, 3)) * [1.0, 0.6, 0.3]).astype(np.float32)  # no plane anywhere
+    idx = knn(points, np.arange(0, 5000, 37), 200).idx
+    frames, kept = band_frames(points, idx, 50, width=width)
+    assert (kept >= np.ceil(50 * (1 - 1 / width ** 2))).all() and (kept < 200).any()
+    rotation = Rotation.from_euler("xyz", [0.7, 0.2, -1.1]).as_matrix()
+    turned, kept_turned = band_frames((points.astype(np.float64) @ rotation.T).astype(np.float32), idx, 50,
+                                      width=width)
+    same = kept_turned == kept  # a point on the band's edge may fall either side in float32
+    assert same.mean() > 0.95
+    cosine = np.abs(np.einsum("qi,qi->q", frames[same, :, 2] @ rotation.T, turned[same, :, 2]))
+    assert (cosine > 1 - 1e-4).all()
+
+
+@pytest.mark.parametrize(("k", "width", "match"), [(2, 4.0, r"k must lie in \[3, F\)"), (64, 4.0, r"k must lie in"),
+                                                   (10, 0.0, "width must be > 0")])
+def test_band_frames_refuse_a_narrow_patch_outside_the_wide_one_or_a_band_of_no_width(k, width, match):
+    points = _surfaces()["sphere"]
+    idx = knn(points, np.arange(10), 64).idx
+    with pytest.raises(ValueError, match=match):
+        band_frames(points, idx, k, width=width)
+
+
+def test_ruled_frames_give_each_rules_op_and_refuse_an_unknown_rule():
+    points = _surfaces()["noisy plane"]
+    idx = knn(points, np.arange(0, len(points), 211), 256).idx
+    np.testing.assert_array_equal(ruled_frames("residual", points, idx[:, :64], idx),
+                                  residual_frames(points, idx[:, :64], idx)[0])
+    np.testing.assert_array_equal(ruled_frames("band", points, idx[:, :64], idx), band_frames(points, idx, 64)[0])
+    with pytest.raises(ValueError, match="rule must be 'residual' or 'band'; got 'wide'"):
+        ruled_frames("wide", points, idx[:, :64], idx)

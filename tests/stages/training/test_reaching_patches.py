@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from stages.ops.patches import patch_ranks
-from stages.ops.pca import pca_frames
+from stages.ops.pca import patch_radius, pca_frames
 from stages.training.shape_inputs import shape_arrays
 
 
@@ -92,11 +92,18 @@ def test_a_scan_gets_the_patches_the_stages_build(monkeypatch):
     assert np.allclose(nearest.frames, pca_frames(points, order[:, :16].astype(np.int32), nearest.kth), atol=1e-5)
 
 
-def test_the_residual_rule_frames_each_patch_as_residual_frames_chooses_in_the_stages_and_a_scan(monkeypatch):
-    """``frame_rule="residual"``: the stage inputs (cached frames or not) and ``cloud_normals`` take, per patch, the
-    frame ``residual_frames`` chooses between its K nearest and its frame_k nearest."""
-    from stages.ops.pca import residual_frames
+@pytest.mark.parametrize("rule", ["residual", "band"])
+def test_a_computed_frame_rule_frames_each_patch_as_its_op_does_in_the_stages_and_a_scan(monkeypatch, rule):
+    """``frame_rule="residual"`` / ``"band"``: the stage inputs (cached frames or not) and ``cloud_normals`` take, per
+    patch, the frame ``residual_frames`` chooses between its K nearest and its frame_k nearest, or ``band_frames``
+    fits to those of its frame_k nearest near the K nearest's plane."""
+    from stages.ops.pca import band_frames, residual_frames
     from stages.training import inference
+
+    def ruled(points, knn):
+        if rule == "residual":
+            return residual_frames(points, knn[:, :16], knn[:, :64])[0]
+        return band_frames(points, np.ascontiguousarray(knn[:, :64]), 16)[0]
 
     rng = np.random.default_rng(5)
     xy = rng.uniform(-1, 1, (400, 2))
@@ -104,12 +111,15 @@ def test_the_residual_rule_frames_each_patch_as_residual_frames_chooses_in_the_s
     points = points.astype(np.float32)
     ids = np.arange(0, 400, 4)
     stores = _stores(points, ids, 64)
-    expected, took_wide = residual_frames(points, stores["knn"]["idx"][:, :16], stores["knn"]["idx"][:, :64])
+    expected = ruled(points, stores["knn"]["idx"])
+    _, took_wide = residual_frames(points, stores["knn"]["idx"][:, :16], stores["knn"]["idx"][:, :64])
     assert 0 < took_wide.mean() < 1
+    wide = pca_frames(points, stores["knn"]["idx"][:, :64], patch_radius(points, stores["knn"]["idx"][:, :64]))
+    assert not np.allclose(expected, wide, atol=1e-3)  # the rule's frames are not every patch's wide frame
     cached = {"radius": np.full(len(ids), 9.0, np.float32), "frames": np.tile(np.eye(3, dtype=np.float32), (100, 1, 1))}
     for frames in ("cached", "computed"):
         arrays = shape_arrays({**stores, "pca_frames": cached}.__getitem__, 16, 8, frames=frames, frame_k=64,
-                              frame_rule="residual")
+                              frame_rule=rule)
         assert np.array_equal(arrays.frames, expected)
         assert np.allclose(arrays.kth, np.linalg.norm(points[arrays.knn[:, -1]] - points[ids], axis=1), rtol=1e-6)
     seen = []
@@ -118,12 +128,11 @@ def test_the_residual_rule_frames_each_patch_as_residual_frames_chooses_in_the_s
                         lambda model, arrays, branch: seen.append(arrays) or np.zeros((len(arrays.ids), 3), np.float32))
 
     class File:
-        network = {"patch_points": 16, "global_points": 8, "frame_points": 64, "frame_rule": "residual",
+        network = {"patch_points": 16, "global_points": 8, "frame_points": 64, "frame_rule": rule,
                    "global_branch": True}
         weights, layout, r_prime = None, None, 32
 
     inference.cloud_normals(points, File(), workers=1)
     (scan,) = seen
     order = np.argsort(np.linalg.norm(points[None] - points[scan.ids][:, None], axis=2), axis=1, kind="stable")
-    assert np.allclose(scan.frames, residual_frames(points, order[:, :16].astype(np.int32),
-                                                    order[:, :64].astype(np.int32))[0], atol=1e-5)
+    assert np.allclose(scan.frames, ruled(points, order[:, :64].astype(np.int32)), atol=1e-5)
