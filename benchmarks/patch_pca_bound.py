@@ -6,12 +6,13 @@ unoriented RMSE (degrees, the evaluation stage's metric) of the normal of the PC
 nearest, the K ranks of ``patch_ranks(K, reach)`` for each reach, K ranks evenly spaced over the N nearest, and
 the N nearest whole, the F nearest (``--frame``), per patch, whichever of the K and the F nearest
 ``residual_frames`` chooses (the ``residual`` frame rule, docs/method.md §2.3) and, for each ``--band`` width W,
-those of the F nearest within W deviations of the K nearest's plane (``band_frames``, the ``band`` rule); with
+and each ``--band-k`` k, those of the F nearest within W deviations of the k nearest's plane (``band_frames``, the
+``band`` rule); with
 ``--smooth S``, each also over the cloud's points each replaced by the mean of its S nearest (a pre-averaging the
 patch could be given). It reads the cached source and knn stores, computing them if missing.
 
     python benchmarks/patch_pca_bound.py [--cache C] [--dataset synth-val] [--k 128] [--reach 2 4 5] [--wide 450]
-        [--frame 512] [--band 2 3 4 5 6 8] [--smooth 8]
+        [--frame 512] [--band 3 4 6 8] [--band-k 32 64 128] [--smooth 8]
 """
 from __future__ import annotations
 
@@ -65,7 +66,8 @@ def main() -> None:
     parser.add_argument("--reach", type=int, nargs="+", default=[2, 4, 5])
     parser.add_argument("--wide", type=int, default=450)
     parser.add_argument("--frame", type=int, default=512)
-    parser.add_argument("--band", type=float, nargs="+", default=[2.0, 3.0, 4.0, 5.0, 6.0, 8.0])
+    parser.add_argument("--band", type=float, nargs="+", default=[3.0, 4.0, 6.0, 8.0])
+    parser.add_argument("--band-k", type=int, nargs="+", default=[32, 64, 128])
     parser.add_argument("--smooth", type=int, default=None)
     args = parser.parse_args()
     ws = Workspace(PIPELINE, [SHIPPED_MANIFEST], args.cache)
@@ -92,10 +94,10 @@ def main() -> None:
                 frames, _ = residual_frames(cloud, np.ascontiguousarray(neighbours[:, :args.k]),
                                             np.ascontiguousarray(neighbours[:, :args.frame]))
                 per_shape.setdefault(rule + suffix, []).append(rmse(unoriented_angles(frames[:, :, 2], truth)))
-                for width in args.band:
-                    frames, _ = band_frames(cloud, np.ascontiguousarray(neighbours[:, :args.frame]), args.k,
+                for narrow, width in itertools.product(args.band_k, args.band):
+                    frames, _ = band_frames(cloud, np.ascontiguousarray(neighbours[:, :args.frame]), narrow,
                                             width=width)
-                    per_shape.setdefault(f"{args.frame} nearest in a band of {width:g} about the {args.k} nearest's "
+                    per_shape.setdefault(f"{args.frame} nearest in a band of {width:g} about the {narrow} nearest's "
                                          f"plane{suffix}", []).append(rmse(unoriented_angles(frames[:, :, 2], truth)))
         table[column] = {name: round(float(np.mean(v)), 2) for name, v in per_shape.items()}
         print(column, table[column], file=sys.stderr)

@@ -55,6 +55,7 @@ from stages.training.shape_inputs import shape_arrays
 from stages.training.stream import TrainingShape
 from stages.training.threads import torch_build
 from stages.training.trainer import (
+    BAND_WIDTH,
     PROFILES,
     REPRODUCIBLE_COLUMNS,
     TrainConfig,
@@ -107,6 +108,12 @@ class TrainParams(Params):
                             "'residual': only where the wide plane fit's residual looks like noise, else the patch's "
                             "own; 'band': that of those of the frame_points nearest that lie near the patch's own "
                             "plane (docs/method.md §2.3)")
+    band_points: int | None = added_field(
+        None, ge=3, le=4096, description="with frame_rule 'band', the band is about the plane of this many nearest "
+                                         "(unset: the patch's K)")
+    band_width: float = added_field(
+        BAND_WIDTH, gt=0, le=100, description="with frame_rule 'band', the band's half-width in deviations of that "
+                                              "plane's residual")
     fine_points: int | None = added_field(
         None, ge=16, le=4096, description="a second, finer scale: the patch's this many nearest points, rescaled to "
                                           "their own unit ball, through an encoder of their own (docs/method.md "
@@ -127,6 +134,12 @@ class TrainParams(Params):
         if self.frame_rule != "wide" and (self.frame_points or 0) <= k:
             raise ValueError(f"frame_rule = '{self.frame_rule}' needs frame_points > K = {k}; got frame_points = "
                              f"{self.frame_points}")
+        if (self.band_points is not None or self.band_width != BAND_WIDTH) and self.frame_rule != "band":
+            raise ValueError(f"band_points and band_width need frame_rule = 'band'; got frame_rule = "
+                             f"'{self.frame_rule}'")
+        if self.band_points is not None and self.band_points >= (self.frame_points or 0):
+            raise ValueError(f"band_points must be below frame_points = {self.frame_points}; got "
+                             f"{self.band_points}")
         if self.frame_rule == "band" and self.reach != 1:
             raise ValueError(f"frame_rule = 'band' needs reach = 1 (its narrow plane is the K nearest's); got reach = "
                              f"{self.reach}")
@@ -177,7 +190,10 @@ def label(params: TrainParams) -> str:
               if value is not None]
     if params.frame_points is not None:
         rule = {"wide": "", "residual": " where noisy", "band": " in a band"}[params.frame_rule]
-        notes.append(f"frame of {params.frame_points}{rule}")
+        about = [f"{value:g}{unit}" for value, unit, unset in ((params.band_width, " deviations", BAND_WIDTH),
+                                                             (params.band_points, " nearest", None))
+                 if value != unset]
+        notes.append(f"frame of {params.frame_points}{rule}" + (f" ({' about the '.join(about)})" if about else ""))
     if params.fine_points is not None:
         notes.append(f"fine scale of {params.fine_points}")
     if params.reach != 1:
@@ -198,7 +214,8 @@ def train_config(params: TrainParams) -> TrainConfig:
                                   patch_points=patch_points(params.profile, params.patch_points),
                                   global_points=global_points(params.profile, params.global_points),
                                   frame_points=params.frame_points, frame_rule=params.frame_rule,
-                                  fine_points=params.fine_points)
+                                  fine_points=params.fine_points, band_points=params.band_points,
+                                  band_width=params.band_width)
     loss = dataclasses.replace(base.loss, consistency=params.consistency,
                                **({} if params.lambda_z is None else {"lambda_z": params.lambda_z}))
     epochs = params.epochs or base.epochs

@@ -10,6 +10,10 @@ from pydantic import Field, model_validator
 
 from pipeline.validation import Float, Int, Invalid, config_dataclass
 
+# The band frame rule's default half-width, in deviations of the narrow fit's residual, for a narrow fit of the
+# K = 128 nearest: chosen on synth-val over 2-8 by the frame's own normal error (reports/synth-val/README.md).
+BAND_WIDTH = 4.0
+
 # Per-point widths 3 -> 64 -> 128 -> 1024, then FC 1024 -> 512 -> 256 -> 4 (PCPNet QSTN, docs/method.md §3.2).
 PAPER_WIDTHS = (64, 128, 1024, 512, 256)
 
@@ -37,7 +41,9 @@ class NetworkConfig:
     ``wide``: every patch's frame is that of the frame_points nearest; ``residual``: only where its plane fit's
     residual looks like noise, else that of the points the radius is taken from (``stages.ops.pca.residual_frames``);
     ``band``: that of those of the frame_points nearest within a band about the K nearest's plane
-    (``stages.ops.pca.band_frames``; needs patch_reach 1); both need frame_points > patch_points. fine_points: a
+    (``stages.ops.pca.band_frames``; needs patch_reach 1); both need frame_points > patch_points. band_points,
+    band_width: with ``band``, the narrow plane is that of the band_points nearest (None: the K nearest) and the
+    band's half-width band_width deviations of its residual. fine_points: a
     second, finer scale beside the patch: its first fine_points rows (with patch_reach 1, the query's fine_points
     nearest), rescaled to their own unit ball and max-pooled by an encoder of their own into a code the fusion joins
     to each patch point (None: no fine scale, the paper's network; docs/method.md §3.1); needs encode_knn <
@@ -65,6 +71,8 @@ class NetworkConfig:
     patch_frame: Literal["spread", "nearest"] = "spread"
     frame_points: Int | None = Field(None, ge=3)
     frame_rule: Literal["wide", "residual", "band"] = "wide"
+    band_points: Int | None = Field(None, ge=3)
+    band_width: Float = Field(BAND_WIDTH, gt=0, allow_inf_nan=False)
     fine_points: Int | None = Field(None, ge=16)
 
     @model_validator(mode="after")
@@ -77,6 +85,12 @@ class NetworkConfig:
         if self.frame_rule != "wide" and (self.frame_points or 0) <= self.patch_points:
             raise Invalid("frame_rule", f"'wide' unless frame_points > patch_points = {self.patch_points}",
                           self.frame_rule)
+        if self.band_points is not None and not (self.frame_rule == "band"
+                                                 and self.band_points < (self.frame_points or 0)):
+            raise Invalid("band_points", f"None unless frame_rule = 'band' and band_points < frame_points = "
+                          f"{self.frame_points}", self.band_points)
+        if self.band_width != BAND_WIDTH and self.frame_rule != "band":
+            raise Invalid("band_width", f"{BAND_WIDTH} unless frame_rule = 'band'", self.band_width)
         if self.frame_rule == "band" and self.patch_reach != 1:
             raise Invalid("frame_rule", f"'wide' or 'residual' with patch_reach = {self.patch_reach} (the band's "
                           "plane is the K nearest's)",

@@ -22,9 +22,6 @@ DEFAULT_BLOCK = 2048
 # A cloud whose second principal spread (standard deviation) is below this fraction of its first lies on one line to
 # float32 precision: a unit line written with 6 decimals strays about 3e-7 from it. No plane fits it anywhere.
 LINE_SPREAD = 1e-5
-# The band frame's half-width in deviations of the narrow fit's residual: chosen on synth-val over 2-8 by the
-# frame's own normal error (reports/synth-val/README.md, band frame); it keeps all but 1 in 16,000 of Gaussian noise.
-BAND_WIDTH = 4.0
 
 
 def cloud_degeneracy(points: np.ndarray) -> str | None:
@@ -77,16 +74,18 @@ def pca_frames(points: np.ndarray, idx: np.ndarray, radius: np.ndarray, *, block
     return _frames_and_least_variance(*_check_patches(points, idx, radius, block), block)[0]
 
 
-def ruled_frames(rule: str, points: np.ndarray, narrow: np.ndarray, wide: np.ndarray) -> np.ndarray:
+def ruled_frames(rule: str, points: np.ndarray, narrow: np.ndarray, wide: np.ndarray, *,
+                 width: float) -> np.ndarray:
     """The frames of a frame rule that is computed from two neighbour sets (docs/method.md §2.3): ``residual``
-    (``residual_frames``) or ``band`` (``band_frames``, whose narrow patch is the first k = narrow's width of
-    ``wide``).
+    (``residual_frames``) or ``band`` (``band_frames`` of half-width ``width``, whose narrow patch is the first k =
+    narrow's width of ``wide``).
 
     Args:
         rule: ``residual`` or ``band``.
         points: (N, 3) float, finite.
         narrow: (Q, k) int32 ids, rows sorted by distance, [q, 0] the query.
         wide: (Q, F) int32 ids, the same queries' F > k nearest, sorted by distance.
+        width: float > 0, ``band_frames``' width (``band`` only).
 
     Returns:
         (Q, 3, 3) float32 frames, as ``pca_frames``.
@@ -95,7 +94,7 @@ def ruled_frames(rule: str, points: np.ndarray, narrow: np.ndarray, wide: np.nda
     if rule == "residual":
         return residual_frames(points, narrow, wide)[0]
     if rule == "band":
-        return band_frames(points, wide, narrow.shape[1])[0]
+        return band_frames(points, wide, narrow.shape[1], width=width)[0]
     raise ValueError(f"rule must be 'residual' or 'band'; got {rule!r}")
 
 
@@ -144,7 +143,7 @@ def _frames_and_least_variance(points: np.ndarray, idx: np.ndarray, radius: np.n
     return frames, least
 
 
-def band_frames(points: np.ndarray, wide: np.ndarray, k: int, *, width: float = BAND_WIDTH,
+def band_frames(points: np.ndarray, wide: np.ndarray, k: int, *, width: float,
                 block: int = DEFAULT_BLOCK) -> tuple[np.ndarray, np.ndarray]:
     """Each patch's PCA frame over those of its F nearest points that lie within ``width`` standard deviations of
     the plane fitted to its k nearest (docs/method.md §2.3, frame rule ``band``).

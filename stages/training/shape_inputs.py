@@ -18,6 +18,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from stages.model.config import BAND_WIDTH
 from stages.ops.patches import ShapeArrays, patch_ranks
 from stages.ops.pca import patch_radius, pca_frames, ruled_frames
 
@@ -26,7 +27,8 @@ def shape_arrays(load: Callable[[str], Any], k: int, r: int, *, draws: int | Non
                  frames: Literal["cached", "computed"] = "cached",
                  targets: Literal["gt", "cnd"] = "gt", reach: int = 1,
                  scale: Literal["spread", "nearest"] = "spread", frame_k: int | None = None,
-                 frame_rule: Literal["wide", "residual", "band"] = "wide") -> ShapeArrays:
+                 frame_rule: Literal["wide", "residual", "band"] = "wide", band_k: int | None = None,
+                 band_width: float = BAND_WIDTH) -> ShapeArrays:
     """The ``ShapeArrays`` of the shape whose stores ``load(stage name)`` returns (mappings name -> array): K = ``k``
     neighbours a patch, R = ``r`` ids a global sample, of every draw or the first ``draws``; ``frames``: the cached
     ``pca_frames`` or PCA frames computed here; ``targets``: GT normals or the CND-corrected ones; ``reach``: the
@@ -35,7 +37,8 @@ def shape_arrays(load: Callable[[str], Any], k: int, r: int, *, draws: int | Non
     over the frame_k nearest instead (cached at that k, or computed), the radius staying the patch's; ``frame_rule``
     ``residual``: that wide frame only where the plane fit's residual looks like noise, else the frame of the points
     the radius is taken from (``residual_frames``, computed here); ``band``: the frame of those of the frame_k nearest
-    that lie near the K nearest's plane (``band_frames``, computed here; needs reach 1)."""
+    that lie within ``band_width`` deviations of the plane of the ``band_k`` nearest (None: the K nearest;
+    ``band_frames``, computed here; needs reach 1)."""
     source, sample = load("source"), load("global_sampling")
     points = source["points"]
     normals = load("twin_match")["cnd_normals"] if targets == "cnd" else source["normals"]
@@ -51,7 +54,8 @@ def shape_arrays(load: Callable[[str], Any], k: int, r: int, *, draws: int | Non
     framed_by = scaled_by if frame_k is None else neighbours[:, :frame_k]
     if frame_rule in ("residual", "band"):
         kth = patch_radius(points, np.ascontiguousarray(scaled_by))
-        patch_frames = ruled_frames(frame_rule, points, scaled_by, framed_by)
+        narrow = neighbours[:, :band_k] if frame_rule == "band" and band_k is not None else scaled_by
+        patch_frames = ruled_frames(frame_rule, points, narrow, framed_by, width=band_width)
     elif frames == "cached" and not spread:
         cached = load("pca_frames")  # made at frame_k, or K
         patch_frames = cached["frames"]

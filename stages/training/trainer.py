@@ -31,7 +31,7 @@ from pydantic import Field
 
 from pipeline.interrupts import check_interrupted
 from pipeline.validation import Float, Int, config_dataclass
-from stages.model.config import TERMS, LossConfig, NetworkConfig
+from stages.model.config import BAND_WIDTH, TERMS, LossConfig, NetworkConfig
 from stages.training.stream import EpochSampler, PlannedBatches, TrainingBatches, TrainingShape
 from stages.training.threads import fixed_threads
 
@@ -69,7 +69,7 @@ class TrainConfig:
 # fields added after stores were keyed by the config: left out of its JSON at their default, so those keys stand
 _ADDED_DEFAULTS = {"qstn_start": "identity"}
 _ADDED_NETWORK_DEFAULTS = {"patch_reach": 1, "patch_frame": "spread", "frame_points": None, "frame_rule": "wide",
-                           "fine_points": None}
+                           "fine_points": None, "band_points": None, "band_width": BAND_WIDTH}
 
 
 # Measured here (2 CPU cores): the cpu network takes 0.50 s per batch of 64 (127 patches/s), so 50 epochs of
@@ -110,10 +110,10 @@ def neighbours_read(profile: str, reach: int, points: int | None = None, frame: 
 
 def patch_setting(network: dict) -> dict:
     """How the patches of a network (TrainConfig.network as JSON, its added fields absent at their defaults) are
-    built: ``shape_arrays``' keywords reach, scale, frame_k and frame_rule."""
+    built: ``shape_arrays``' keywords reach, scale, frame_k, frame_rule, band_k and band_width."""
     full = {**_ADDED_NETWORK_DEFAULTS, **network}
     return {"reach": full["patch_reach"], "scale": full["patch_frame"], "frame_k": full["frame_points"],
-            "frame_rule": full["frame_rule"]}
+            "frame_rule": full["frame_rule"], "band_k": full["band_points"], "band_width": full["band_width"]}
 
 
 def global_points(profile: str, points: int | None = None) -> int:

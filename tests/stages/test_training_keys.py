@@ -288,6 +288,26 @@ def test_a_frame_rule_enters_the_key_only_when_set_and_needs_a_wider_frame(ws, r
         ws.plan(["tiny"], params=_with(BASE, "train", frame_rule=rule))
 
 
+def test_the_bands_plane_and_width_enter_the_model_keys_only_when_set_and_only_with_the_band_rule(ws):
+    from stages.dag.train import TrainParams, label
+
+    assert label(TrainParams(profile="cpu", frame_points=512, frame_rule="band", band_points=64, band_width=6)) == \
+        "Ours(N) [cpu, frame of 512 in a band (6 deviations about the 64 nearest)]"
+    band = _with(_with(BASE, "knn", k=256), "train", frame_points=256, frame_rule="band")
+    plain = _keys(ws, band)
+    assert _keys(ws, _with(band, "train", frame_points=256, frame_rule="band", band_width=4.0)) == plain
+    for change in ({"band_points": 64}, {"band_width": 6.0}):
+        changed = _keys(ws, _with(band, "train", frame_points=256, frame_rule="band", **change))
+        differs = {unit.split(":")[0] for unit in plain if changed[unit] != plain[unit]}
+        assert {"train", "predict", "evaluate"} <= differs and not differs & {"source", "knn", "pca_frames"}
+    for change, match in (({"frame_rule": "wide", "band_points": 64}, r"band_points and band_width need frame_rule = "
+                                                                      r".band.; got frame_rule = .wide."),
+                          ({"frame_rule": "band", "band_points": 256}, r"band_points must be below frame_points = "
+                                                                       r"256; got 256")):
+        with pytest.raises(SetupError, match=match):
+            ws.plan(["tiny"], params=_with(band, "train", frame_points=256, **change))
+
+
 def test_the_band_frame_rule_is_refused_with_a_patch_that_reaches_farther(ws):
     params = _with(_with(BASE, "knn", k=512), "train", frame_points=300, frame_rule="band", reach=2)
     with pytest.raises(SetupError, match=r"frame_rule = .band. needs reach = 1 .*; got reach = 2"):

@@ -185,6 +185,9 @@ def test_the_fine_code_reaches_the_normal_and_leaves_the_plain_network_as_it_was
     ({"frame_rule": "band"}, r"NetworkConfig\.frame_rule must be 'wide' unless frame_points > patch_points = 64"),
     ({"frame_rule": "band", "frame_points": 128, "patch_reach": 2},
      r"NetworkConfig\.frame_rule must be 'wide' or 'residual' with patch_reach = 2 \(the band's plane is the K "),
+    ({"frame_rule": "band", "frame_points": 128, "band_points": 128},
+     r"NetworkConfig\.band_points must be None unless frame_rule = 'band' and band_points < frame_points = 128"),
+    ({"frame_points": 128, "band_width": 6.0}, r"NetworkConfig\.band_width must be 4.0 unless frame_rule = 'band'"),
 ])
 def test_bad_configs_are_refused(changes, message):
     with pytest.raises(ValueError, match=message):

@@ -219,7 +219,7 @@ def test_band_frames_fit_the_points_near_the_narrow_plane_and_leave_the_far_side
     points = _thin_wall(noise=noise)
     idx = knn(points, np.arange(0, 20000, 401), 512).idx
     idx = idx[np.linalg.norm(points[idx[:, 0], :2], axis=1) < 0.5]  # queries whose 64 nearest are all on z = 0
-    frames, kept = band_frames(points, idx, 64)
+    frames, kept = band_frames(points, idx, 64, width=4.0)
     for q, row in enumerate(idx):
         inside = _band_by_hand(points, row, 64, 4.0)
         assert kept[q] == len(inside) and (inside < 20000).all()  # the tilted sheet is left out
@@ -236,7 +236,7 @@ def test_band_frames_fit_the_points_near_the_narrow_plane_and_leave_the_far_side
 def test_band_frames_keep_every_point_of_a_noisy_plane_and_give_its_wide_frame():
     points = _surfaces()["noisy plane"]
     idx = knn(points, np.arange(0, len(points), 97), 512).idx
-    frames, kept = band_frames(points, idx, 128)
+    frames, kept = band_frames(points, idx, 128, width=4.0)
     every = kept == 512
     assert every.mean() > 0.9 and (kept > 500).all()
     np.testing.assert_allclose(frames[every], pca_frames(points, idx[every], patch_radius(points, idx[every])),
@@ -271,8 +271,9 @@ def test_band_frames_refuse_a_narrow_patch_outside_the_wide_one_or_a_band_of_no_
 def test_ruled_frames_give_each_rules_op_and_refuse_an_unknown_rule():
     points = _surfaces()["noisy plane"]
     idx = knn(points, np.arange(0, len(points), 211), 256).idx
-    np.testing.assert_array_equal(ruled_frames("residual", points, idx[:, :64], idx),
+    np.testing.assert_array_equal(ruled_frames("residual", points, idx[:, :64], idx, width=3.0),
                                   residual_frames(points, idx[:, :64], idx)[0])
-    np.testing.assert_array_equal(ruled_frames("band", points, idx[:, :64], idx), band_frames(points, idx, 64)[0])
+    np.testing.assert_array_equal(ruled_frames("band", points, idx[:, :64], idx, width=3.0),
+                                  band_frames(points, idx, 64, width=3.0)[0])
     with pytest.raises(ValueError, match="rule must be 'residual' or 'band'; got 'wide'"):
-        ruled_frames("wide", points, idx[:, :64], idx)
+        ruled_frames("wide", points, idx[:, :64], idx, width=3.0)

@@ -92,18 +92,19 @@ def test_a_scan_gets_the_patches_the_stages_build(monkeypatch):
     assert np.allclose(nearest.frames, pca_frames(points, order[:, :16].astype(np.int32), nearest.kth), atol=1e-5)
 
 
-@pytest.mark.parametrize("rule", ["residual", "band"])
-def test_a_computed_frame_rule_frames_each_patch_as_its_op_does_in_the_stages_and_a_scan(monkeypatch, rule):
+@pytest.mark.parametrize(("rule", "band_k", "width"), [("residual", None, 4.0), ("band", None, 4.0), ("band", 8, 6.0)])
+def test_a_computed_frame_rule_frames_each_patch_as_its_op_does_in_the_stages_and_a_scan(monkeypatch, rule, band_k,
+                                                                                          width):
     """``frame_rule="residual"`` / ``"band"``: the stage inputs (cached frames or not) and ``cloud_normals`` take, per
     patch, the frame ``residual_frames`` chooses between its K nearest and its frame_k nearest, or ``band_frames``
-    fits to those of its frame_k nearest near the K nearest's plane."""
+    fits to those of its frame_k nearest within ``width`` deviations of the plane of the K (or ``band_k``) nearest."""
     from stages.ops.pca import band_frames, residual_frames
     from stages.training import inference
 
     def ruled(points, knn):
         if rule == "residual":
             return residual_frames(points, knn[:, :16], knn[:, :64])[0]
-        return band_frames(points, np.ascontiguousarray(knn[:, :64]), 16)[0]
+        return band_frames(points, np.ascontiguousarray(knn[:, :64]), band_k or 16, width=width)[0]
 
     rng = np.random.default_rng(5)
     xy = rng.uniform(-1, 1, (400, 2))
@@ -119,7 +120,7 @@ def test_a_computed_frame_rule_frames_each_patch_as_its_op_does_in_the_stages_an
     cached = {"radius": np.full(len(ids), 9.0, np.float32), "frames": np.tile(np.eye(3, dtype=np.float32), (100, 1, 1))}
     for frames in ("cached", "computed"):
         arrays = shape_arrays({**stores, "pca_frames": cached}.__getitem__, 16, 8, frames=frames, frame_k=64,
-                              frame_rule=rule)
+                              frame_rule=rule, band_k=band_k, band_width=width)
         assert np.array_equal(arrays.frames, expected)
         assert np.allclose(arrays.kth, np.linalg.norm(points[arrays.knn[:, -1]] - points[ids], axis=1), rtol=1e-6)
     seen = []
@@ -129,7 +130,7 @@ def test_a_computed_frame_rule_frames_each_patch_as_its_op_does_in_the_stages_an
 
     class File:
         network = {"patch_points": 16, "global_points": 8, "frame_points": 64, "frame_rule": rule,
-                   "global_branch": True}
+                   "global_branch": True, **({} if band_k is None else {"band_points": band_k, "band_width": width})}
         weights, layout, r_prime = None, None, 32
 
     inference.cloud_normals(points, File(), workers=1)
