@@ -4,10 +4,11 @@ included) and the unoriented RMSE at the cloud's evaluation points.
 
 The cloud is a PCPNet-style triple: ``X.xyz``, ``X.normals`` (one unit normal per point) and ``X.pidx`` (the rows
 evaluated; every row when there is none). The default is ../shared/data/pcpnet/armadillo100k.xyz; any other such
-cloud (a real noisy scan, say) is measured the same way by naming it. The two commands take turns in each of
-``--repeats`` rounds; each time is the best round. Prints the RMSE ratio (model over PCA) and the time ratio.
+cloud (a real noisy scan, say) is measured the same way by naming it, and a candidate network by its model file
+(``--checkpoint``, ``normals export-model``'s). The two commands take turns in each of ``--repeats`` rounds; each time
+is the best round. Prints the RMSE ratio (model over PCA) and the time ratio.
 
-    python benchmarks/estimate_model.py [CLOUD.xyz] [--repeats 1]
+    python benchmarks/estimate_model.py [CLOUD.xyz] [--repeats 1] [--checkpoint MODEL.pt --name NAME]
 
 Writes reports/benchmarks/estimate_model.json (``--name`` for another file).
 """
@@ -47,22 +48,26 @@ def main() -> None:
     parser.add_argument("cloud", nargs="?", type=Path, default=SHARED)
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--name", default="estimate_model")
+    parser.add_argument("--checkpoint", type=Path, default=None)
     args = parser.parse_args()
+    ways = WAYS if args.checkpoint is None else {**WAYS, "model": [*WAYS["model"], "--checkpoint",
+                                                                   str(args.checkpoint.resolve())]}
     if not args.cloud.is_file():
         raise SystemExit(f"{args.cloud}: no such cloud (the default needs ../shared/data)")
     truth = np.loadtxt(args.cloud.with_suffix(".normals"), dtype=np.float64, ndmin=2)
     pidx = args.cloud.with_suffix(".pidx")
     rows = np.loadtxt(pidx, dtype=np.int64, ndmin=1) if pidx.is_file() else np.arange(len(truth))
-    seconds = {name: float("inf") for name in WAYS}
+    seconds = {name: float("inf") for name in ways}
     errors = {}
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(args.repeats):
-            for name, way in WAYS.items():
+            for name, way in ways.items():
                 wall, normals = _estimate(args.cloud, way, Path(tmp) / f"{name}.normals")
                 seconds[name] = min(seconds[name], wall)
                 errors[name] = rmse(unoriented_angles(normals[rows], truth[rows]))
     result = {"command": "python benchmarks/estimate_model.py " + " ".join(sys.argv[1:]), "cloud": args.cloud.name,
-              "points": len(truth), "evaluated": len(rows), "cores": os.cpu_count(), "model": pretrained.DEFAULT,
+              "points": len(truth), "evaluated": len(rows), "cores": os.cpu_count(),
+              "model": pretrained.DEFAULT if args.checkpoint is None else args.checkpoint.name,
               "rmse_deg": {n: round(float(e), 2) for n, e in errors.items()},
               "wall_s": {n: round(s, 1) for n, s in seconds.items()},
               "rmse_ratio": round(float(errors["model"] / errors["pca_k112"]), 3),

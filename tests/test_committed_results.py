@@ -21,7 +21,11 @@ REPO = Path(__file__).resolve().parents[1]
 COMMITTED = [("synth-cpu12", "synth", ["-p", "train.profile=cpu", "-p", "train.epochs=12"], ["--maps", "0"], "avx2"),
              ("synth-cpu12/fine_32", "synth", ["-p", "train.profile=cpu", "-p", "train.epochs=12", "-p",
                                                "train.frame_points=512", "-p", "train.fine_points=32"],
-              ["--maps", "0"], "avx2")]
+              ["--maps", "0"], "avx2"),
+             ("synth-cpu12/band_32", "synth", ["-p", "train.profile=cpu", "-p", "train.epochs=12", "-p",
+                                               "train.frame_points=512", "-p", "train.fine_points=32", "-p",
+                                               "train.frame_rule=band", "-p", "train.band_points=32", "-p",
+                                               "train.band_width=8"], ["--maps", "0"], "avx2")]
 
 
 def _cpu_has(capability: str) -> bool:
