@@ -43,11 +43,10 @@ class NetworkConfig:
     ``band``: that of those of the frame_points nearest within a band about the K nearest's plane
     (``stages.ops.pca.band_frames``; needs patch_reach 1); both need frame_points > patch_points. band_points,
     band_width: with ``band``, the narrow plane is that of the band_points nearest (None: the K nearest) and the
-    band's half-width band_width deviations of its residual. fine_points: a
-    second, finer scale beside the patch: its first fine_points rows (with patch_reach 1, the query's fine_points
-    nearest), rescaled to their own unit ball and max-pooled by an encoder of their own into a code the fusion joins
-    to each patch point (None: no fine scale, the paper's network; docs/method.md §3.1); needs encode_knn <
-    fine_points < patch_points.
+    band's half-width band_width deviations of its residual. fine_points: a second, finer scale beside the patch: its
+    first fine_points rows (with patch_reach 1, the query's fine_points nearest), rescaled to their own unit ball and
+    max-pooled by an encoder of their own into a code the fusion joins to each patch point (None: no fine scale, the
+    paper's network; docs/method.md §3.1); needs encode_knn < fine_points < patch_points.
     Every width and count is an int >= 1 unless a larger minimum is given; a bad value raises ValueError
     (``pipeline.validation`` wording).
     """
@@ -93,8 +92,7 @@ class NetworkConfig:
             raise Invalid("band_width", f"{BAND_WIDTH} unless frame_rule = 'band'", self.band_width)
         if self.frame_rule == "band" and self.patch_reach != 1:
             raise Invalid("frame_rule", f"'wide' or 'residual' with patch_reach = {self.patch_reach} (the band's "
-                          "plane is the K nearest's)",
-                          self.frame_rule)
+                          "plane is the K nearest's)", self.frame_rule)
         if self.fine_points is not None and not self.encode_knn < self.fine_points < self.patch_points:
             raise Invalid("fine_points", f"> encode_knn = {self.encode_knn} and < patch_points = "
                           f"{self.patch_points}", self.fine_points)

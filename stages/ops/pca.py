@@ -75,10 +75,10 @@ def pca_frames(points: np.ndarray, idx: np.ndarray, radius: np.ndarray, *, block
 
 
 def ruled_frames(rule: str, points: np.ndarray, narrow: np.ndarray, wide: np.ndarray, *,
-                 width: float) -> np.ndarray:
+                 width: float, band_k: int | None = None) -> np.ndarray:
     """The frames of a frame rule that is computed from two neighbour sets (docs/method.md §2.3): ``residual``
-    (``residual_frames``) or ``band`` (``band_frames`` of half-width ``width``, whose narrow patch is the first k =
-    narrow's width of ``wide``).
+    (``residual_frames``) or ``band`` (``band_frames`` of half-width ``width``, whose narrow patch is the first
+    ``band_k`` of ``wide``, or the first k = narrow's width where None).
 
     Args:
         rule: ``residual`` or ``band``.
@@ -86,6 +86,7 @@ def ruled_frames(rule: str, points: np.ndarray, narrow: np.ndarray, wide: np.nda
         narrow: (Q, k) int32 ids, rows sorted by distance, [q, 0] the query.
         wide: (Q, F) int32 ids, the same queries' F > k nearest, sorted by distance.
         width: float > 0, ``band_frames``' width (``band`` only).
+        band_k: int or None, ``band_frames``' k (``band`` only; None: narrow's width).
 
     Returns:
         (Q, 3, 3) float32 frames, as ``pca_frames``.
@@ -94,7 +95,7 @@ def ruled_frames(rule: str, points: np.ndarray, narrow: np.ndarray, wide: np.nda
     if rule == "residual":
         return residual_frames(points, narrow, wide)[0]
     if rule == "band":
-        return band_frames(points, wide, narrow.shape[1], width=width)[0]
+        return band_frames(points, wide, narrow.shape[1] if band_k is None else band_k, width=width)[0]
     raise ValueError(f"rule must be 'residual' or 'band'; got {rule!r}")
 
 

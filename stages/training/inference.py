@@ -105,9 +105,8 @@ def cloud_normals(points: np.ndarray, model_file: ModelFile, *, seed: int | Sequ
         knn = found.idx[:, :k] if reach == 1 else np.ascontiguousarray(found.idx[:, ranks])
         framed, radius = (knn, found.dist[:, reach * k - 1]) if spread else (found.idx[:, :k], found.dist[:, k - 1])
         if setting["frame_rule"] in ("residual", "band"):
-            narrow = framed if setting["band_k"] is None else found.idx[:, :setting["band_k"]]
-            frames = ruled_frames(setting["frame_rule"], points, narrow, found.idx[:, :frame_k],
-                                  width=setting["band_width"])
+            frames = ruled_frames(setting["frame_rule"], points, framed, found.idx[:, :frame_k],
+                                  width=setting["band_width"], band_k=setting["band_k"])
         else:
             framed, fitted = (framed, radius) if frame_k is None else (found.idx[:, :frame_k],
                                                                         found.dist[:, frame_k - 1])

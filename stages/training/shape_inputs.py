@@ -54,8 +54,7 @@ def shape_arrays(load: Callable[[str], Any], k: int, r: int, *, draws: int | Non
     framed_by = scaled_by if frame_k is None else neighbours[:, :frame_k]
     if frame_rule in ("residual", "band"):
         kth = patch_radius(points, np.ascontiguousarray(scaled_by))
-        narrow = neighbours[:, :band_k] if frame_rule == "band" and band_k is not None else scaled_by
-        patch_frames = ruled_frames(frame_rule, points, narrow, framed_by, width=band_width)
+        patch_frames = ruled_frames(frame_rule, points, scaled_by, framed_by, width=band_width, band_k=band_k)
     elif frames == "cached" and not spread:
         cached = load("pca_frames")  # made at frame_k, or K
         patch_frames = cached["frames"]
