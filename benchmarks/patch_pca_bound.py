@@ -5,11 +5,10 @@ On a dataset's test clouds (synth-val by default: never synth's test clouds), pe
 unoriented RMSE (degrees, the evaluation stage's metric) of the normal of the PCA frame of each patch: the K
 nearest, the K ranks of ``patch_ranks(K, reach)`` for each reach, K ranks evenly spaced over the N nearest, and
 the N nearest whole, the F nearest (``--frame``), per patch, whichever of the K and the F nearest
-``residual_frames`` chooses (the ``residual`` frame rule, docs/method.md §2.3) and, for each ``--band`` width W,
-and each ``--band-k`` k, those of the F nearest within W deviations of the k nearest's plane (``band_frames``, the
-``band`` rule); with
-``--smooth S``, each also over the cloud's points each replaced by the mean of its S nearest (a pre-averaging the
-patch could be given). It reads the cached source and knn stores, computing them if missing.
+``residual_frames`` chooses (the ``residual`` frame rule, docs/method.md §2.3) and, for each ``--band`` width W and
+each ``--band-k`` k, those of the F nearest within W deviations of the k nearest's plane (``band_frames``, the
+``band`` rule); with ``--smooth S``, each also over the cloud's points each replaced by the mean of its S nearest (a
+pre-averaging the patch could be given). It reads the cached source and knn stores, computing them if missing.
 
     python benchmarks/patch_pca_bound.py [--cache C] [--dataset synth-val] [--k 128] [--reach 2 4 5] [--wide 450]
         [--frame 512] [--band 3 4 6 8] [--band-k 32 64 128] [--smooth 8]
