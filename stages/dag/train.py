@@ -65,6 +65,7 @@ from stages.training.trainer import (
     global_points,
     neighbours_read,
     patch_points,
+    patch_setting,
     train,
 )
 
@@ -72,6 +73,9 @@ NAME = "train"
 # bumped whenever the same inputs would give other bytes, so no store of other code is reused (the git log of this
 # file says what each bump changed)
 VERSION = 4
+# bumped when the same inputs would give a band-frame run (train.frame_rule=band) other bytes but no other run: it
+# enters the key of band runs alone, so the stores of every other setting keep theirs
+BAND_VERSION = 2
 
 
 class TrainParams(Params):
@@ -234,11 +238,11 @@ def scaled_milestones(milestones: tuple[int, ...], base_epochs: int, epochs: int
 
 def load_training_shape(ctx: Context, shape: str, config: TrainConfig, params: TrainParams) -> TrainingShape:
     """One shape's arrays for the stream: patches of the first K neighbours, global samples of the first R draws (the
-    plan made pca_frames.k = K and global_sampling.r, keep >= R, so the stores fit)."""
-    arrays = shape_arrays(lambda stage: ctx.load(stage, shape), config.network.patch_points,
-                          config.network.global_points, targets=params.target, reach=config.network.patch_reach,
-                          scale=config.network.patch_frame, frame_k=config.network.frame_points,
-                          frame_rule=config.network.frame_rule)
+    plan made pca_frames.k = K and global_sampling.r, keep >= R, so the stores fit), built by the network's
+    ``patch_setting`` as its predictions are, so that it trains on the frames it is run on."""
+    network = config.network
+    arrays = shape_arrays(lambda stage: ctx.load(stage, shape), network.patch_points, network.global_points,
+                          targets=params.target, **patch_setting(dataclasses.asdict(network)))
     if params.weighting == "none":
         weight = np.ones(len(arrays.ids), np.float32)
     else:
@@ -277,7 +281,8 @@ _DEPS = (*(Dep(name, select=training_shapes) for name in ("source", "queries", "
 def key_extra(view: DatasetView, shape: str | None, params: TrainParams) -> dict:
     """The whole training setting (so that a profile's edit reruns its units instead of reusing them), and the
     torch build and device the weights come from (the trainer uses CUDA when torch sees a device)."""
-    return {"config": config_json(train_config(params)), **torch_build(uses_cuda=True)}
+    band = {"band_version": BAND_VERSION} if params.frame_rule == "band" else {}
+    return {"config": config_json(train_config(params)), **torch_build(uses_cuda=True), **band}
 
 
 def init_path(init: str) -> Path:

@@ -308,6 +308,23 @@ def test_the_bands_plane_and_width_enter_the_model_keys_only_when_set_and_only_w
             ws.plan(["tiny"], params=_with(band, "train", frame_points=256, **change))
 
 
+def test_the_band_code_version_enters_the_keys_of_band_runs_alone(ws, monkeypatch):
+    """A fix that changes only band runs' bytes (``BAND_VERSION``) reruns their models and readers, and keeps the key
+    of a wide-frame run and of the paper's patch."""
+    from stages.dag import train
+
+    band = _with(_with(BASE, "knn", k=256), "train", frame_points=256, frame_rule="band", band_points=64)
+    others = [BASE, _with(_with(BASE, "knn", k=256), "train", frame_points=256)]
+    before = [_keys(ws, params) for params in (band, *others)]
+    monkeypatch.setattr(train, "BAND_VERSION", train.BAND_VERSION + 1)
+    # a new workspace: one remembers each unit's key_extra
+    fresh = Workspace(PIPELINE, ws.manifest_paths, ws.cache.root)
+    after = [_keys(fresh, params) for params in (band, *others)]
+    differs = {unit.split(":")[0] for unit in before[0] if after[0][unit] != before[0][unit]}
+    assert {"train", "predict", "evaluate"} <= differs and not differs & {"source", "knn", "pca_frames", "confidence"}
+    assert after[1:] == before[1:]
+
+
 def test_the_band_frame_rule_is_refused_with_a_patch_that_reaches_farther(ws):
     params = _with(_with(BASE, "knn", k=512), "train", frame_points=300, frame_rule="band", reach=2)
     with pytest.raises(SetupError, match=r"frame_rule = .band. needs reach = 1 .*; got reach = 2"):

@@ -1,8 +1,12 @@
 """Patches that reach past their K nearest (``train.reach``): the stage inputs and a user's scan take the same ranks of
 the same neighbours, with the radius and the PCA frame of the points the network sees."""
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
+from stages.dag.train import load_training_shape
+from stages.model.config import NetworkConfig
 from stages.ops.patches import patch_ranks
 from stages.ops.pca import patch_radius, pca_frames
 from stages.training.shape_inputs import shape_arrays
@@ -95,9 +99,10 @@ def test_a_scan_gets_the_patches_the_stages_build(monkeypatch):
 @pytest.mark.parametrize(("rule", "band_k", "width"), [("residual", None, 4.0), ("band", None, 4.0), ("band", 8, 6.0)])
 def test_a_computed_frame_rule_frames_each_patch_as_its_op_does_in_the_stages_and_a_scan(monkeypatch, rule, band_k,
                                                                                           width):
-    """``frame_rule="residual"`` / ``"band"``: the stage inputs (cached frames or not) and ``cloud_normals`` take, per
-    patch, the frame ``residual_frames`` chooses between its K nearest and its frame_k nearest, or ``band_frames``
-    fits to those of its frame_k nearest within ``width`` deviations of the plane of the K (or ``band_k``) nearest."""
+    """``frame_rule="residual"`` / ``"band"``: the stage inputs (cached frames or not), the train stage's loader of a
+    network with that setting and ``cloud_normals`` take, per patch, the frame ``residual_frames`` chooses between
+    its K nearest and its frame_k nearest, or ``band_frames`` fits to those of its frame_k nearest within ``width``
+    deviations of the plane of the K (or ``band_k``) nearest."""
     from stages.ops.pca import band_frames, residual_frames
     from stages.training import inference
 
@@ -123,6 +128,12 @@ def test_a_computed_frame_rule_frames_each_patch_as_its_op_does_in_the_stages_an
                               frame_rule=rule, band_k=band_k, band_width=width)
         assert np.array_equal(arrays.frames, expected)
         assert np.allclose(arrays.kth, np.linalg.norm(points[arrays.knn[:, -1]] - points[ids], axis=1), rtol=1e-6)
+    network = NetworkConfig.tiny(patch_points=16, global_points=8, frame_points=64, frame_rule=rule,
+                                 band_points=band_k, band_width=width)
+    context = SimpleNamespace(load=lambda stage, shape: {**stores, "pca_frames": cached}[stage])
+    trained = load_training_shape(context, "shape", SimpleNamespace(network=network),
+                                  SimpleNamespace(target="gt", weighting="none"))
+    assert np.array_equal(trained.arrays.frames, expected)
     seen = []
     monkeypatch.setattr(inference, "network_from_parts", lambda *a: None)
     monkeypatch.setattr(inference, "predict_normals",
