@@ -122,6 +122,9 @@ class TrainParams(Params):
         None, ge=16, le=4096, description="a second, finer scale: the patch's this many nearest points, rescaled to "
                                           "their own unit ball, through an encoder of their own (docs/method.md "
                                           "§3.1; unset: none, the paper's network)")
+    frame_prior: bool = added_field(
+        False, description="the network regresses a correction of its patch frame's normal, starting at that normal, "
+                           "instead of the normal itself (docs/method.md §3.1)")
     reach_frame: Literal["spread", "nearest"] = added_field(
         "spread", description="with reach > 1, whose radius and PCA frame normalise a patch: 'spread', the K points "
                               "it takes; 'nearest', the K nearest (the far points then lie beyond radius 1)")
@@ -200,6 +203,8 @@ def label(params: TrainParams) -> str:
         notes.append(f"frame of {params.frame_points}{rule}" + (f" ({' about the '.join(about)})" if about else ""))
     if params.fine_points is not None:
         notes.append(f"fine scale of {params.fine_points}")
+    if params.frame_prior:
+        notes.append("correcting its frame's normal")
     if params.reach != 1:
         notes.append(f"reach {params.reach}x" + (", nearest frame" if params.reach_frame == "nearest" else ""))
     if params.init is not None:
@@ -219,7 +224,7 @@ def train_config(params: TrainParams) -> TrainConfig:
                                   global_points=global_points(params.profile, params.global_points),
                                   frame_points=params.frame_points, frame_rule=params.frame_rule,
                                   fine_points=params.fine_points, band_points=params.band_points,
-                                  band_width=params.band_width)
+                                  band_width=params.band_width, frame_prior=params.frame_prior)
     loss = dataclasses.replace(base.loss, consistency=params.consistency,
                                **({} if params.lambda_z is None else {"lambda_z": params.lambda_z}))
     epochs = params.epochs or base.epochs

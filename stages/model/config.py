@@ -46,7 +46,10 @@ class NetworkConfig:
     band's half-width band_width deviations of its residual. fine_points: a second, finer scale beside the patch: its
     first fine_points rows (with patch_reach 1, the query's fine_points nearest), rescaled to their own unit ball and
     max-pooled by an encoder of their own into a code the fusion joins to each patch point (None: no fine scale, the
-    paper's network; docs/method.md §3.1); needs encode_knn < fine_points < patch_points.
+    paper's network; docs/method.md §3.1); needs encode_knn < fine_points < patch_points. frame_prior: the heads
+    regress a correction of the frame's normal instead of the normal itself (docs/method.md §3.1): n = normalise(e3 @ R
+    + h), the heads' last layers starting at zero, so that an untrained network returns its frame's normal (False:
+    the paper's heads).
     Every width and count is an int >= 1 unless a larger minimum is given; a bad value raises ValueError
     (``pipeline.validation`` wording).
     """
@@ -73,6 +76,7 @@ class NetworkConfig:
     band_points: Int | None = Field(None, ge=3)
     band_width: Float = Field(BAND_WIDTH, gt=0, allow_inf_nan=False)
     fine_points: Int | None = Field(None, ge=16)
+    frame_prior: bool = False
 
     @model_validator(mode="after")
     def _check_sizes(self) -> NetworkConfig:

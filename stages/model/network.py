@@ -12,6 +12,8 @@ Out: ``NetworkOutput``:
 Frames: R is computed from the PCA-frame patch alone and turns both inputs (docs/method.md §9.9), so the backbone and
 its outputs live in the QSTN frame. To the PCA frame: n' = n'' @ R.T (``to_pca_frame``, what the losses compare);
 to the world: n = n'' @ R.T @ U.T (``to_world``). Normals are unoriented; SHS's sign logit is omitted (§9.13).
+With ``frame_prior``, both heads' outputs are corrections added to the frame's normal, e3 @ R in the QSTN frame,
+before they are normalised.
 Point counts: n = K // 4; the local encoder keeps the nearest 2n, n, n, n // 2, n // 2 points, the decoder
 n // 2, M, M with M = n // 4 (43 at K = 700); the global encoder does the same with R // 4 and is max-pooled.
 With ``fine_points`` F set, a third encoder does the same on the patch's first F rows rescaled to their own unit
@@ -71,6 +73,11 @@ class Network(nn.Module):
         # SHS has no activation between these two layers (docs/method.md §3.1); 3 outputs, no sign logit (§9.13).
         self.normal_head = nn.Sequential(nn.Linear(a, a), nn.Linear(a, 3))
         self.neighbour_head = nn.Linear(d, 3)
+        if config.frame_prior:
+            # after the default init, so that every other weight starts as it would without the prior
+            for last in (self.normal_head[-1], self.neighbour_head):
+                nn.init.zeros_(last.weight)
+                nn.init.zeros_(last.bias)
 
     def forward(self, patch: torch.Tensor, global_sample: torch.Tensor | None = None) -> NetworkOutput:
         """patch (B, K, 3), global_sample (B, R, 3) or None without the global branch, both PCA frame, the
@@ -83,11 +90,14 @@ class Network(nn.Module):
             patch = patch @ rotation
             if global_sample is not None:
                 global_sample = global_sample @ rotation
-        normal, weights, neighbour_normals = self._predict(patch, global_sample)
+        # the frame's normal, e3 in the PCA frame, in the QSTN frame: e3 @ R, R's last row
+        prior = rotation[:, 2] if self.config.frame_prior else None
+        normal, weights, neighbour_normals = self._predict(patch, global_sample, prior)
         return NetworkOutput(normal, rotation, weights, neighbour_normals)
 
-    def _predict(self, patch: torch.Tensor, global_sample: torch.Tensor | None):
-        """Backbone on inputs already in the QSTN frame -> (normal (B, 3), weights (B, M), normals (B, M, 3))."""
+    def _predict(self, patch: torch.Tensor, global_sample: torch.Tensor | None, prior: torch.Tensor | None = None):
+        """Backbone on inputs already in the QSTN frame -> (normal (B, 3), weights (B, M), normals (B, M, 3)); with a
+        prior (B, 3), the heads' outputs are corrections added to it before normalising."""
         config = self.config
         kept, m = config.patch_points // 4 // 2, config.neighbours
         rows = _knn(patch, config.encode_knn) if config.encode_knn > 1 else None
@@ -106,9 +116,11 @@ class Network(nn.Module):
         weighted = _run(self.weighted, feat * weights)
         # Softmax over the M points per channel, then the strongest channel's weight per point (SHS attention).
         attention = torch.softmax(_run(self.query, weighted), dim=1).amax(dim=2, keepdim=True)
-        normal = F.normalize(self.normal_head((_run(self.value, weighted) * attention).sum(dim=1)), dim=1)
-        neighbour_normals = F.normalize(self.neighbour_head(feat), dim=2)
-        return normal, weights.squeeze(2), neighbour_normals
+        normal = self.normal_head((_run(self.value, weighted) * attention).sum(dim=1))
+        neighbour_normals = self.neighbour_head(feat)
+        if prior is not None:
+            normal, neighbour_normals = normal + prior, neighbour_normals + prior.unsqueeze(1)
+        return F.normalize(normal, dim=1), weights.squeeze(2), F.normalize(neighbour_normals, dim=2)
 
     def _check_inputs(self, patch: torch.Tensor, global_sample: torch.Tensor | None) -> None:
         config, dtype = self.config, self.join[0].weight.dtype

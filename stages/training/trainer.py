@@ -69,7 +69,7 @@ class TrainConfig:
 # fields added after stores were keyed by the config: left out of its JSON at their default, so those keys stand
 _ADDED_DEFAULTS = {"qstn_start": "identity"}
 _ADDED_NETWORK_DEFAULTS = {"patch_reach": 1, "patch_frame": "spread", "frame_points": None, "frame_rule": "wide",
-                           "fine_points": None, "band_points": None, "band_width": BAND_WIDTH}
+                           "fine_points": None, "band_points": None, "band_width": BAND_WIDTH, "frame_prior": False}
 
 
 # Measured here (2 CPU cores): the cpu network takes 0.50 s per batch of 64 (127 patches/s), so 50 epochs of

@@ -347,3 +347,14 @@ def test_the_fine_scale_enters_the_model_keys_only_when_set_and_must_fit_inside_
     with pytest.raises(SetupError, match=r"fine_points needs reach = 1 \(its points are the patch's nearest\); got "
                                          r"reach = 2"):
         ws.plan(["tiny"], params=_with(_with(CPU, "knn", k=256), "train", fine_points=32, reach=2))
+
+
+def test_the_frame_prior_enters_the_model_keys_only_when_set(ws):
+    from stages.dag.train import TrainParams, label
+
+    assert label(TrainParams(profile="cpu", frame_prior=True)) == "Ours(N) [cpu, correcting its frame's normal]"
+    plain = _keys(ws, CPU)
+    assert _keys(ws, _with(CPU, "train", frame_prior=False)) == plain
+    prior = _keys(ws, _with(CPU, "train", frame_prior=True))
+    differs = {unit.split(":")[0] for unit in plain if prior[unit] != plain[unit]}
+    assert {"train", "predict", "evaluate"} <= differs and not differs & {"source", "knn", "pca_frames", "confidence"}

@@ -55,7 +55,8 @@ def _check_output(out, batch: int, m: int) -> None:
 
 @pytest.mark.parametrize("changes", [{}, {"global_branch": False}, {"qstn": False},
                                      {"global_branch": False, "qstn": False}, {"encode_knn": 1},
-                                     {"fine_points": 32}, {"fine_points": 16, "global_branch": False}])
+                                     {"fine_points": 32}, {"fine_points": 16, "global_branch": False},
+                                     {"frame_prior": True}])
 @pytest.mark.parametrize("train", [True, False])
 def test_tiny_config_output_shapes(changes, train):
     config = NetworkConfig.tiny(**changes)
@@ -168,6 +169,40 @@ def test_the_fine_code_reaches_the_normal_and_leaves_the_plain_network_as_it_was
         net.fine_encoder.head[-1][0].bias.zero_()
         after = net(patch, global_sample).normal
     assert not torch.allclose(before, after)
+
+
+@pytest.mark.parametrize("qstn", [True, False])
+def test_the_frame_prior_starts_at_the_frames_normal_and_adds_the_heads_correction_to_it(qstn):
+    # Untrained, both normals are the PCA frame's e3 whatever the QSTN turns; with the heads' last layers set, the
+    # normal is normalise(e3 @ R + h) with h the head's own output; every other weight starts as without the prior.
+    torch.manual_seed(0)
+    plain = Network(NetworkConfig.tiny(qstn=qstn))
+    torch.manual_seed(0)
+    net = Network(NetworkConfig.tiny(qstn=qstn, frame_prior=True)).eval()
+    zeroed = ("normal_head.1.", "neighbour_head.")
+    plain_state, state = plain.state_dict(), net.state_dict()
+    assert plain_state.keys() == state.keys()
+    assert all(torch.equal(plain_state[name], state[name]) for name in state if not name.startswith(zeroed))
+    assert all(not state[name].any() for name in state if name.startswith(zeroed))
+    patch, global_sample = _inputs(net.config, 5)
+    e3 = torch.tensor([0.0, 0.0, 1.0])
+    with torch.no_grad():
+        if qstn:  # a QSTN that turns: its last layer's bias away from the identity quaternion
+            net.qstn.head[-1].bias.add_(torch.tensor([0.0, 0.4, -0.3, 0.2]))
+        out = net(patch, global_sample)
+        assert torch.allclose(out.rotation, torch.eye(3).expand(5, 3, 3)) != qstn
+        torch.testing.assert_close(to_pca_frame(out.normal, out.rotation), e3.expand(5, 3), atol=1e-6, rtol=0)
+        torch.testing.assert_close(to_pca_frame(out.neighbour_normals, out.rotation), e3.expand(5, 4, 3), atol=1e-6,
+                                   rtol=0)
+        net.normal_head[1].weight.normal_(0, 0.3)
+        net.normal_head[1].bias.normal_(0, 0.3)
+        heads = []
+        net.normal_head.register_forward_hook(lambda module, args, output: heads.append(output))
+        out = net(patch, global_sample)
+    (h,) = heads
+    expected = torch.nn.functional.normalize(e3 @ out.rotation + h, dim=1)
+    torch.testing.assert_close(out.normal, expected, atol=1e-6, rtol=0)
+    assert (to_pca_frame(out.normal, out.rotation) @ e3).abs().min() < 0.999
 
 
 @pytest.mark.parametrize("changes, message", [
