@@ -6,9 +6,12 @@ The cloud is a PCPNet-style triple: ``X.xyz``, ``X.normals`` (one unit normal pe
 evaluated; every row when there is none). The default is ../shared/data/pcpnet/armadillo100k.xyz; any other such
 cloud (a real noisy scan, say) is measured the same way by naming it, and a candidate network by its model file
 (``--checkpoint``, ``normals export-model``'s). The two commands take turns in each of ``--repeats`` rounds; each time
-is the best round. Prints the RMSE ratio (model over PCA) and the time ratio.
+is the best round. Prints the RMSE ratio (model over PCA) and the time ratio. ``--noise S`` measures a noisy copy of
+the cloud instead, made as the PCPNet protocol makes its noisy clouds (``stages.synth.variants.add_white_noise``:
+per-axis uniform noise of width S x the longest bounding-box side, S = 0.05 the 0.6% column; a fixed seed) and
+evaluated against the clean cloud's normals at the same rows: a scan with a real shape's detail and known noise.
 
-    python benchmarks/estimate_model.py [CLOUD.xyz] [--repeats 1] [--checkpoint MODEL.pt --name NAME]
+    python benchmarks/estimate_model.py [CLOUD.xyz] [--repeats 1] [--noise S] [--checkpoint MODEL.pt --name NAME]
 
 Writes reports/benchmarks/estimate_model.json (``--name`` for another file).
 """
@@ -30,8 +33,11 @@ sys.path.insert(0, str(REPO))
 from benchmarks._report import write_result  # noqa: E402
 from stages import pretrained  # noqa: E402
 from stages.ops.metrics import rmse, unoriented_angles  # noqa: E402
+from stages.synth.variants import add_white_noise  # noqa: E402
 
 SHARED = REPO.parent / "shared" / "data" / "pcpnet" / "armadillo100k.xyz"
+# the PCPNet protocol's seed (../shared/data/PROTOCOL_NOTES.md), so that a noisy copy is the same on every run
+NOISE_SEED = 590239578
 WAYS = {"model": ["--method", "model"], "pca_k112": ["--method", "pca", "--k", "112"]}
 
 
@@ -49,6 +55,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--name", default="estimate_model")
     parser.add_argument("--checkpoint", type=Path, default=None)
+    parser.add_argument("--noise", type=float, default=0.0)
     args = parser.parse_args()
     ways = WAYS if args.checkpoint is None else {**WAYS, "model": [*WAYS["model"], "--checkpoint",
                                                                    str(args.checkpoint.resolve())]}
@@ -60,12 +67,18 @@ def main() -> None:
     seconds = {name: float("inf") for name in ways}
     errors = {}
     with tempfile.TemporaryDirectory() as tmp:
+        cloud = args.cloud
+        if args.noise > 0:
+            cloud = Path(tmp) / args.cloud.name
+            clean = np.loadtxt(args.cloud, dtype=np.float64, ndmin=2)
+            np.savetxt(cloud, add_white_noise(clean, args.noise, np.random.default_rng(NOISE_SEED)), fmt="%.6f")
         for _ in range(args.repeats):
             for name, way in ways.items():
-                wall, normals = _estimate(args.cloud, way, Path(tmp) / f"{name}.normals")
+                wall, normals = _estimate(cloud, way, Path(tmp) / f"{name}.normals")
                 seconds[name] = min(seconds[name], wall)
                 errors[name] = rmse(unoriented_angles(normals[rows], truth[rows]))
     result = {"command": "python benchmarks/estimate_model.py " + " ".join(sys.argv[1:]), "cloud": args.cloud.name,
+              "noise": args.noise,
               "points": len(truth), "evaluated": len(rows), "cores": os.cpu_count(),
               "model": pretrained.DEFAULT if args.checkpoint is None else args.checkpoint.name,
               "rmse_deg": {n: round(float(e), 2) for n, e in errors.items()},
