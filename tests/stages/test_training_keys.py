@@ -31,6 +31,11 @@ def _keys(ws: Workspace, params: dict, stages=None) -> dict[str, str]:
     return {str(i.unit): i.key for i in ws.plan(["tiny"], params=params) if stages is None or i.unit.stage in stages}
 
 
+def _stages_changed(before: dict[str, str], after: dict[str, str]) -> set[str]:
+    """The stages of the units whose key differs between two plans' ``_keys``."""
+    return {unit.split(":")[0] for unit in before if after[unit] != before[unit]}
+
+
 def _with(params: dict, stage: str, **values) -> dict:
     return {**params, stage: {**params.get(stage, {}), **values}}
 
@@ -142,7 +147,7 @@ def test_the_qstns_default_start_rotates_and_only_a_set_value_enters_the_key(ws)
     unset = _keys(ws, BASE)
     assert _keys(ws, {**BASE, "train": {**BASE["train"], "qstn_start": "identity"}}) == unset
     changed = _keys(ws, {**BASE, "train": {**BASE["train"], "qstn_start": "default"}})
-    differs = {unit.split(":")[0] for unit in unset if changed[unit] != unset[unit]}
+    differs = _stages_changed(unset, changed)
     assert "train" in differs and not differs & {"source", "knn", "global_sampling", "pca_frames", "confidence"}
 
 
@@ -155,7 +160,7 @@ def test_profile_milestones_keep_the_profiles_steps_and_only_a_set_value_enters_
     unset = _keys(ws, BASE)
     assert _keys(ws, {**BASE, "train": {**BASE.get("train", {}), "milestones": "scaled"}}) == unset
     changed = _keys(ws, {**BASE, "train": {**BASE.get("train", {}), "milestones": "profile"}})
-    differs = {unit.split(":")[0] for unit in unset if changed[unit] != unset[unit]}
+    differs = _stages_changed(unset, changed)
     assert "train" in differs and not differs & {"source", "knn", "global_sampling", "pca_frames", "confidence"}
 
 
@@ -170,7 +175,7 @@ def test_an_edited_profile_reruns_its_models_and_their_readers_but_nothing_upstr
     monkeypatch.setitem(trainer.PROFILES, "quick", edited)
     # a new workspace: one remembers each unit's key_extra
     after = _keys(Workspace(PIPELINE, ws.manifest_paths, ws.cache.root), BASE)
-    changed = {u.split(":")[0] for u in before if before[u] != after[u]}
+    changed = _stages_changed(before, after)
     assert {"train", "predict", "evaluate"} <= changed and not changed & {"source", "knn", "pca_frames", "confidence"}
 
 
@@ -235,7 +240,7 @@ def test_a_reaching_patch_needs_its_neighbours_and_only_a_set_value_enters_the_k
     unset = _keys(ws, wide)
     assert _keys(ws, _with(wide, "train", reach=1)) == unset
     changed = _keys(ws, _with(wide, "train", reach=2))
-    differs = {unit.split(":")[0] for unit in unset if changed[unit] != unset[unit]}
+    differs = _stages_changed(unset, changed)
     assert {"train", "predict", "evaluate"} <= differs
     assert not differs & {"source", "knn", "global_sampling", "pca_frames", "confidence"}
 
@@ -268,7 +273,7 @@ def test_a_wider_frame_sizes_the_frames_plan_wide_and_only_then_enters_the_key(w
     with pytest.raises(SetupError, match="train.frame_points=256, which needs knn.k >= 256"):
         ws.plan(["tiny"], params=_with(BASE, "train", frame_points=256))
     unset, changed = _keys(ws, _with(BASE, "knn", k=256)), _keys(ws, wide)
-    differs = {unit.split(":")[0] for unit in unset if changed[unit] != unset[unit]}
+    differs = _stages_changed(unset, changed)
     assert {"pca_frames", "train", "predict", "evaluate"} <= differs
     assert not differs & {"source", "queries", "knn", "global_sampling", "confidence"}
 
@@ -281,7 +286,7 @@ def test_a_frame_rule_enters_the_key_only_when_set_and_needs_a_wider_frame(ws, r
         f"Ours(N) [cpu, frame of 512 {named}]"
     wide = _with(_with(BASE, "knn", k=256), "train", frame_points=256)
     plain, ruled = _keys(ws, wide), _keys(ws, _with(wide, "train", frame_points=256, frame_rule=rule))
-    differs = {unit.split(":")[0] for unit in plain if ruled[unit] != plain[unit]}
+    differs = _stages_changed(plain, ruled)
     assert {"train", "predict", "evaluate"} <= differs and not differs & {"source", "knn", "pca_frames"}
     assert _keys(ws, _with(wide, "train", frame_points=256, frame_rule="wide")) == plain
     with pytest.raises(SetupError, match=rf"frame_rule = .{rule}. needs frame_points > K = 128; got frame_points"):
@@ -298,7 +303,7 @@ def test_the_bands_plane_and_width_enter_the_model_keys_only_when_set_and_only_w
     assert _keys(ws, _with(band, "train", frame_points=256, frame_rule="band", band_width=4.0)) == plain
     for change in ({"band_points": 64}, {"band_width": 6.0}):
         changed = _keys(ws, _with(band, "train", frame_points=256, frame_rule="band", **change))
-        differs = {unit.split(":")[0] for unit in plain if changed[unit] != plain[unit]}
+        differs = _stages_changed(plain, changed)
         assert {"train", "predict", "evaluate"} <= differs and not differs & {"source", "knn", "pca_frames"}
     for change, match in (({"frame_rule": "wide", "band_points": 64}, r"band_points and band_width need frame_rule = "
                                                                       r".band.; got frame_rule = .wide."),
@@ -320,7 +325,7 @@ def test_the_band_code_version_enters_the_keys_of_band_runs_alone(ws, monkeypatc
     # a new workspace: one remembers each unit's key_extra
     fresh = Workspace(PIPELINE, ws.manifest_paths, ws.cache.root)
     after = [_keys(fresh, params) for params in (band, *others)]
-    differs = {unit.split(":")[0] for unit in before[0] if after[0][unit] != before[0][unit]}
+    differs = _stages_changed(before[0], after[0])
     assert {"train", "predict", "evaluate"} <= differs and not differs & {"source", "knn", "pca_frames", "confidence"}
     assert after[1:] == before[1:]
 
@@ -336,7 +341,7 @@ def test_the_fine_scale_enters_the_model_keys_only_when_set_and_must_fit_inside_
 
     assert label(TrainParams(profile="cpu", fine_points=32)) == "Ours(N) [cpu, fine scale of 32]"
     plain, fine = _keys(ws, CPU), _keys(ws, _with(CPU, "train", fine_points=32))
-    differs = {unit.split(":")[0] for unit in plain if fine[unit] != plain[unit]}
+    differs = _stages_changed(plain, fine)
     assert {"train", "predict", "evaluate"} <= differs
     assert not differs & {"source", "queries", "knn", "global_sampling", "pca_frames", "confidence"}
     assert _keys(ws, _with(CPU, "train", fine_points=None)) == plain
@@ -356,5 +361,5 @@ def test_the_frame_prior_enters_the_model_keys_only_when_set(ws):
     plain = _keys(ws, CPU)
     assert _keys(ws, _with(CPU, "train", frame_prior=False)) == plain
     prior = _keys(ws, _with(CPU, "train", frame_prior=True))
-    differs = {unit.split(":")[0] for unit in plain if prior[unit] != plain[unit]}
+    differs = _stages_changed(plain, prior)
     assert {"train", "predict", "evaluate"} <= differs and not differs & {"source", "knn", "pca_frames", "confidence"}
