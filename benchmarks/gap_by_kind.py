@@ -134,6 +134,15 @@ def paired(frame: pd.DataFrame, first: str, second: str) -> dict:
     return out
 
 
+def model_labels(chosen: list[tuple[str, str]]) -> list[str]:
+    """Each chosen (CSV, METHOD)'s label: its method row, followed by its file where two models share a method (two
+    runs of one setting); a ValueError for a pair given twice."""
+    if len(set(chosen)) < len(chosen):
+        raise ValueError("the same --model CSV METHOD is given twice")
+    methods = [method for _, method in chosen]
+    return [f"{method} ({path})" if methods.count(method) > 1 else method for path, method in chosen]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", nargs=2, action="append", metavar=("CSV", "METHOD"),
@@ -142,13 +151,13 @@ def main() -> None:
     parser.add_argument("--name", default="gap_by_kind", help="the result's name: reports/benchmarks/NAME.json")
     args = parser.parse_args()
     chosen = args.model or DEFAULT_MODELS
-    models = [(method, load_table(REPO / path, args.block), method) for path, method in chosen]
-    labels = [label for label, _, _ in models]
+    labels = model_labels(chosen)
+    models = [(label, load_table(REPO / path, args.block), method) for label, (path, method) in zip(labels, chosen)]
     frame = per_cloud(models)
     table = gap_table(frame, labels)
     print(table.to_string(), file=sys.stderr)
     result = {"command": "python benchmarks/gap_by_kind.py " + shlex.join(sys.argv[1:]),
-              "files": {method: path for path, method in chosen}, "rmse_degrees": table_cells(table),
+              "files": {label: path for label, (path, _) in zip(labels, chosen)}, "rmse_degrees": table_cells(table),
               "excess_over_oracle_pca": excess(frame, labels[0])}
     if len(labels) > 1:
         result["paired_first_minus_second"] = paired(frame, *labels[:2])

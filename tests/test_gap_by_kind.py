@@ -13,6 +13,7 @@ from benchmarks.gap_by_kind import (
     gap_table,
     kind_of,
     load_table,
+    model_labels,
     paired,
     per_cloud,
     table_cells,
@@ -79,3 +80,15 @@ def test_a_one_dataset_table_needs_its_block_named(tmp_path):
     with pytest.raises(ValueError, match=r"per_shape.csv: no dataset column; name its block with --block"):
         load_table(path, None)
     assert set(load_table(path, "meshes").dataset) == {"meshes"}
+
+
+def test_two_runs_of_one_setting_are_told_apart_by_their_files():
+    chosen = [("a/per_shape.csv", "net"), ("b/per_shape.csv", "net"), ("a/per_shape.csv", "other")]
+    labels = model_labels(chosen)
+    assert labels == ["net (a/per_shape.csv)", "net (b/per_shape.csv)", "other"]
+    first, second = _table([1.0, 3.0, 2.0, 4.0]), _table([2.0, 2.0, 2.0, 2.0])
+    frame = per_cloud([(labels[0], first, "net"), (labels[1], second, "net")])
+    # the first minus the second per cloud: -1, +1, 0, +2 -> mean 0.5
+    assert paired(frame, labels[0], labels[1])["meshes"]["difference"] == 0.5
+    with pytest.raises(ValueError, match="given twice"):
+        model_labels([("a/per_shape.csv", "net"), ("a/per_shape.csv", "net")])
