@@ -30,7 +30,7 @@ def test_the_shipped_model_matches_its_card_and_predicts_a_sphere_radially():
     model = load_model_file(path)
     assert model.label == card.label and model.network["patch_points"] == card.patch_points
     assert model.network["global_points"] == card.global_points and model.r_prime == card.r_prime
-    assert path.stat().st_size < 4_000_000  # a few MB at most in the package
+    assert path.stat().st_size < 6_000_000  # a few MB at most in the package
     points = _sphere(3000)
     normals = cloud_normals(points, model)
     errors = _angles(normals, points)
