@@ -188,19 +188,16 @@ def test_float32_training_mode_of_a_shipped_model_is_as_close_to_float64_as_the_
 
     model = load_model_file(pretrained.card(name).verified_file())
     net = network_from_parts(model.network, model.weights, model.layout)
-    if net.config.fine_points is not None:
-        # the reference predates the fine scale's branch; float64 is the network's own (the same function as the
-        # reference's wherever both run: the float64 test above), and only outputs are compared, since BatchNorm's
-        # batch statistics leave float32 gradients no closer than their size (see the module docstring)
-        exact = _step(net.double(), _new, 16, True, torch.float64)
-        net.float()
-        ours = _errors(_step(net, _new, 16, True, torch.float32), exact)
-        # measured: ours_n_cpu_band32_synth 6.8e-5
-        assert ours[0] < 1e-4, ours
-        return
-    exact = _step(net.double(), _reference, 16, True, torch.float64)
+    # the reference predates the fine scale's branch: there float64 is the network's own (the same function as the
+    # reference's wherever both run: the float64 test above), and only outputs are compared, since BatchNorm's batch
+    # statistics leave float32 gradients no closer than their size (see the module docstring)
+    reference_runs = net.config.fine_points is None
+    exact = _step(net.double(), _reference if reference_runs else _new, 16, True, torch.float64)
     net.float()
     ours = _errors(_step(net, _new, 16, True, torch.float32), exact)
+    if not reference_runs:
+        assert ours[0] < 1e-4, ours  # measured: ours_n_cpu_band32_synth 6.8e-5
+        return
     theirs = _errors(_step(net, _reference, 16, True, torch.float32), exact)
     # measured (largest relative output error, ours vs the reference's): ours_n_cpu_synth 2.6e-5 vs 1.2e-5,
     # ours_n_cpu_f512_synth 6.8e-5 vs 7.4e-6, both in per-neighbour outputs, under BatchNorm over a batch of 16,
