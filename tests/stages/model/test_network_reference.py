@@ -142,6 +142,18 @@ def _new(net, patch, global_sample):
     return tuple(net(patch, global_sample))
 
 
+def _raw_neighbours(net, patch, global_sample):
+    """_new's outputs with the neighbour normals as the neighbour head gives them, before F.normalize: normalizing
+    divides a row's rounding by the row's length, which the exact function does not bound."""
+    raw = []
+    hook = net.neighbour_head.register_forward_hook(lambda module, args, out: raw.append(out))
+    try:
+        normal, rotation, weights, _ = _new(net, patch, global_sample)
+    finally:
+        hook.remove()
+    return normal, rotation, weights, raw[0]
+
+
 def _errors(got, want) -> tuple[float, float]:
     """(largest output error relative to that output's largest entry, largest gradient error relative to the
     largest gradient entry of any parameter: a parameter whose gradient is 0 in exact math, query.bias under the
@@ -190,14 +202,18 @@ def test_float32_training_mode_of_a_shipped_model_is_as_close_to_float64_as_the_
     net = network_from_parts(model.network, model.weights, model.layout)
     # the reference predates the fine scale's branch: there float64 is the network's own (the same function as the
     # reference's wherever both run: the float64 test above), and only outputs are compared, since BatchNorm's batch
-    # statistics leave float32 gradients no closer than their size (see the module docstring)
-    reference_runs = net.config.fine_points is None
-    exact = _step(net.double(), _reference if reference_runs else _new, 16, True, torch.float64)
+    # statistics leave float32 gradients no closer than their size (see the module docstring); the neighbour normals
+    # before their normalization, whose rows here run down to 1/32 of the median row's length
+    if net.config.fine_points is not None:
+        exact = _step(net.double(), _raw_neighbours, 16, True, torch.float64)
+        ours = _errors(_step(net.float(), _raw_neighbours, 16, True, torch.float32), exact)
+        # measured: ours_n_cpu_band32_synth 2.6e-5, ours_n_cpu_fine16_synth 1.3e-5 (after normalization 6.8e-5 and
+        # 1.0e-3, the latter all in one row of length 0.07 against the median's 2.3)
+        assert ours[0] < 1e-4, ours
+        return
+    exact = _step(net.double(), _reference, 16, True, torch.float64)
     net.float()
     ours = _errors(_step(net, _new, 16, True, torch.float32), exact)
-    if not reference_runs:
-        assert ours[0] < 1e-4, ours  # measured: ours_n_cpu_band32_synth 6.8e-5
-        return
     theirs = _errors(_step(net, _reference, 16, True, torch.float32), exact)
     # measured (largest relative output error, ours vs the reference's): ours_n_cpu_synth 2.6e-5 vs 1.2e-5,
     # ours_n_cpu_f512_synth 6.8e-5 vs 7.4e-6, both in per-neighbour outputs, under BatchNorm over a batch of 16,
