@@ -204,16 +204,15 @@ def test_float32_training_mode_of_a_shipped_model_is_as_close_to_float64_as_the_
     # reference's wherever both run: the float64 test above), and only outputs are compared, since BatchNorm's batch
     # statistics leave float32 gradients no closer than their size (see the module docstring); the neighbour normals
     # before their normalization, whose rows here run down to 1/32 of the median row's length
-    if net.config.fine_points is not None:
-        exact = _step(net.double(), _raw_neighbours, 16, True, torch.float64)
-        ours = _errors(_step(net.float(), _raw_neighbours, 16, True, torch.float32), exact)
+    reference_runs = net.config.fine_points is None
+    exact = _step(net.double(), _reference if reference_runs else _raw_neighbours, 16, True, torch.float64)
+    net.float()
+    ours = _errors(_step(net, _new if reference_runs else _raw_neighbours, 16, True, torch.float32), exact)
+    if not reference_runs:
         # measured: ours_n_cpu_band32_synth 2.6e-5, ours_n_cpu_fine16_synth 1.3e-5 (after normalization 6.8e-5 and
         # 1.0e-3, the latter all in one row of length 0.07 against the median's 2.3)
         assert ours[0] < 1e-4, ours
         return
-    exact = _step(net.double(), _reference, 16, True, torch.float64)
-    net.float()
-    ours = _errors(_step(net, _new, 16, True, torch.float32), exact)
     theirs = _errors(_step(net, _reference, 16, True, torch.float32), exact)
     # measured (largest relative output error, ours vs the reference's): ours_n_cpu_synth 2.6e-5 vs 1.2e-5,
     # ours_n_cpu_f512_synth 6.8e-5 vs 7.4e-6, both in per-neighbour outputs, under BatchNorm over a batch of 16,
