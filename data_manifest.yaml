@@ -84,6 +84,40 @@ datasets:
     test: [torus_knot, gear, cup]
     analytic: []
 
+  # Ridged detail that PCPNet's training lists lack (stages/synth/shapes.py, role extra; reports/synth-val-ridged):
+  # synth-val's split with the grooved drum added to its training shapes, and a test-only block of another ridged
+  # shape, held out from both, that synth-val's networks and this one are tested on.
+  synth-val-ridged:
+    kind: generated
+    description: synth-val with the grooved drum among its training shapes
+    points: 100000
+    seed: 0
+    paper_block: PCPNet
+    train: [machined_part, blob, cross_boxes, ellipsoid, torus, wavy_sheet, grooved_drum]
+    test: [torus_knot, gear, cup]
+    analytic: []
+
+  ridged-val:
+    kind: generated
+    description: a held-out ridged shape in the six columns, for choosing whether to train on ridged detail
+    points: 100000
+    seed: 0
+    paper_block: PCPNet
+    train: []
+    test: [scalloped_prism]
+    analytic: []
+    params:
+      predict: {model: synth-val}
+
+  # synth with the grooved drum among its training shapes; its test clouds are synth's.
+  synth-ridged:
+    kind: generated
+    description: synth with the grooved drum among its training shapes
+    points: 100000
+    seed: 0
+    paper_block: PCPNet
+    train: [machined_part, blob, torus_knot, cross_boxes, ellipsoid, torus, gear, cup, wavy_sheet, grooved_drum]
+
   # The same structure at 20k points with fewer shapes: the quick default job and what tests use.
   synth-mini:
     kind: generated

@@ -1,6 +1,6 @@
 """Procedural stand-ins for the PCPNet shapes: a registry of named, deterministic mesh builders.
 
-    SHAPES: dict[str, ShapeSpec]        name -> spec (role "train" / "test", category, description, builder)
+    SHAPES: dict[str, ShapeSpec]        name -> spec (role "train" / "test" / "extra", category, description, builder)
     build_mesh(name) -> trimesh.Trimesh  watertight, outward-wound, float64 vertices, roughly unit size
     shape_names(role=None) -> list[str]  registry names, optionally of one role
 
@@ -12,7 +12,8 @@ cloud is never mistaken for a released one. The three analytic test shapes are n
 The split mirrors PCPNet's lists (trainingset_no_noise / testset_no_noise): training stands in for fandisk, bunny,
 armadillo, dragon, boxunion_uniform, tortuga, flower and Cup33; test for sphere, cylinder, icosahedron, the three stars,
 boxunion2, pipe, pipe_curve, column, column_head, Boxy_smooth, Cup34 and the organic scans (galera, netsuke, Liberty).
-Categories: ``smooth`` (no crease anywhere), ``sharp`` (creases or corners), ``thin`` (two sides closer than about
+Shapes of role ``extra`` stand in for no PCPNet shape and are in no default list: only a dataset that names them
+(data_manifest.yaml's ridged datasets) reads them. Categories: ``smooth`` (no crease anywhere), ``sharp`` (creases or corners), ``thin`` (two sides closer than about
 2 % of the bounding-box diagonal, so a neighbourhood can straddle both).
 
 Every mesh is built from manifold3d solids (primitives, extrusions, revolutions, boolean unions and differences) or
@@ -21,7 +22,7 @@ bounding-box diagonal: the flat faces are unchanged but carry many small triangl
 weights are per face, vary smoothly over them. Curved surfaces are tessellated with about 2 degrees per facet along a
 circle (180 segments); neighbouring facets of the smooth shapes differ by at most 8.4 degrees (the bumps of
 lumpy_blob), of the sharp ones by 40 degrees or more somewhere. Builders use no randomness; each runs in under 0.1 s
-(all 25 in about a second).
+(all 27 in about a second).
 """
 from __future__ import annotations
 
@@ -49,14 +50,14 @@ class ShapeSpec:
     """One procedural shape.
 
     name: the base name, without point-count suffix (``torus``).
-    role: ``train`` or ``test``, as the PCPNet shape it stands in for.
+    role: ``train`` or ``test``, as the PCPNet shape it stands in for; ``extra`` for one that stands in for none.
     category: ``smooth``, ``sharp`` or ``thin``.
     description: one line saying what the shape is and which PCPNet shape it stands in for.
     builder: returns the mesh; deterministic.
     """
 
     name: str
-    role: Literal["train", "test"]
+    role: Literal["train", "test", "extra"]
     category: Literal["smooth", "sharp", "thin"]
     description: str
     builder: Callable[[], trimesh.Trimesh]
@@ -69,10 +70,10 @@ def build_mesh(name: str) -> trimesh.Trimesh:
     return SHAPES[name].builder()
 
 
-def shape_names(role: Literal["train", "test"] | None = None) -> list[str]:
+def shape_names(role: Literal["train", "test", "extra"] | None = None) -> list[str]:
     """Registry names in registry order, all or only those of ``role``."""
-    if role not in (None, "train", "test"):
-        raise ValueError(f"role must be 'train', 'test' or None; got {role!r}")
+    if role not in (None, "train", "test", "extra"):
+        raise ValueError(f"role must be 'train', 'test', 'extra' or None; got {role!r}")
     return [name for name, spec in SHAPES.items() if role is None or spec.role == role]
 
 
@@ -405,6 +406,25 @@ def _twisted_prism() -> trimesh.Trimesh:
     return _faceted(_CrossSection([outline]).extrude(2.0, 60, 90.0).translate((0.0, 0.0, -1.0)))
 
 
+def _grooved_drum() -> trimesh.Trimesh:
+    # Round detail about as wide as a 128-point patch at 100k points (about 0.05): six grooves of radius 0.05 round the
+    # upper half, six beads of radius 0.04 round the lower half, each meeting the wall in a crease.
+    radius, half = 0.5, 0.8
+    profile = _CrossSection.square((radius, 2 * half)).translate((0.0, -half))
+    grooves = [_CrossSection.circle(0.05, 48).translate((radius, z)) for z in np.linspace(0.1, 0.7, 6)]
+    beads = [_CrossSection.circle(0.04, 48).translate((radius, z)) for z in np.linspace(-0.7, -0.1, 6)]
+    section = profile - _CrossSection.batch_boolean(grooves, mf.OpType.Add)
+    return _faceted((section + _CrossSection.batch_boolean(beads, mf.OpType.Add)).revolve(_SEGMENTS))
+
+
+def _scalloped_prism() -> trimesh.Trimesh:
+    radius, lobes = 0.45, 18
+    angle = np.arange(lobes) * (2 * np.pi / lobes)
+    bumps = [_CrossSection.circle(0.045, 48).translate((radius * np.cos(a), radius * np.sin(a))) for a in angle]
+    outline = _CrossSection.circle(radius, _SEGMENTS) + _CrossSection.batch_boolean(bumps, mf.OpType.Add)
+    return _faceted(outline.extrude(1.6).translate((0.0, 0.0, -0.8)))
+
+
 # --- thin ---------------------------------------------------------------------------------------------------------
 
 
@@ -466,6 +486,14 @@ SHAPES: dict[str, ShapeSpec] = {
             "twisted_prism", "test", "sharp", "square bar twisted by 90 degrees (galera's ruled hull)", _twisted_prism
         ),
         ShapeSpec("sheet", "test", "thin", "flat 2 x 1 x 0.03 slab (thin sheets)", _sheet),
+        # extra: ridged detail that PCPNet's training lists lack, for the ridged datasets
+        ShapeSpec(
+            "grooved_drum", "extra", "sharp", "cylinder with six round grooves and six round beads about its axis",
+            _grooved_drum,
+        ),
+        ShapeSpec(
+            "scalloped_prism", "extra", "sharp", "disc with 18 round lobes on its rim, extruded", _scalloped_prism
+        ),
     )
 }
-"""The procedural shapes by name, training shapes first."""
+"""The procedural shapes by name: training shapes, then test shapes, then extra ones."""

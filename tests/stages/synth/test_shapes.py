@@ -35,7 +35,7 @@ def test_registry_mirrors_pcpnet_split():
 def test_spec_metadata(name):
     spec = SHAPES[name]
     assert isinstance(spec, ShapeSpec) and spec.name == name
-    assert spec.role in {"train", "test"} and spec.category in {"smooth", "sharp", "thin"}
+    assert spec.role in {"train", "test", "extra"} and spec.category in {"smooth", "sharp", "thin"}
     assert spec.description.strip() and "\n" not in spec.description
     # A base name: it parses back to itself, so "<name>100k_noise_white_1.00e-02" etc. are well-formed.
     assert parse_shape_name(f"{name}100k").base == f"{name}100k" and "_noise_white_" not in name
@@ -77,6 +77,27 @@ def test_category_matches_geometry(meshes, name):
         assert len(rays) > 150 and np.median(depth) < 0.02 * np.linalg.norm(np.ptp(mesh.vertices, axis=0))
 
 
+def test_extra_shapes_are_in_no_default_list():
+    extra = set(shape_names("extra"))
+    assert extra == {"grooved_drum", "scalloped_prism"}
+    assert not extra & (set(shape_names("train")) | set(shape_names("test")))
+
+
+def test_ridged_detail_has_its_stated_radii(meshes):
+    # The drum: the wall at radius 0.5, grooves 0.05 deep (closest to the axis at 0.45), beads 0.04 proud (0.54).
+    drum, _ = meshes["grooved_drum"]
+    side = drum.vertices[np.abs(drum.vertices[:, 2]) < 0.79]  # the caps' vertices reach the axis
+    radial = np.linalg.norm(side[:, :2], axis=1)
+    assert radial.min() == pytest.approx(0.45, abs=1e-3) and radial.max() == pytest.approx(0.54, abs=1e-3)
+    assert np.ptp(drum.vertices[:, 2]) == pytest.approx(1.6)
+    # The prism: 18 lobes of radius 0.045 centred on the rim of a 0.45 disc, so the outline reaches 0.495 at each.
+    prism, _ = meshes["scalloped_prism"]
+    rim = prism.vertices[np.linalg.norm(prism.vertices[:, :2], axis=1) > 0.49]
+    lobe = np.round(np.arctan2(rim[:, 1], rim[:, 0]) / (2 * np.pi / 18)) % 18
+    assert np.linalg.norm(prism.vertices[:, :2], axis=1).max() == pytest.approx(0.495, abs=1e-3)
+    assert set(lobe.astype(int)) == set(range(18))
+
+
 def test_builders_are_deterministic(meshes):
     for name, (mesh, _) in meshes.items():
         again = build_mesh(name)
@@ -95,5 +116,5 @@ def test_no_name_repeats_a_pcpnet_shape(shared_data: Path):
 def test_unknown_names_are_refused():
     with pytest.raises(ValueError, match=r"name must be a registry shape \(ball, blob, .*, wavy_sheet\); got 'bunny'"):
         build_mesh("bunny")
-    with pytest.raises(ValueError, match=r"role must be 'train', 'test' or None; got 'val'"):
+    with pytest.raises(ValueError, match=r"role must be 'train', 'test', 'extra' or None; got 'val'"):
         shape_names("val")
