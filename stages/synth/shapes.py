@@ -13,8 +13,9 @@ The split mirrors PCPNet's lists (trainingset_no_noise / testset_no_noise): trai
 armadillo, dragon, boxunion_uniform, tortuga, flower and Cup33; test for sphere, cylinder, icosahedron, the three stars,
 boxunion2, pipe, pipe_curve, column, column_head, Boxy_smooth, Cup34 and the organic scans (galera, netsuke, Liberty).
 Shapes of role ``extra`` stand in for no PCPNet shape and are in no default list: only a dataset that names them
-(data_manifest.yaml's ridged datasets) reads them. Categories: ``smooth`` (no crease anywhere), ``sharp`` (creases or corners), ``thin`` (two sides closer than about
-2 % of the bounding-box diagonal, so a neighbourhood can straddle both).
+(data_manifest.yaml's ridged datasets) reads them. Categories: ``smooth`` (no crease anywhere), ``sharp`` (creases
+or corners), ``thin`` (two sides closer than about 2 % of the bounding-box diagonal, so a neighbourhood can straddle
+both).
 
 Every mesh is built from manifold3d solids (primitives, extrusions, revolutions, boolean unions and differences) or
 from an explicit closed parametric grid, then, for faceted solids, split so that no edge is longer than 1/60 of the
