@@ -8,7 +8,8 @@ It reads committed ``per_shape.csv`` files (``normals report`` writes them), not
 than its oracle PCA, and which (kind, column) cells hold that excess; given two models or more, the first's
 difference from the second per block with its paired bootstrap interval over the clouds.
 
-    python benchmarks/gap_by_kind.py [--model CSV METHOD ...] [--block B] [--name N]   # reports/benchmarks/N.json
+    python benchmarks/gap_by_kind.py [--model CSV METHOD ...] [--block B] [--same B=AS ...] [--name N]
+                                                                    # reports/benchmarks/N.json
 """
 from __future__ import annotations
 
@@ -38,14 +39,17 @@ DEFAULT_MODELS = [("reports/synth-model-f512/per_shape.csv", "Ours(N) [cpu, fram
                   ("reports/synth-model/per_shape.csv", "Ours(N) [cpu]")]
 
 
-def load_table(path: Path, block: str | None) -> pd.DataFrame:
+def load_table(path: Path, block: str | None, same: dict[str, str] | None = None) -> pd.DataFrame:
     """A per_shape.csv; a one-dataset report's table, which has no ``dataset`` column, gets ``block`` as it (a
-    ValueError without one)."""
+    ValueError without one). ``same`` renames blocks whose test clouds are another's ({"synth-ridged": "synth"}:
+    a dataset that trains on other shapes but tests on synth's clouds), so that the two pair cloud by cloud."""
     table = pd.read_csv(path, keep_default_na=False)
     if "dataset" not in table:
         if block is None:
             raise ValueError(f"{path}: no dataset column; name its block with --block")
         table.insert(0, "dataset", block)
+    if same:
+        table["dataset"] = table["dataset"].replace(same)
     return table
 
 
@@ -59,10 +63,13 @@ def kind_of(block: str, shape: str) -> str:
     """The kind of test cloud ``shape`` (``armadillo100k_noise_white_1.00e-02``, say) of block ``block``; a
     ValueError names a shape no table knows."""
     base = shape_base(shape)
-    kinds = SYNTH_KINDS if block.startswith("synth") else MESH_KINDS
-    if base not in kinds:
-        raise ValueError(f"{block}/{shape}: no kind for shape {base!r}")
-    return kinds[base]
+    # The two registries' names are disjoint (no library shape is named as a public mesh), so a block of library
+    # shapes not named synth* (ridged-val, say) finds its kinds in the other.
+    first, second = (SYNTH_KINDS, MESH_KINDS) if block.startswith("synth") else (MESH_KINDS, SYNTH_KINDS)
+    for kinds in (first, second):
+        if base in kinds:
+            return kinds[base]
+    raise ValueError(f"{block}/{shape}: no kind for shape {base!r}")
 
 
 def per_cloud(models: list[tuple[str, pd.DataFrame, str]]) -> pd.DataFrame:
@@ -149,10 +156,14 @@ def main() -> None:
                         help="a per_shape.csv and the method row of it to compare (first: also the PCA rows)")
     parser.add_argument("--block", help="the block of tables without a dataset column (one-dataset reports)")
     parser.add_argument("--name", default="gap_by_kind", help="the result's name: reports/benchmarks/NAME.json")
+    parser.add_argument("--same", action="append", default=[], metavar="BLOCK=AS",
+                        help="block BLOCK tests AS's clouds: compare them as one block, named AS (repeatable)")
     args = parser.parse_args()
-    chosen = args.model or DEFAULT_MODELS
+    same = dict(pair.split("=", 1) for pair in args.same)
+    chosen = [tuple(pair) for pair in args.model] if args.model else DEFAULT_MODELS
     labels = model_labels(chosen)
-    models = [(label, load_table(REPO / path, args.block), method) for label, (path, method) in zip(labels, chosen)]
+    models = [(label, load_table(REPO / path, args.block, same), method)
+              for label, (path, method) in zip(labels, chosen)]
     frame = per_cloud(models)
     table = gap_table(frame, labels)
     print(table.to_string(), file=sys.stderr)

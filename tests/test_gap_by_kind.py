@@ -70,6 +70,8 @@ def test_oracle_and_excess_follow_their_definitions():
 
 def test_a_shape_without_a_kind_is_refused():
     assert kind_of("synth", "d20100k_noise_white_1.00e-02") == "sharp"
+    assert kind_of("ridged-val", "scalloped_prism100k") == "sharp"  # a library shape in a block not named synth*
+    assert kind_of("meshes", "teapot100k") == "detailed"
     with pytest.raises(ValueError, match=r"meshes/dragon100k: no kind for shape 'dragon'"):
         kind_of("meshes", "dragon100k")
 
@@ -80,6 +82,13 @@ def test_a_one_dataset_table_needs_its_block_named(tmp_path):
     with pytest.raises(ValueError, match=r"per_shape.csv: no dataset column; name its block with --block"):
         load_table(path, None)
     assert set(load_table(path, "meshes").dataset) == {"meshes"}
+
+
+def test_a_block_that_tests_anothers_clouds_pairs_with_it(tmp_path):
+    path = tmp_path / "per_shape.csv"
+    _table([1.0, 3.0, 2.0, 4.0]).assign(dataset="synth-ridged").to_csv(path, index=False)
+    assert set(load_table(path, None, {"synth-ridged": "synth"}).dataset) == {"synth"}
+    assert set(load_table(path, None, {"other": "synth"}).dataset) == {"synth-ridged"}
 
 
 def test_two_runs_of_one_setting_are_told_apart_by_their_files():

@@ -1,6 +1,7 @@
 """SIGKILL at random moments during ``push`` and ``pull`` (the toy CLI in a subprocess): afterwards no store reads
 complete, on the remote or in the cache, that differs from the store an uninterrupted copy gives, and an
-uninterrupted rerun finishes the copy."""
+uninterrupted rerun finishes the copy. The moments are stratified: one drawn in each of KILLS equal slices of the
+uninterrupted copy's time, so few kills still reach every phase of it, from the first store to the last."""
 from __future__ import annotations
 
 import json
@@ -15,7 +16,7 @@ from pathlib import Path
 from pipeline.remote import Remote
 from tests.pipeline.helpers import REPO, complete_store_dirs, file_bytes, toy_workspace
 
-KILLS = 20
+KILLS = 8
 SHAPES = {f"s{i:02d}": 150 + 10 * i for i in range(5)}
 STARTUP_S = 0.35  # the interpreter and imports, before a store is touched
 
@@ -50,9 +51,13 @@ def _timed(args: list[str]) -> float:
     return time.monotonic() - started
 
 
-def _kill_at_random(args: list[str], within: float, rng: random.Random) -> None:
+def _kill_in_slice(args: list[str], within: float, slice_: int, rng: random.Random) -> None:
+    """Start the command and SIGKILL it at a moment drawn in slice ``slice_`` of KILLS between start-up and
+    ``within`` seconds."""
+    start = min(STARTUP_S, within / 2)
+    width = (within - start) / KILLS
     proc = _start(args)
-    time.sleep(rng.uniform(min(STARTUP_S, within / 2), within))
+    time.sleep(start + width * (slice_ + rng.random()))
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=60)
 
@@ -68,8 +73,8 @@ def test_sigkill_during_push_and_pull_leaves_nothing_complete_that_differs(tmp_p
     rng = random.Random(25)
 
     remote = tmp_path / "remote"
-    for _ in range(KILLS):
-        _kill_at_random(["push", str(remote), "--cache", str(source.cache.root), *manifest], push_s, rng)
+    for slice_ in range(KILLS):
+        _kill_in_slice(["push", str(remote), "--cache", str(source.cache.root), *manifest], push_s, slice_, rng)
         seen = _complete_entries(remote)
         assert all(expected_remote[name] == data for name, data in seen.items())
     _timed(["push", str(remote), "--cache", str(source.cache.root), *manifest])
@@ -79,8 +84,8 @@ def test_sigkill_during_push_and_pull_leaves_nothing_complete_that_differs(tmp_p
     dest = tmp_path / "dest"
     pull_s = _timed(["pull", str(remote), "--cache", str(tmp_path / "timing"), *manifest])
     partial = 0
-    for _ in range(KILLS):
-        _kill_at_random(["pull", str(remote), "--cache", str(dest), *manifest], pull_s, rng)
+    for slice_ in range(KILLS):
+        _kill_in_slice(["pull", str(remote), "--cache", str(dest), *manifest], pull_s, slice_, rng)
         seen = _cache_stores(dest)
         partial += 0 < len(seen) < len(expected_cache)
         assert all(expected_cache[name] == data for name, data in seen.items())
