@@ -35,6 +35,8 @@ PCA_ROWS = ("PCA (k=18)", "PCA (k=112)", "PCA (k=450)")
 MESH_KINDS = {"sphere": "primitive", "cylinder": "primitive", "fandisk": "sharp", "armadillo": "detailed",
               "stanford-bunny": "detailed", "horse": "detailed", "teapot": "detailed"}
 SYNTH_KINDS = {name: spec.category for name, spec in {**SHAPES, **ANALYTIC_SHAPES}.items()}
+# No library shape is named as a public mesh, so one table serves every block (ridged-val's library shapes too).
+KINDS = SYNTH_KINDS | MESH_KINDS
 DEFAULT_MODELS = [("reports/synth-model-f512/per_shape.csv", "Ours(N) [cpu, frame of 512]"),
                   ("reports/synth-model/per_shape.csv", "Ours(N) [cpu]")]
 
@@ -63,13 +65,9 @@ def kind_of(block: str, shape: str) -> str:
     """The kind of test cloud ``shape`` (``armadillo100k_noise_white_1.00e-02``, say) of block ``block``; a
     ValueError names a shape no table knows."""
     base = shape_base(shape)
-    # The two registries' names are disjoint (no library shape is named as a public mesh), so a block of library
-    # shapes not named synth* (ridged-val, say) finds its kinds in the other.
-    first, second = (SYNTH_KINDS, MESH_KINDS) if block.startswith("synth") else (MESH_KINDS, SYNTH_KINDS)
-    for kinds in (first, second):
-        if base in kinds:
-            return kinds[base]
-    raise ValueError(f"{block}/{shape}: no kind for shape {base!r}")
+    if base not in KINDS:
+        raise ValueError(f"{block}/{shape}: no kind for shape {base!r}")
+    return KINDS[base]
 
 
 def per_cloud(models: list[tuple[str, pd.DataFrame, str]]) -> pd.DataFrame:

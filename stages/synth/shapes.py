@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, get_args
 
 import manifold3d as mf
 import numpy as np
@@ -38,6 +38,7 @@ import trimesh
 __all__ = ["ShapeSpec", "SHAPES", "build_mesh", "shape_names"]
 
 _Manifold = mf.Manifold
+Role = Literal["train", "test", "extra"]
 _CrossSection = mf.CrossSection
 
 # Longest edge of faceted solids, as a fraction of the bounding-box diagonal (see module docstring).
@@ -58,7 +59,7 @@ class ShapeSpec:
     """
 
     name: str
-    role: Literal["train", "test", "extra"]
+    role: Role
     category: Literal["smooth", "sharp", "thin"]
     description: str
     builder: Callable[[], trimesh.Trimesh]
@@ -71,10 +72,10 @@ def build_mesh(name: str) -> trimesh.Trimesh:
     return SHAPES[name].builder()
 
 
-def shape_names(role: Literal["train", "test", "extra"] | None = None) -> list[str]:
+def shape_names(role: Role | None = None) -> list[str]:
     """Registry names in registry order, all or only those of ``role``."""
-    if role not in (None, "train", "test", "extra"):
-        raise ValueError(f"role must be 'train', 'test', 'extra' or None; got {role!r}")
+    if role is not None and role not in get_args(Role):
+        raise ValueError(f"role must be {', '.join(map(repr, get_args(Role)))} or None; got {role!r}")
     return [name for name, spec in SHAPES.items() if role is None or spec.role == role]
 
 
@@ -205,14 +206,18 @@ def _annulus(outer: float, inner: float, centre: tuple[float, float] = (0.0, 0.0
     return ring.translate(centre)
 
 
+def _rim_circles(radius: float, count: int, circle_radius: float) -> _CrossSection:
+    """``count`` circles of ``circle_radius`` evenly spaced with their centres on a circle of ``radius``, one on +x."""
+    angle = np.arange(count) * (2 * np.pi / count)
+    circles = [
+        _CrossSection.circle(circle_radius, 48).translate((radius * np.cos(a), radius * np.sin(a))) for a in angle
+    ]
+    return _CrossSection.batch_boolean(circles, mf.OpType.Add)
+
+
 def _fluted_disc(radius: float, flutes: int, flute_radius: float) -> _CrossSection:
     """A disc with ``flutes`` round grooves cut into its rim (a classical column's cross-section)."""
-    disc = _CrossSection.circle(radius, _SEGMENTS)
-    angle = np.arange(flutes) * (2 * np.pi / flutes)
-    cutters = [
-        _CrossSection.circle(flute_radius, 48).translate((radius * np.cos(a), radius * np.sin(a))) for a in angle
-    ]
-    return disc - _CrossSection.batch_boolean(cutters, mf.OpType.Add)
+    return _CrossSection.circle(radius, _SEGMENTS) - _rim_circles(radius, flutes, flute_radius)
 
 
 def _box(size: tuple[float, float, float], centre: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> _Manifold:
@@ -419,10 +424,7 @@ def _grooved_drum() -> trimesh.Trimesh:
 
 
 def _scalloped_prism() -> trimesh.Trimesh:
-    radius, lobes = 0.45, 18
-    angle = np.arange(lobes) * (2 * np.pi / lobes)
-    bumps = [_CrossSection.circle(0.045, 48).translate((radius * np.cos(a), radius * np.sin(a))) for a in angle]
-    outline = _CrossSection.circle(radius, _SEGMENTS) + _CrossSection.batch_boolean(bumps, mf.OpType.Add)
+    outline = _CrossSection.circle(0.45, _SEGMENTS) + _rim_circles(0.45, 18, 0.045)
     return _faceted(outline.extrude(1.6).translate((0.0, 0.0, -0.8)))
 
 
