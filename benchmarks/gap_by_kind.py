@@ -148,16 +148,24 @@ def model_labels(chosen: list[tuple[str, str]]) -> list[str]:
     return [f"{method} ({path})" if methods.count(method) > 1 else method for path, method in chosen]
 
 
+def block_pair(text: str) -> tuple[str, str]:
+    """``BLOCK=AS`` as (BLOCK, AS); argparse's one-line error for anything else."""
+    block, sep, alias = text.partition("=")
+    if not (sep and block and alias):
+        raise argparse.ArgumentTypeError(f"{text!r} is not BLOCK=AS (e.g. synth-ridged=synth)")
+    return block, alias
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", nargs=2, action="append", metavar=("CSV", "METHOD"),
                         help="a per_shape.csv and the method row of it to compare (first: also the PCA rows)")
     parser.add_argument("--block", help="the block of tables without a dataset column (one-dataset reports)")
     parser.add_argument("--name", default="gap_by_kind", help="the result's name: reports/benchmarks/NAME.json")
-    parser.add_argument("--same", action="append", default=[], metavar="BLOCK=AS",
+    parser.add_argument("--same", action="append", default=[], metavar="BLOCK=AS", type=block_pair,
                         help="block BLOCK tests AS's clouds: compare them as one block, named AS (repeatable)")
     args = parser.parse_args()
-    same = dict(pair.split("=", 1) for pair in args.same)
+    same = dict(args.same)
     chosen = [tuple(pair) for pair in args.model] if args.model else DEFAULT_MODELS
     labels = model_labels(chosen)
     models = [(label, load_table(REPO / path, args.block, same), method)

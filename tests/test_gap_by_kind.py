@@ -1,5 +1,7 @@
 """benchmarks/gap_by_kind.py: its committed result comes back from the committed per-shape tables, its oracle and
-excess follow their definitions on a hand-sized table, and a shape without a kind is refused."""
+excess follow their definitions on a hand-sized table, and a shape without a kind or a malformed --same pair is
+refused."""
+import argparse
 import json
 from pathlib import Path
 
@@ -9,6 +11,7 @@ import pytest
 from benchmarks.gap_by_kind import (
     DEFAULT_MODELS,
     PCA_ROWS,
+    block_pair,
     excess,
     gap_table,
     kind_of,
@@ -101,3 +104,10 @@ def test_two_runs_of_one_setting_are_told_apart_by_their_files():
     assert paired(frame, labels[0], labels[1])["meshes"]["difference"] == 0.5
     with pytest.raises(ValueError, match="given twice"):
         model_labels([("a/per_shape.csv", "net"), ("a/per_shape.csv", "net")])
+
+
+def test_a_block_pair_is_read_and_a_malformed_one_refused_in_one_line():
+    assert block_pair("synth-ridged=synth") == ("synth-ridged", "synth")
+    for text in ("synth-ridged", "=synth", "synth-ridged="):
+        with pytest.raises(argparse.ArgumentTypeError, match="is not BLOCK=AS"):
+            block_pair(text)
