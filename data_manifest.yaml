@@ -128,7 +128,7 @@ datasets:
     paper_block: PCPNet
     params:
       queries: {pool: 2000}
-      pretrained: {model: ours_n_cpu_fine16_synth}   # the shipped network's row beside the one the main job trains
+      pretrained: {model: ours_n_cpu_ridged_synth}   # the shipped network's row beside the one the main job trains
     train: [machined_part, blob, cross_boxes, torus]
     test: [ball, d20, star_prism_sharp, pipe_bent, superquadric_boxy]
     analytic: [sphere_analytic]

@@ -16,7 +16,7 @@ from pipeline.errors import InputError, SetupError
 
 FOLDER = Path(__file__).resolve().parent
 # what `normals estimate --method model` and the `pretrained` stage use when no other model is named
-DEFAULT = "ours_n_cpu_fine16_synth"
+DEFAULT = "ours_n_cpu_ridged_synth"
 
 
 @dataclass(frozen=True)

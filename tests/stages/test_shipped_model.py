@@ -36,6 +36,7 @@ def test_the_shipped_model_matches_its_card_and_predicts_a_sphere_radially():
     errors = _angles(normals, points)
     # a unit sphere of 3000 points: PCA at k = 112 is within a few degrees; the network must be as radial
     assert np.sqrt(np.mean(errors ** 2)) < 5.0, np.sqrt(np.mean(errors ** 2))
-    assert set(card.accuracy) >= {"synth"} and card.trained["dataset"] == "synth"
+    # the card measures at least the test clouds of the dataset that trained it
+    assert card.trained["dataset"] in card.accuracy and "network" in card.accuracy[card.trained["dataset"]]
 
 

@@ -209,8 +209,8 @@ def test_float32_training_mode_of_a_shipped_model_is_as_close_to_float64_as_the_
     net.float()
     ours = _errors(_step(net, _new if reference_runs else _raw_neighbours, 16, True, torch.float32), exact)
     if not reference_runs:
-        # measured: ours_n_cpu_band32_synth 2.6e-5, ours_n_cpu_fine16_synth 1.3e-5 (after normalization 6.8e-5 and
-        # 1.0e-3, the latter all in one row of length 0.07 against the median's 2.3)
+        # measured: ours_n_cpu_fine16_synth 1.3e-5, ours_n_cpu_ridged_synth 1.0e-5 (after normalization 1.0e-3, all
+        # in one row of length 0.07 against the median's 2.3, and 4.3e-5)
         assert ours[0] < 1e-4, ours
         return
     theirs = _errors(_step(net, _reference, 16, True, torch.float32), exact)
