@@ -1,5 +1,5 @@
 """Benchmark: the README's two set-up commands as a new user runs them: the main job (``normals run``, no flags, an
-empty cache) and, with ``--suite``, the test suite (``pytest -q``), each as its own process.
+empty cache) and, with ``--suite``, the test suite (``pytest -q -n auto --dist loadfile``), each as its own process.
 
 Reports each command's wall time, its CPU time (user + system of the process and its children), its peak resident
 memory, the machine's load average before it started (a figure from a busy machine says so) and the main job's final
@@ -41,7 +41,8 @@ def timed(command: list[str], env: dict[str, str], cwd: Path) -> dict:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--suite", action="store_true", help="also time the test suite (pytest -q)")
+    parser.add_argument("--suite", action="store_true",
+                        help="also time the test suite (pytest -q -n auto --dist loadfile)")
     parser.add_argument("--cache", type=Path, default=None,
                         help="an empty cache folder (default: a fresh temporary one)")
     args = parser.parse_args()
@@ -54,8 +55,9 @@ def main() -> int:
         work.mkdir()
         result = {"main_job": timed([str(bin_dir / "normals"), "run"], env, work)}
         if args.suite:
-            result["suite"] = timed([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider"], os.environ.copy(),
-                                    REPO)
+            # the README's test command, on every core
+            suite = [sys.executable, "-m", "pytest", "-q", "-n", "auto", "--dist", "loadfile", "-p", "no:cacheprovider"]
+            result["suite"] = timed(suite, os.environ.copy(), REPO)
     result["cores"] = os.cpu_count()
     write_result("main_job", result)
     return 0 if all(r["rc"] == 0 for r in result.values() if isinstance(r, dict)) else 1
