@@ -312,11 +312,17 @@ def _kill_workers(pool, cache: Cache) -> None:
     """SIGKILL a process pool's workers, drop its queue and remove the temporary stores the workers left."""
     # ProcessPoolExecutor has no public way to stop running work; its worker table is the only handle on them
     processes = list(pool._processes.values())
+    manager = pool._executor_manager_thread
     for process in processes:
         process.kill()
     for process in processes:
         process.join(STOP_WAIT_S)
     pool.shutdown(wait=False, cancel_futures=True)
+    if manager is not None:
+        # the pool's manager thread closes its wake-up pipe as it sees the dead workers; left running, that races the
+        # interpreter's exit hook writing to the same pipe (a "Bad file descriptor" traceback after the run, CPython
+        # 3.11), so it is given the time to finish first
+        manager.join(STOP_WAIT_S)
     for process in processes:
         for tmp in (cache.root / "stores").glob(f"*/*.zarr.tmp-{process.pid}-*"):
             shutil.rmtree(tmp, ignore_errors=True)
