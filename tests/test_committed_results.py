@@ -75,7 +75,11 @@ def _assert_computed_nothing(cache: Path) -> None:
 # folder under reports/, dataset, the base -p of its seed study, the seeds, the weightings its experiments train
 SEED_STUDIES = [("synth-cpu12/seeds_frame_512", "synth",
                  ["-p", "train.profile=cpu", "-p", "train.epochs=12", "-p", "train.frame_points=512"],
-                 (2022, 2023, 2024), ("c_n", "none", "c_s"), "avx2")]
+                 (2022, 2023, 2024), ("c_n", "none", "c_s"), "avx2"),
+                ("synth-model-ridged/weighting", "synth-ridged",
+                 ["-p", "train.profile=cpu", "-p", "train.epochs=12", "-p", "train.frame_points=512", "-p",
+                  "train.fine_points=16", "-p", "train.frame_rule=band", "-p", "train.band_points=32", "-p",
+                  "train.band_width=8"], (2022,), ("c_n", "none"), "avx2")]
 
 
 @pytest.mark.parametrize("folder, dataset, params, seeds, weightings, capability", SEED_STUDIES,
