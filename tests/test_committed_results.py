@@ -17,15 +17,20 @@ import pytest
 from tests.pipeline.helpers import complete_store_dirs
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def _params(*settings: str) -> list[str]:
+    """``-p`` before each ``stage.param=value`` setting, as the command line takes them."""
+    return [word for setting in settings for word in ("-p", setting)]
+
+
+CPU12 = ("train.profile=cpu", "train.epochs=12")
+BAND = ("train.frame_points=512", "train.frame_rule=band", "train.band_points=32", "train.band_width=8")
 # folder under reports/, dataset, the -p of its command, the report's other flags, the CPU kernels of its network
-COMMITTED = [("synth-cpu12", "synth", ["-p", "train.profile=cpu", "-p", "train.epochs=12"], ["--maps", "0"], "avx2"),
-             ("synth-cpu12/fine_32", "synth", ["-p", "train.profile=cpu", "-p", "train.epochs=12", "-p",
-                                               "train.frame_points=512", "-p", "train.fine_points=32"],
+COMMITTED = [("synth-cpu12", "synth", _params(*CPU12), ["--maps", "0"], "avx2"),
+             ("synth-cpu12/fine_32", "synth", _params(*CPU12, "train.frame_points=512", "train.fine_points=32"),
               ["--maps", "0"], "avx2"),
-             ("synth-cpu12/band_32", "synth", ["-p", "train.profile=cpu", "-p", "train.epochs=12", "-p",
-                                               "train.frame_points=512", "-p", "train.fine_points=32", "-p",
-                                               "train.frame_rule=band", "-p", "train.band_points=32", "-p",
-                                               "train.band_width=8"], ["--maps", "0"], "avx2")]
+             ("synth-cpu12/band_32", "synth", _params(*CPU12, *BAND, "train.fine_points=32"), ["--maps", "0"], "avx2")]
 
 
 def _cpu_has(capability: str) -> bool:
@@ -73,13 +78,10 @@ def _assert_computed_nothing(cache: Path) -> None:
 
 
 # folder under reports/, dataset, the base -p of its seed study, the seeds, the weightings its experiments train
-SEED_STUDIES = [("synth-cpu12/seeds_frame_512", "synth",
-                 ["-p", "train.profile=cpu", "-p", "train.epochs=12", "-p", "train.frame_points=512"],
+SEED_STUDIES = [("synth-cpu12/seeds_frame_512", "synth", _params(*CPU12, "train.frame_points=512"),
                  (2022, 2023, 2024), ("c_n", "none", "c_s"), "avx2"),
-                ("synth-model-ridged/weighting", "synth-ridged",
-                 ["-p", "train.profile=cpu", "-p", "train.epochs=12", "-p", "train.frame_points=512", "-p",
-                  "train.fine_points=16", "-p", "train.frame_rule=band", "-p", "train.band_points=32", "-p",
-                  "train.band_width=8"], (2022,), ("c_n", "none"), "avx2")]
+                ("synth-model-ridged/weighting", "synth-ridged", _params(*CPU12, *BAND, "train.fine_points=16"),
+                 (2022,), ("c_n", "none"), "avx2")]
 
 
 @pytest.mark.parametrize("folder, dataset, params, seeds, weightings, capability", SEED_STUDIES,

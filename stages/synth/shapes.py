@@ -38,8 +38,8 @@ import trimesh
 __all__ = ["ShapeSpec", "SHAPES", "build_mesh", "shape_names"]
 
 _Manifold = mf.Manifold
-Role = Literal["train", "test", "extra"]
 _CrossSection = mf.CrossSection
+Role = Literal["train", "test", "extra"]
 
 # Longest edge of faceted solids, as a fraction of the bounding-box diagonal (see module docstring).
 _EDGE_FRACTION = 1.0 / 60.0
